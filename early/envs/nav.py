@@ -50,10 +50,13 @@ class NavEnv(gym.Env):
         if initial is None:
             self._state = self.task.sample_initial_states(self.np_random, 1)
         else:
-            reason = dynamics.invalid_start_reason(self.task, np.asarray(initial))
+            # validate the float32 state the env keeps: a float64 start just inside the map
+            # or just off a wall can round onto the border or the wall
+            initial = np.asarray(initial, dtype=np.float32)
+            reason = dynamics.invalid_start_reason(self.task, initial)
             if reason is not None:
                 raise ValueError(f"invalid initial_state: {reason}")
-            self._state = np.asarray(initial, dtype=np.float32).reshape(1, 4).copy()
+            self._state = initial.reshape(1, 4).copy()
         self._steps[:] = 0
         return self._state[0].copy(), {}
 
@@ -64,7 +67,7 @@ class NavEnv(gym.Env):
         )
         self._state = state
         self._steps += 1
-        success = bool(terminated[0]) and reward[0] == dynamics.GOAL_REWARD
+        success = bool(terminated[0]) and bool(reward[0] == dynamics.GOAL_REWARD)
         info = {"is_success": success}
         return state[0].copy(), float(reward[0]), bool(terminated[0]), bool(truncated[0]), info
 

@@ -1,0 +1,84 @@
+"""When to ask for a demo and which one: the EARLY query rule (Algorithm 1 of the paper).
+
+After every roll-out the caller reports its feature (the initial state) and its
+uncertainty; the rule answers with the feature to ask a demonstrator for, or
+``None``::
+
+    rule = EarlyQuery(history=20, ratio=0.35, budget=60)
+    for episode in rollouts:
+        feature = rule.observe(episode.initial_state, uncertainty)
+        if feature is not None:
+            demo = demonstrator.demonstrate(feature)
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class QueryDecision:
+    """What the rule saw for one roll-out (a row of ``queries.csv`` when it queried)."""
+
+    feature: np.ndarray | None  # what to ask for, None when no query
+    threshold: float | None  # None until the history is full
+    feature_uncertainty: float | None = None  # the queried feature's uncertainty
+
+
+class EarlyQuery:
+    """The shifting-history query rule.
+
+    Keeps the last ``history + 1`` (feature, uncertainty) pairs. Once full, the
+    threshold is the sorted-descending uncertainty at index
+    ``round(history * ratio)``; a roll-out strictly above it triggers a query for
+    the most uncertain feature in the history (not necessarily its own), while
+    fewer than ``budget`` demos were asked for. Then the oldest entry is dropped.
+    """
+
+    def __init__(self, history: int = 20, ratio: float = 0.35, budget: int = 60):
+        if history < 1:
+            raise ValueError(f"history must be at least 1, got {history}")
+        if not 0.0 <= ratio <= 1.0:
+            raise ValueError(f"ratio must lie in [0, 1], got {ratio}")
+        if budget < 0:
+            raise ValueError(f"budget must not be negative, got {budget}")
+        self.history = history
+        self.ratio = ratio
+        self.budget = budget
+        self.threshold_index = round(history * ratio)
+        self.features: deque[np.ndarray] = deque()
+        self.uncertainties: deque[float] = deque()
+        self.used = 0
+        self.threshold: float | None = None
+
+    @property
+    def remaining(self) -> int:
+        return self.budget - self.used
+
+    def observe(self, feature: np.ndarray, uncertainty: float) -> np.ndarray | None:
+        """Record one roll-out; return the feature to query, or ``None``."""
+        return self.decide(feature, uncertainty).feature
+
+    def decide(self, feature: np.ndarray, uncertainty: float) -> QueryDecision:
+        """Like :meth:`observe`, also returning the threshold the decision used."""
+        if not np.isfinite(uncertainty):
+            raise ValueError(f"uncertainty must be finite, got {uncertainty}")
+        self.features.append(np.array(feature, dtype=np.float32, copy=True))
+        self.uncertainties.append(float(uncertainty))
+        if len(self.uncertainties) < self.history + 1:
+            return QueryDecision(None, None)
+        ordered = sorted(self.uncertainties, reverse=True)
+        self.threshold = ordered[self.threshold_index]
+        decision = QueryDecision(None, self.threshold)
+        if uncertainty > self.threshold and self.used < self.budget:
+            most = int(np.argmax(self.uncertainties))
+            decision = QueryDecision(
+                self.features[most].copy(), self.threshold, self.uncertainties[most]
+            )
+            self.used += 1
+        self.features.popleft()
+        self.uncertainties.popleft()
+        return decision

@@ -1,0 +1,122 @@
+"""The run directory: one folder holding everything a run leaves behind.
+
+``config.json`` (what was asked), ``metrics.csv`` (one row per evaluation),
+``queries.csv`` (one row per demo asked for), ``demos.sqlite``, ``policy.pt``
+(the final checkpoint), ``learning_curve.png`` and ``summary.json`` (the
+figures of the run)::
+
+    run = RunDirectory(Path("runs/nav-1-early-0"))
+    run.write_json("config.json", config)
+    run.metrics.append({"env_step": 1000, "success_rate": 0.1, ...})
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+METRICS_FIELDS = (
+    "env_step",
+    "success_rate",
+    "mean_return",
+    "mean_length",
+    "demos_used",
+    "episodes",
+    "updates",
+    "critic_loss",
+    "actor_loss",
+    "alpha",
+    "wall_seconds",
+)
+QUERIES_FIELDS = (
+    "env_step",
+    "query_id",
+    "x",
+    "y",
+    "x_goal",
+    "y_goal",
+    "uncertainty",
+    "threshold",
+    "trigger_uncertainty",
+    "demo_length",
+)
+
+
+class CsvLog:
+    """A CSV file appended one row at a time and flushed, so a crash loses no row."""
+
+    def __init__(self, path: Path, fields: Sequence[str]):
+        self.path = path
+        self.fields = list(fields)
+        fresh = not path.exists() or path.stat().st_size == 0
+        self._file = path.open("a", newline="")
+        self._writer = csv.DictWriter(self._file, fieldnames=self.fields)
+        if fresh:
+            self._writer.writeheader()
+            self._file.flush()
+
+    def append(self, row: dict[str, Any]) -> None:
+        self._writer.writerow({key: _format(row.get(key)) for key in self.fields})
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def _format(value: Any) -> Any:
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    return "" if value is None else value
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as file:
+        return list(csv.DictReader(file))
+
+
+class RunDirectory:
+    """Paths and writers of one run's folder (created if missing)."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.path.mkdir(parents=True, exist_ok=True)
+        self._metrics: CsvLog | None = None
+        self._queries: CsvLog | None = None
+
+    @property
+    def metrics(self) -> CsvLog:
+        if self._metrics is None:
+            self._metrics = CsvLog(self.path / "metrics.csv", METRICS_FIELDS)
+        return self._metrics
+
+    @property
+    def queries(self) -> CsvLog:
+        if self._queries is None:
+            self._queries = CsvLog(self.path / "queries.csv", QUERIES_FIELDS)
+        return self._queries
+
+    @property
+    def demos_path(self) -> Path:
+        return self.path / "demos.sqlite"
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.path / "policy.pt"
+
+    def write_json(self, name: str, data: dict[str, Any]) -> None:
+        """Write atomically (temp file, then rename), so a reader never sees half a file."""
+        target = self.path / name
+        tmp = target.with_suffix(target.suffix + ".tmp")
+        tmp.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n")
+        tmp.replace(target)
+
+    def read_json(self, name: str) -> dict[str, Any]:
+        return json.loads((self.path / name).read_text())
+
+    def close(self) -> None:
+        for log in (self._metrics, self._queries):
+            if log is not None:
+                log.close()

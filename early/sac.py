@@ -1,0 +1,229 @@
+"""Soft Actor-Critic (Haarnoja et al. 2018), twin-Q form, in one readable file.
+
+Read it top to bottom: the config, the two networks, then :meth:`SAC.update`,
+which is the whole algorithm::
+
+    sac = SAC(obs_dim=4, action_dim=2, obs_high=np.full(4, 20.0), config=SACConfig())
+    action = sac.act(obs)                  # stochastic, for roll-outs
+    losses = sac.update(replay.sample())   # one gradient step on a Batch
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+@dataclass
+class SACConfig:
+    """SAC hyper-parameters; the defaults are the reference code's."""
+
+    hidden: int = 256
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    tau: float = 0.01  # soft target update rate
+    batch_size: int = 128
+    autotune_entropy: bool = True  # learn the temperature alpha towards target_entropy
+    alpha: float = 0.2  # the fixed temperature, or the starting one when autotuned
+    target_entropy: float | None = None  # None: -action_dim
+
+
+class Batch(NamedTuple):
+    """A batch of transitions as float32 tensors; ``terminated`` is 1.0 where the episode ended."""
+
+    observations: torch.Tensor  # (B, obs_dim)
+    actions: torch.Tensor  # (B, action_dim)
+    rewards: torch.Tensor  # (B,)
+    next_observations: torch.Tensor  # (B, obs_dim)
+    terminated: torch.Tensor  # (B,)
+
+
+class Losses(NamedTuple):
+    critic: float
+    actor: float
+    alpha: float
+    mean_q: float
+
+
+class Actor(nn.Module):
+    """Squashed Gaussian policy: ``a = tanh(mean + std * eps)``, actions in ``[-1, 1]``."""
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden: int, obs_high: np.ndarray):
+        super().__init__()
+        # Observations are positions on the map; dividing by the map size keeps inputs in [0, 1].
+        self.register_buffer("obs_scale", torch.as_tensor(1.0 / obs_high, dtype=torch.float32))
+        self.body = nn.Sequential(
+            nn.Linear(obs_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU()
+        )
+        self.mean = nn.Linear(hidden, action_dim)
+        self.log_std = nn.Linear(hidden, action_dim)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.body(obs * self.obs_scale)
+        log_std = torch.tanh(self.log_std(h))
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1.0)
+        return self.mean(h), log_std
+
+    def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """A reparameterised action and its log-probability (tanh-corrected), shape ``(B,)``."""
+        mean, log_std = self(obs)
+        std = log_std.exp()
+        noise = torch.randn_like(mean)
+        pre_tanh = mean + std * noise
+        action = torch.tanh(pre_tanh)
+        log_prob = (-0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        # log|d tanh(u)/du| = 2 (log 2 - u - softplus(-2u)), the numerically stable form.
+        log_prob -= (2.0 * (math.log(2.0) - pre_tanh - F.softplus(-2.0 * pre_tanh))).sum(-1)
+        return action, log_prob
+
+    def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
+        """The evaluation action: tanh of the mean."""
+        return torch.tanh(self(obs)[0])
+
+
+class TwinQ(nn.Module):
+    """Two Q-networks evaluated as one batched network: ``forward`` returns ``(2, B)``.
+
+    Stacking the twins' weights and using batched matmuls does both critics in the
+    cost of one set of kernel launches; the maths is that of two separate MLPs.
+    """
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden: int, obs_high: np.ndarray):
+        super().__init__()
+        scale = np.concatenate([1.0 / obs_high, np.ones(action_dim)])
+        self.register_buffer("input_scale", torch.as_tensor(scale, dtype=torch.float32))
+        sizes = [obs_dim + action_dim, hidden, hidden, 1]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:], strict=True):
+            # The same initialisation as two separate nn.Linear layers.
+            bound = 1.0 / math.sqrt(fan_in)
+            self.weights.append(nn.Parameter(torch.empty(2, fan_in, fan_out).uniform_(-bound, bound)))
+            self.biases.append(nn.Parameter(torch.empty(2, 1, fan_out).uniform_(-bound, bound)))
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        h = (torch.cat([obs, action], dim=-1) * self.input_scale).expand(2, -1, -1)
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            h = torch.baddbmm(b, h, w)
+            if i < last:
+                h = F.relu(h)
+        return h.squeeze(-1)
+
+    def min_q(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``min(Q1, Q2)``, the value SAC trusts, shape ``(B,)``."""
+        return self(obs, action).min(dim=0).values
+
+
+class SAC:
+    """The SAC agent: actor, twin critics, their target and the temperature."""
+
+    def __init__(self, obs_dim: int, action_dim: int, obs_high: np.ndarray, config: SACConfig):
+        self.config = config
+        obs_high = np.asarray(obs_high, dtype=np.float64)
+        self.actor = Actor(obs_dim, action_dim, config.hidden, obs_high)
+        self.critic = TwinQ(obs_dim, action_dim, config.hidden, obs_high)
+        self.critic_target = TwinQ(obs_dim, action_dim, config.hidden, obs_high)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.requires_grad_(False)
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.learning_rate)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.learning_rate)
+        self.target_entropy = (
+            -float(action_dim) if config.target_entropy is None else config.target_entropy
+        )
+        self.log_alpha = torch.tensor(math.log(config.alpha), requires_grad=config.autotune_entropy)
+        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=config.learning_rate)
+        self.updates = 0
+
+    @property
+    def alpha(self) -> torch.Tensor:
+        return self.log_alpha.detach().exp()
+
+    def update(self, batch: Batch) -> Losses:
+        """One gradient step on the critics, the actor and (if tuned) the temperature."""
+        gamma, alpha = self.config.gamma, self.alpha
+
+        # Critic: regress both Qs on the soft Bellman target of the slow target critics.
+        with torch.no_grad():
+            next_action, next_log_prob = self.actor.sample(batch.next_observations)
+            next_q = self.critic_target.min_q(batch.next_observations, next_action)
+            soft_next_value = next_q - alpha * next_log_prob
+            target = batch.rewards + gamma * (1.0 - batch.terminated) * soft_next_value
+        q = self.critic(batch.observations, batch.actions)
+        critic_loss = F.mse_loss(q, target.expand_as(q), reduction="none").mean(dim=1).sum()
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_optimizer.step()
+
+        # Actor: maximise min-Q minus alpha * log-prob; the critics are held fixed here.
+        self.critic.requires_grad_(False)
+        action, log_prob = self.actor.sample(batch.observations)
+        actor_loss = (alpha * log_prob - self.critic.min_q(batch.observations, action)).mean()
+        self.actor_optimizer.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_optimizer.step()
+        self.critic.requires_grad_(True)
+
+        # Temperature: move the policy's entropy towards the target entropy.
+        if self.config.autotune_entropy:
+            alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
+            self.alpha_optimizer.zero_grad(set_to_none=True)
+            alpha_loss.backward()
+            self.alpha_optimizer.step()
+
+        # Targets trail the critics slowly: theta_target <- tau theta + (1 - tau) theta_target.
+        with torch.no_grad():
+            online, target_params = list(self.critic.parameters()), list(
+                self.critic_target.parameters()
+            )
+            torch._foreach_lerp_(target_params, online, self.config.tau)
+        self.updates += 1
+        return Losses(
+            critic=critic_loss.item(),
+            actor=actor_loss.item(),
+            alpha=alpha.item(),
+            mean_q=q.detach().mean().item(),
+        )
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
+        """Actions for a batch (or one) of observations, as float32 numpy."""
+        obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32))
+        single = obs_t.ndim == 1
+        if single:
+            obs_t = obs_t[None]
+        action = self.actor.deterministic(obs_t) if deterministic else self.actor.sample(obs_t)[0]
+        action = action.numpy()
+        return action[0] if single else action
+
+    def state_dict(self) -> dict:
+        """Everything needed to resume or to evaluate (networks, optimisers, temperature)."""
+        return {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+            "critic_optimizer": self.critic_optimizer.state_dict(),
+            "alpha_optimizer": self.alpha_optimizer.state_dict(),
+            "log_alpha": self.log_alpha.detach().clone(),
+            "updates": self.updates,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.critic_target.load_state_dict(state["critic_target"])
+        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        self.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+        self.updates = int(state["updates"])

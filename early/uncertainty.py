@@ -1,0 +1,44 @@
+"""How unsure the agent is about a whole roll-out: the mean absolute TD error along it.
+
+For a trajectory of ``T`` steps with ``Q = min(Q1, Q2)``::
+
+    delta_t = r_t + gamma * (1 - terminated_t) * Q(s_{t+1}, a_{t+1}) - Q(s_t, a_t)
+    u       = mean_t |delta_t|
+
+``a_{t+1}`` is the action the roll-out took next; after the last step there is
+none, so a terminal step uses its reward alone and a truncated one bootstraps
+with an action drawn from the policy at the final state.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from early.sac import Actor, TwinQ
+from early.trajectory import Trajectory
+
+
+@torch.no_grad()
+def td_errors(
+    trajectory: Trajectory, critic: TwinQ, actor: Actor, gamma: float
+) -> np.ndarray:
+    """The TD error ``delta_t`` of every step of ``trajectory``, shape ``(T,)``."""
+    obs = torch.as_tensor(trajectory.observations, dtype=torch.float32)
+    actions = torch.as_tensor(trajectory.actions, dtype=torch.float32)
+    rewards = torch.as_tensor(trajectory.rewards, dtype=torch.float32)
+    final_action, _ = actor.sample(obs[-1:])
+    # a_{t+1} for t = 0..T-1: the next action taken, then the policy's at the final state.
+    next_actions = torch.cat([actions[1:], final_action])
+    q_now = critic.min_q(obs[:-1], actions)
+    q_next = critic.min_q(obs[1:], next_actions)
+    not_done = torch.ones_like(rewards)
+    not_done[-1] = 0.0 if trajectory.terminated else 1.0
+    return (rewards + gamma * not_done * q_next - q_now).numpy()
+
+
+def trajectory_uncertainty(
+    trajectory: Trajectory, critic: TwinQ, actor: Actor, gamma: float
+) -> float:
+    """``u = mean_t |delta_t|`` of the roll-out (see the module docstring)."""
+    return float(np.mean(np.abs(td_errors(trajectory, critic, actor, gamma))))

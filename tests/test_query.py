@@ -1,0 +1,99 @@
+"""The EARLY query rule on hand-computed sequences (Algorithm 1 of the paper)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from early.query import EarlyQuery
+
+
+def feature(i: float) -> np.ndarray:
+    return np.array([i, 4.0, 10.0, 16.0], dtype=np.float32)
+
+
+def feed(rule: EarlyQuery, uncertainties: list[float]) -> list[np.ndarray | None]:
+    return [rule.observe(feature(u), u) for u in uncertainties]
+
+
+@pytest.mark.parametrize(("history", "ratio", "index"), [(20, 0.35, 7), (20, 0.40, 8), (20, 0.55, 11)])
+def test_threshold_index_is_rounded_history_times_ratio(history: int, ratio: float, index: int):
+    assert EarlyQuery(history, ratio, 60).threshold_index == index
+
+
+def test_no_query_until_history_holds_n_plus_one():
+    rule = EarlyQuery(history=4, ratio=0.5, budget=10)
+    assert feed(rule, [1, 2, 3, 4]) == [None] * 4
+    assert rule.threshold is None
+    query = rule.observe(feature(5), 5.0)
+    # H_u = [1, 2, 3, 4, 5], sorted desc [5, 4, 3, 2, 1], index round(4 * 0.5) = 2 -> 3.
+    assert rule.threshold == 3.0
+    np.testing.assert_array_equal(query, feature(5))
+    assert rule.used == 1 and rule.remaining == 9
+
+
+def test_threshold_comparison_is_strict():
+    rule = EarlyQuery(history=4, ratio=0.5, budget=10)
+    feed(rule, [1, 2, 3, 4, 5])  # history is now [2, 3, 4, 5]
+    # H_u = [2, 3, 4, 5, 3.5] -> sorted [5, 4, 3.5, 3, 2], threshold 3.5; 3.5 > 3.5 is false.
+    assert rule.observe(feature(3.5), 3.5) is None
+    assert rule.threshold == 3.5
+
+
+def test_query_is_argmax_of_history_not_current():
+    rule = EarlyQuery(history=4, ratio=0.5, budget=10)
+    feed(rule, [1, 2, 3, 4, 5, 3.5])  # history is now [3, 4, 5, 3.5]
+    # H_u = [3, 4, 5, 3.5, 4.5] -> threshold 4; 4.5 > 4, but the most uncertain is 5.
+    query = rule.observe(feature(4.5), 4.5)
+    np.testing.assert_array_equal(query, feature(5))
+
+
+def test_budget_stops_queries():
+    rule = EarlyQuery(history=2, ratio=0.5, budget=2)
+    # index 1 of three: a rising sequence beats the threshold at every full decision.
+    results = feed(rule, [1, 2, 3, 4, 5, 6])
+    asked = [r for r in results if r is not None]
+    assert len(asked) == 2 and rule.used == 2 and rule.remaining == 0
+    assert rule.observe(feature(100), 100.0) is None
+
+
+def test_oldest_entry_is_dropped_after_each_full_decision():
+    rule = EarlyQuery(history=3, ratio=0.34, budget=0)
+    feed(rule, [9, 1, 1, 1])  # 9 is dropped after the fourth roll-out
+    assert len(rule.uncertainties) == 3
+    assert list(rule.uncertainties) == [1, 1, 1]
+    # Had 9 stayed, it would remain the argmax; with a budget the next query proves it is gone.
+    rule.budget = 5
+    query = rule.observe(feature(2), 2.0)
+    np.testing.assert_array_equal(query, feature(2))
+
+
+def test_decision_reports_the_queried_uncertainty():
+    rule = EarlyQuery(history=4, ratio=0.5, budget=10)
+    feed(rule, [1, 2, 3, 4, 5, 3.5])
+    decision = rule.decide(feature(4.5), 4.5)
+    assert decision.feature_uncertainty == 5.0 and decision.threshold == 4.0
+
+
+def test_stored_feature_is_a_copy():
+    rule = EarlyQuery(history=2, ratio=1.0, budget=5)
+    f = feature(5)
+    rule.observe(f, 5.0)
+    f[0] = 99.0
+    rule.observe(feature(1), 1.0)
+    query = rule.observe(feature(2), 2.0)  # threshold is the minimum, 1; argmax is the first
+    np.testing.assert_array_equal(query, feature(5))
+
+
+def test_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="ratio"):
+        EarlyQuery(20, 1.5, 60)
+    with pytest.raises(ValueError, match="history"):
+        EarlyQuery(0, 0.3, 60)
+    with pytest.raises(ValueError, match="finite"):
+        EarlyQuery(20, 0.3, 60).observe(feature(1), float("nan"))
+
+
+def test_ratio_zero_never_queries_because_nothing_beats_the_maximum():
+    rule = EarlyQuery(history=2, ratio=0.0, budget=5)
+    assert feed(rule, [1, 2, 3, 4, 5]) == [None] * 5

@@ -1,0 +1,94 @@
+"""SAC: the networks' shapes and maths, and that an update learns."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from early.sac import SAC, Batch, SACConfig, TwinQ
+
+
+def fixed_batch(n: int = 128, seed: int = 0) -> Batch:
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.rand(n, 4, generator=g) * 20
+    terminal = torch.rand(n, generator=g) < 0.1
+    return Batch(
+        observations=obs,
+        actions=torch.rand(n, 2, generator=g) * 2 - 1,
+        rewards=torch.where(terminal, 1000.0, -1.0),  # the goal reward ends an episode
+        next_observations=obs + torch.rand(n, 4, generator=g) - 0.5,
+        terminated=terminal.float(),
+    )
+
+
+def test_update_lowers_critic_loss_on_a_fixed_batch():
+    torch.manual_seed(0)
+    sac = SAC(4, 2, np.full(4, 20.0), SACConfig())
+    batch = fixed_batch()
+    first = sac.update(batch).critic
+    for _ in range(300):
+        last = sac.update(batch).critic
+    assert last < 0.8 * first
+    assert sac.updates == 301
+
+
+def test_twin_q_equals_two_separate_mlps():
+    torch.manual_seed(0)
+    twin = TwinQ(4, 2, 16, np.full(4, 20.0))
+    obs, act = torch.rand(8, 4) * 20, torch.rand(8, 2) * 2 - 1
+    x = torch.cat([obs, act], -1) * twin.input_scale
+    for k in range(2):
+        mlp = nn.Sequential(nn.Linear(6, 16), nn.ReLU(), nn.Linear(16, 16), nn.ReLU(),
+                            nn.Linear(16, 1))
+        with torch.no_grad():
+            for layer, w, b in zip(mlp[::2], twin.weights, twin.biases, strict=True):
+                layer.weight.copy_(w[k].T)
+                layer.bias.copy_(b[k, 0])
+        torch.testing.assert_close(twin(obs, act)[k], mlp(x).squeeze(-1))
+
+
+def test_actions_are_squashed_and_log_prob_matches_torch_distributions():
+    torch.manual_seed(0)
+    sac = SAC(4, 2, np.full(4, 20.0), SACConfig())
+    obs = torch.rand(64, 4) * 20
+    torch.manual_seed(1)
+    action, log_prob = sac.actor.sample(obs)
+    assert action.abs().max() <= 1.0
+    mean, log_std = sac.actor(obs)
+    dist = torch.distributions.TransformedDistribution(
+        torch.distributions.Normal(mean, log_std.exp()),
+        [torch.distributions.TanhTransform(cache_size=1)],
+    )
+    clipped = action.clamp(-1 + 1e-6, 1 - 1e-6)
+    torch.testing.assert_close(log_prob, dist.log_prob(clipped).sum(-1), rtol=1e-3, atol=1e-2)
+    det = sac.act(obs.numpy(), deterministic=True)
+    np.testing.assert_allclose(det, torch.tanh(mean).detach().numpy(), rtol=1e-6)
+
+
+def test_target_critic_trails_by_tau():
+    torch.manual_seed(0)
+    sac = SAC(4, 2, np.full(4, 20.0), SACConfig(tau=0.01))
+    before = [p.detach().clone() for p in sac.critic_target.parameters()]
+    sac.update(fixed_batch())
+    for old, new, online in zip(before, sac.critic_target.parameters(), sac.critic.parameters(),
+                                strict=True):
+        torch.testing.assert_close(new, 0.99 * old + 0.01 * online.detach())
+
+
+def test_fixed_temperature_stays_fixed():
+    sac = SAC(4, 2, np.full(4, 20.0), SACConfig(autotune_entropy=False, alpha=0.2))
+    for _ in range(5):
+        losses = sac.update(fixed_batch())
+    assert abs(losses.alpha - 0.2) < 1e-7
+
+
+def test_state_dict_round_trip():
+    torch.manual_seed(0)
+    a = SAC(4, 2, np.full(4, 20.0), SACConfig())
+    a.update(fixed_batch())
+    b = SAC(4, 2, np.full(4, 20.0), SACConfig())
+    b.load_state_dict(a.state_dict())
+    obs = np.random.default_rng(0).uniform(0, 20, (5, 4)).astype(np.float32)
+    np.testing.assert_array_equal(a.act(obs, True), b.act(obs, True))
+    assert b.updates == 1
