@@ -39,10 +39,12 @@ class TrainProgress:
             TimeRemainingColumn(),
             console=console,
         )
-        self.expert = self.bar.add_task("expert level", total=1, visible=False,
-                                        success="-", demos="-", speed="-")
-        self.job = self.bar.add_task("training", total=1, visible=False,
-                                     success="-", demos="-", speed="-")
+        self.expert = self.bar.add_task(
+            "expert level", total=1, visible=False, success="-", demos="-", speed="-"
+        )
+        self.job = self.bar.add_task(
+            "training", total=1, visible=False, success="-", demos="-", speed="-"
+        )
 
     def __enter__(self) -> TrainProgress:
         self.bar.__enter__()
@@ -53,36 +55,56 @@ class TrainProgress:
 
     def __call__(self, report) -> None:  # early.train.Progress
         if report.phase == "expert":
-            self.bar.update(self.expert, visible=True, total=report.total_steps,
-                            completed=report.env_step)
+            self.bar.update(
+                self.expert, visible=True, total=report.total_steps, completed=report.env_step
+            )
             return
         success = "-" if report.success_rate is None else f"{report.success_rate:.3f}"
         self.bar.update(
-            self.job, visible=True, total=report.total_steps, completed=report.env_step,
-            success=success, demos=f"{report.demos_used}/{report.demo_budget}",
+            self.job,
+            visible=True,
+            total=report.total_steps,
+            completed=report.env_step,
+            success=success,
+            demos=f"{report.demos_used}/{report.demo_budget}",
             speed=f"{report.steps_per_second:.0f}",
         )
 
 
 def _fail(message: str) -> None:
-    console.print(f"[red]error:[/red] {message}")
+    console.print(f"[red]error:[/red] {message}", soft_wrap=True)
     raise typer.Exit(code=2)
 
 
 @app.command()
 def train(
-    task: Annotated[str, typer.Option(help="Built-in task (nav-1, nav-2, nav-3) or a task TOML file.")] = "nav-1",
+    task: Annotated[
+        str, typer.Option(help="Built-in task (nav-1, nav-2, nav-3) or a task TOML file.")
+    ] = "nav-1",
     method: Annotated[str, typer.Option(help="Learning method: early or sac.")] = "early",
     steps: Annotated[int, typer.Option(help="Environment steps to train for.")] = 100_000,
     seed: Annotated[int, typer.Option(help="Seed of the run (policy, env and demonstrator).")] = 0,
-    run_dir: Annotated[Path | None, typer.Option(help="Where the run is written; default runs/<task>-<method>-<seed>-<time>/.")] = None,
-    inline: Annotated[bool, typer.Option("--inline", help="Run every piece in this one process.")] = False,
-    eval_every: Annotated[int, typer.Option(help="Evaluate every this many environment steps.")] = 1000,
+    run_dir: Annotated[
+        Path | None,
+        typer.Option(help="Where the run is written; default runs/<task>-<method>-<seed>-<time>/."),
+    ] = None,
+    inline: Annotated[
+        bool, typer.Option("--inline", help="Run every piece in this one process.")
+    ] = False,
+    eval_every: Annotated[
+        int, typer.Option(help="Evaluate every this many environment steps.")
+    ] = 1000,
     eval_episodes: Annotated[int, typer.Option(help="Test episodes per evaluation.")] = 1000,
     demo_budget: Annotated[int, typer.Option(help="Most demos the run may ask for.")] = 60,
     r_query: Annotated[float | None, typer.Option(help="Query ratio; default: the task's.")] = None,
     autotune_entropy: Annotated[bool, typer.Option(help="Learn SAC's temperature.")] = True,
+    alpha: Annotated[
+        float, typer.Option(help="SAC temperature (the start value if learned).")
+    ] = 0.2,
     random_steps: Annotated[int, typer.Option(help="Uniform random actions first.")] = 0,
+    reward_scale: Annotated[
+        float, typer.Option(help="Multiply rewards by this for learning.")
+    ] = 1.0,
 ) -> None:
     """Train an agent and write its run directory."""
     from early.envs import TaskError, load_task
@@ -97,9 +119,16 @@ def train(
     if method not in METHODS:
         _fail(f"unknown method '{method}'; choose one of {', '.join(METHODS)}")
     config = TrainConfig(
-        task=task, method=method, steps=steps, seed=seed, eval_every=eval_every,
-        eval_episodes=eval_episodes, demo_budget=demo_budget, r_query=r_query,
-        random_steps=random_steps, sac=SACConfig(autotune_entropy=autotune_entropy),
+        task=task,
+        method=method,
+        steps=steps,
+        seed=seed,
+        eval_every=eval_every,
+        eval_episodes=eval_episodes,
+        demo_budget=demo_budget,
+        r_query=r_query,
+        random_steps=random_steps,
+        sac=SACConfig(autotune_entropy=autotune_entropy, alpha=alpha, reward_scale=reward_scale),
     )
     try:
         config.validate()
@@ -136,9 +165,14 @@ def evaluate(
     sac = SAC(4, 2, NavEnv(task).observation_space.high, SACConfig(**checkpoint["sac_config"]))
     sac.load_state_dict(checkpoint["sac"])
     result = Evaluator(task, episodes=episodes).evaluate(lambda o: sac.act(o, deterministic=True))
-    record = {"task": task.name, "episodes": episodes, "env_step": checkpoint["env_step"],
-              "success_rate": result.success_rate, "mean_return": result.mean_return,
-              "mean_length": result.mean_length}
+    record = {
+        "task": task.name,
+        "episodes": episodes,
+        "env_step": checkpoint["env_step"],
+        "success_rate": result.success_rate,
+        "mean_return": result.mean_return,
+        "mean_length": result.mean_length,
+    }
     run.write_json("eval.json", record)
     console.print_json(json.dumps(record))
 

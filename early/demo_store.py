@@ -104,7 +104,19 @@ class DemoStore:
             " terminated, truncated, created, meta FROM demos ORDER BY seq"
         ).fetchall()
         demos = []
-        for qid, env_step, source, length, obs, actions, rewards, term, trunc, created, meta in rows:
+        for (
+            qid,
+            env_step,
+            source,
+            length,
+            obs,
+            actions,
+            rewards,
+            term,
+            trunc,
+            created,
+            meta,
+        ) in rows:
             trajectory = Trajectory(
                 observations=np.frombuffer(obs, dtype=np.float32).reshape(length + 1, 4).copy(),
                 actions=np.frombuffer(actions, dtype=np.float32).reshape(length, 2).copy(),

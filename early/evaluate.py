@@ -11,6 +11,7 @@ policy, all episodes stepped at once::
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -21,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from early.envs import BatchedNavEnv, Task
+from early.oracle import OracleError
 from early.trajectory import Trajectory
 
 EVAL_SEED = 20_240_613  # fixed, and never used for training
@@ -97,9 +99,9 @@ def expert_success_rate(
 ) -> float:
     """The demonstrator's success rate on ``starts``: the "expert level".
 
-    Planning 1000 demos takes minutes, so the figure is cached per machine under
+    Planning 1000 demos takes about 20 s, so the figure is cached per machine under
     ``~/.cache/early/expert`` keyed by task, starts and ``cache_key`` (the
-    demonstrator's configuration). A demonstrator that raises counts as a failure.
+    demonstrator's configuration). A query the oracle cannot answer counts as a failure.
     """
     digest = f"{task.fingerprint}-{hashlib.sha256(starts.tobytes()).hexdigest()[:12]}"
     path = _cache_dir() / f"{digest}-{cache_key}.json"
@@ -107,10 +109,9 @@ def expert_success_rate(
         return float(json.loads(path.read_text())["success_rate"])
     successes = 0
     for i, start in enumerate(starts):
-        try:
+        # A query the oracle cannot answer is an expert failure, not a crash.
+        with contextlib.suppress(OracleError):
             successes += demonstrate(start).success
-        except Exception:  # a failed plan is an expert failure, not a crash
-            pass
         if progress is not None:
             progress(i + 1, len(starts))
     rate = successes / len(starts)

@@ -7,10 +7,10 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")  # files only; never needs a display
-import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.pyplot as plt
 
-from early.envs import Task  # noqa: E402
-from early.run_dir import read_csv  # noqa: E402
+from early.envs import Task
+from early.run_dir import read_csv
 
 
 def draw_map(ax: plt.Axes, task: Task) -> None:
@@ -21,11 +21,19 @@ def draw_map(ax: plt.Axes, task: Task) -> None:
         ax.plot([x1, x2], [y1, y2], color="0.15", lw=3, solid_capstyle="butt")
     goal = task.goal
     if goal.x.lo == goal.x.hi and goal.y.lo == goal.y.hi:
-        ax.add_patch(plt.Circle((goal.x.lo, goal.y.lo), task.goal_radius, color="tab:green",
-                                alpha=0.5))
+        ax.add_patch(
+            plt.Circle((goal.x.lo, goal.y.lo), task.goal_radius, color="tab:green", alpha=0.5)
+        )
     else:
-        ax.add_patch(plt.Rectangle((goal.x.lo, goal.y.lo), goal.x.hi - goal.x.lo,
-                                   max(goal.y.hi - goal.y.lo, 0.15), color="tab:green", alpha=0.3))
+        ax.add_patch(
+            plt.Rectangle(
+                (goal.x.lo, goal.y.lo),
+                goal.x.hi - goal.x.lo,
+                max(goal.y.hi - goal.y.lo, 0.15),
+                color="tab:green",
+                alpha=0.3,
+            )
+        )
     ax.set_xlim(-0.5, width + 0.5)
     ax.set_ylim(-0.5, height + 0.5)
     ax.set_aspect("equal")

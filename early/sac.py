@@ -10,6 +10,7 @@ which is the whole algorithm::
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -31,6 +32,7 @@ class SACConfig:
     gamma: float = 0.99
     tau: float = 0.01  # soft target update rate
     batch_size: int = 128
+    reward_scale: float = 1.0  # rewards are multiplied by this before learning (Haarnoja 2018)
     autotune_entropy: bool = True  # learn the temperature alpha towards target_entropy
     alpha: float = 0.2  # the fixed temperature, or the starting one when autotuned
     target_entropy: float | None = None  # None: -action_dim
@@ -103,10 +105,12 @@ class TwinQ(nn.Module):
         sizes = [obs_dim + action_dim, hidden, hidden, 1]
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
-        for fan_in, fan_out in zip(sizes[:-1], sizes[1:], strict=True):
+        for fan_in, fan_out in itertools.pairwise(sizes):
             # The same initialisation as two separate nn.Linear layers.
             bound = 1.0 / math.sqrt(fan_in)
-            self.weights.append(nn.Parameter(torch.empty(2, fan_in, fan_out).uniform_(-bound, bound)))
+            self.weights.append(
+                nn.Parameter(torch.empty(2, fan_in, fan_out).uniform_(-bound, bound))
+            )
             self.biases.append(nn.Parameter(torch.empty(2, 1, fan_out).uniform_(-bound, bound)))
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -156,7 +160,8 @@ class SAC:
             next_action, next_log_prob = self.actor.sample(batch.next_observations)
             next_q = self.critic_target.min_q(batch.next_observations, next_action)
             soft_next_value = next_q - alpha * next_log_prob
-            target = batch.rewards + gamma * (1.0 - batch.terminated) * soft_next_value
+            rewards = self.config.reward_scale * batch.rewards
+            target = rewards + gamma * (1.0 - batch.terminated) * soft_next_value
         q = self.critic(batch.observations, batch.actions)
         critic_loss = F.mse_loss(q, target.expand_as(q), reduction="none").mean(dim=1).sum()
         self.critic_optimizer.zero_grad(set_to_none=True)
@@ -181,8 +186,9 @@ class SAC:
 
         # Targets trail the critics slowly: theta_target <- tau theta + (1 - tau) theta_target.
         with torch.no_grad():
-            online, target_params = list(self.critic.parameters()), list(
-                self.critic_target.parameters()
+            online, target_params = (
+                list(self.critic.parameters()),
+                list(self.critic_target.parameters()),
             )
             torch._foreach_lerp_(target_params, online, self.config.tau)
         self.updates += 1

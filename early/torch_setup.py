@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 
 import torch
@@ -19,9 +20,8 @@ def configure_torch(threads: int | None = None) -> int:
     wanted = threads or int(os.environ.get("EARLY_TORCH_THREADS", "0")) or os.cpu_count() or 1
     torch.set_num_threads(wanted)
     if not _configured:
-        try:
+        # Raises if already set, or once work has run in this process: keep what is there.
+        with contextlib.suppress(RuntimeError):
             torch.set_num_interop_threads(1)
-        except RuntimeError:  # already set, or work already ran in this process
-            pass
         _configured = True
     return torch.get_num_threads()

@@ -118,7 +118,10 @@ def make_query_rule(config: TrainConfig, task: Task) -> EarlyQuery | None:
 
 
 def expert_level(
-    task: Task, oracle: RRTStarOracle, evaluator: Evaluator, config: TrainConfig,
+    task: Task,
+    oracle: RRTStarOracle,
+    evaluator: Evaluator,
+    config: TrainConfig,
     progress: ProgressCallback | None,
 ) -> float:
     """The oracle's success rate on the evaluation starts (cached per machine)."""
@@ -140,8 +143,15 @@ def train(
     configure_torch()
     task = load_task(config.task)
     run = RunDirectory(run_dir)
-    run.write_json("config.json", {"config": config.to_dict(), "task": task.to_dict(),
-                                   "mode": "inline", "host": platform.node()})
+    run.write_json(
+        "config.json",
+        {
+            "config": config.to_dict(),
+            "task": task.to_dict(),
+            "mode": "inline",
+            "host": platform.node(),
+        },
+    )
     torch.manual_seed(config.seed)
     sample_generator = torch.Generator().manual_seed(config.seed)
     action_rng = np.random.default_rng(config.seed)
@@ -169,22 +179,32 @@ def train(
         history.append((env_steps, result.success_rate))
         best = max(best, result.success_rate)
         elapsed = time.perf_counter() - started
-        run.metrics.append({
-            "env_step": env_steps,
-            "success_rate": result.success_rate,
-            "mean_return": result.mean_return,
-            "mean_length": result.mean_length,
-            "demos_used": len(replay_demo_ids),
-            "episodes": episodes,
-            "updates": sac.updates,
-            "critic_loss": None if losses is None else losses.critic,
-            "actor_loss": None if losses is None else losses.actor,
-            "alpha": None if losses is None else losses.alpha,
-            "wall_seconds": elapsed,
-        })
+        run.metrics.append(
+            {
+                "env_step": env_steps,
+                "success_rate": result.success_rate,
+                "mean_return": result.mean_return,
+                "mean_length": result.mean_length,
+                "demos_used": len(replay_demo_ids),
+                "episodes": episodes,
+                "updates": sac.updates,
+                "critic_loss": None if losses is None else losses.critic,
+                "actor_loss": None if losses is None else losses.actor,
+                "alpha": None if losses is None else losses.alpha,
+                "wall_seconds": elapsed,
+            }
+        )
         if progress is not None:
-            progress(Progress(env_steps, config.steps, result.success_rate, len(replay_demo_ids),
-                              config.demo_budget, env_steps / max(elapsed, 1e-9)))
+            progress(
+                Progress(
+                    env_steps,
+                    config.steps,
+                    result.success_rate,
+                    len(replay_demo_ids),
+                    config.demo_budget,
+                    env_steps / max(elapsed, 1e-9),
+                )
+            )
 
     replay_demo_ids: list[str] = []
     try:
@@ -194,8 +214,13 @@ def train(
             else:
                 action = sac.act(obs)
             next_obs, reward, terminated, truncated, _ = env.step(action)
-            replay.add_agent(obs[None], action[None], np.array([reward]), next_obs[None],
-                             np.array([float(terminated)]))
+            replay.add_agent(
+                obs[None],
+                action[None],
+                np.array([reward]),
+                next_obs[None],
+                np.array([float(terminated)]),
+            )
             recorder.record(action, reward, next_obs)
             env_steps += 1
             if replay.ready(config.sac.batch_size):
@@ -206,7 +231,9 @@ def train(
                 episodes += 1
                 rollout = recorder.finish(terminated, truncated)
                 if rule is not None:
-                    u = trajectory_uncertainty(rollout, sac.critic, sac.actor, config.sac.gamma)
+                    u = trajectory_uncertainty(
+                        rollout, sac.critic, sac.actor, config.sac.gamma, config.sac.reward_scale
+                    )
                     decision = rule.decide(rollout.initial_state, u)
                     if decision.feature is not None:
                         query_id = f"q{rule.used:04d}"
@@ -215,13 +242,20 @@ def train(
                         replay.add_demo(demo)
                         replay_demo_ids.append(query_id)
                         x, y, xg, yg = (float(v) for v in decision.feature)
-                        run.queries.append({
-                            "env_step": env_steps, "query_id": query_id, "x": x, "y": y,
-                            "x_goal": xg, "y_goal": yg,
-                            "uncertainty": decision.feature_uncertainty,
-                            "threshold": decision.threshold, "trigger_uncertainty": u,
-                            "demo_length": demo.length,
-                        })
+                        run.queries.append(
+                            {
+                                "env_step": env_steps,
+                                "query_id": query_id,
+                                "x": x,
+                                "y": y,
+                                "x_goal": xg,
+                                "y_goal": yg,
+                                "uncertainty": decision.feature_uncertainty,
+                                "threshold": decision.threshold,
+                                "trigger_uncertainty": u,
+                                "demo_length": demo.length,
+                            }
+                        )
                 obs, _ = env.reset()
                 recorder = EpisodeRecorder(obs)
 
@@ -231,8 +265,15 @@ def train(
         status = "interrupted"
 
     wall = time.perf_counter() - started
-    torch.save({"sac": sac.state_dict(), "sac_config": dataclasses.asdict(config.sac),
-                "task": task.to_dict(), "env_step": env_steps}, run.checkpoint_path)
+    torch.save(
+        {
+            "sac": sac.state_dict(),
+            "sac_config": dataclasses.asdict(config.sac),
+            "task": task.to_dict(),
+            "env_step": env_steps,
+        },
+        run.checkpoint_path,
+    )
     steps_list = [s for s, _ in history]
     rates = [r for _, r in history]
     summary = {

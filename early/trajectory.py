@@ -52,9 +52,7 @@ def replay(task: Task, initial_state: np.ndarray, actions: np.ndarray) -> Trajec
     observations, taken, rewards = [state[0].copy()], [], []
     terminated = truncated = False
     for t, action in enumerate(np.asarray(actions, dtype=np.float32).reshape(-1, 2)):
-        state, reward, term, trunc = dynamics.step(
-            task, walls, state, action[None], np.array([t])
-        )
+        state, reward, term, trunc = dynamics.step(task, walls, state, action[None], np.array([t]))
         observations.append(state[0].copy())
         taken.append(np.clip(action, -1.0, 1.0))
         rewards.append(float(reward[0]))

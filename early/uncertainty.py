@@ -21,12 +21,16 @@ from early.trajectory import Trajectory
 
 @torch.no_grad()
 def td_errors(
-    trajectory: Trajectory, critic: TwinQ, actor: Actor, gamma: float
+    trajectory: Trajectory, critic: TwinQ, actor: Actor, gamma: float, reward_scale: float = 1.0
 ) -> np.ndarray:
-    """The TD error ``delta_t`` of every step of ``trajectory``, shape ``(T,)``."""
+    """The TD error ``delta_t`` of every step of ``trajectory``, shape ``(T,)``.
+
+    ``reward_scale`` is the learner's: the critic predicts scaled returns, so the
+    rewards are scaled the same way here.
+    """
     obs = torch.as_tensor(trajectory.observations, dtype=torch.float32)
     actions = torch.as_tensor(trajectory.actions, dtype=torch.float32)
-    rewards = torch.as_tensor(trajectory.rewards, dtype=torch.float32)
+    rewards = reward_scale * torch.as_tensor(trajectory.rewards, dtype=torch.float32)
     final_action, _ = actor.sample(obs[-1:])
     # a_{t+1} for t = 0..T-1: the next action taken, then the policy's at the final state.
     next_actions = torch.cat([actions[1:], final_action])
@@ -38,7 +42,7 @@ def td_errors(
 
 
 def trajectory_uncertainty(
-    trajectory: Trajectory, critic: TwinQ, actor: Actor, gamma: float
+    trajectory: Trajectory, critic: TwinQ, actor: Actor, gamma: float, reward_scale: float = 1.0
 ) -> float:
     """``u = mean_t |delta_t|`` of the roll-out (see the module docstring)."""
-    return float(np.mean(np.abs(td_errors(trajectory, critic, actor, gamma))))
+    return float(np.mean(np.abs(td_errors(trajectory, critic, actor, gamma, reward_scale))))

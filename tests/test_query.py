@@ -16,7 +16,9 @@ def feed(rule: EarlyQuery, uncertainties: list[float]) -> list[np.ndarray | None
     return [rule.observe(feature(u), u) for u in uncertainties]
 
 
-@pytest.mark.parametrize(("history", "ratio", "index"), [(20, 0.35, 7), (20, 0.40, 8), (20, 0.55, 11)])
+@pytest.mark.parametrize(
+    ("history", "ratio", "index"), [(20, 0.35, 7), (20, 0.40, 8), (20, 0.55, 11)]
+)
 def test_threshold_index_is_rounded_history_times_ratio(history: int, ratio: float, index: int):
     assert EarlyQuery(history, ratio, 60).threshold_index == index
 

@@ -16,8 +16,13 @@ def transitions(n: int, start: float = 0.0):
 
 def demo(length: int, marker: float = 500.0) -> Trajectory:
     obs = np.full((length + 1, 4), marker, dtype=np.float32)
-    return Trajectory(obs, np.zeros((length, 2), np.float32),
-                      np.r_[np.full(length - 1, -1.0), 1000.0].astype(np.float32), True, False)
+    return Trajectory(
+        obs,
+        np.zeros((length, 2), np.float32),
+        np.r_[np.full(length - 1, -1.0), 1000.0].astype(np.float32),
+        True,
+        False,
+    )
 
 
 def test_ring_buffer_overwrites_oldest():

@@ -39,8 +39,9 @@ def test_twin_q_equals_two_separate_mlps():
     obs, act = torch.rand(8, 4) * 20, torch.rand(8, 2) * 2 - 1
     x = torch.cat([obs, act], -1) * twin.input_scale
     for k in range(2):
-        mlp = nn.Sequential(nn.Linear(6, 16), nn.ReLU(), nn.Linear(16, 16), nn.ReLU(),
-                            nn.Linear(16, 1))
+        mlp = nn.Sequential(
+            nn.Linear(6, 16), nn.ReLU(), nn.Linear(16, 16), nn.ReLU(), nn.Linear(16, 1)
+        )
         with torch.no_grad():
             for layer, w, b in zip(mlp[::2], twin.weights, twin.biases, strict=True):
                 layer.weight.copy_(w[k].T)
@@ -71,8 +72,9 @@ def test_target_critic_trails_by_tau():
     sac = SAC(4, 2, np.full(4, 20.0), SACConfig(tau=0.01))
     before = [p.detach().clone() for p in sac.critic_target.parameters()]
     sac.update(fixed_batch())
-    for old, new, online in zip(before, sac.critic_target.parameters(), sac.critic.parameters(),
-                                strict=True):
+    for old, new, online in zip(
+        before, sac.critic_target.parameters(), sac.critic.parameters(), strict=True
+    ):
         torch.testing.assert_close(new, 0.99 * old + 0.01 * online.detach())
 
 

@@ -27,8 +27,9 @@ class FixedPolicy:
 
 def three_steps(terminated: bool) -> Trajectory:
     return Trajectory(
-        observations=np.array([[1, 4, 10, 16], [2, 4, 10, 16], [3, 4, 10, 16], [4, 4, 10, 16]],
-                              dtype=np.float32),
+        observations=np.array(
+            [[1, 4, 10, 16], [2, 4, 10, 16], [3, 4, 10, 16], [4, 4, 10, 16]], dtype=np.float32
+        ),
         actions=np.array([[1, 0], [1, 0], [1, 0]], dtype=np.float32),
         rewards=np.array([-1, -1, 1000 if terminated else -1], dtype=np.float32),
         terminated=terminated,

@@ -10,7 +10,15 @@ from early.envs.batched import BatchedNavEnv
 from early.envs.nav import NavEnv
 from early.envs.task import BUILTIN_TASKS, Task, TaskError, load_task, parse_task
 
-__all__ = ["BUILTIN_TASKS", "BatchedNavEnv", "NavEnv", "Task", "TaskError", "load_task", "parse_task"]
+__all__ = [
+    "BUILTIN_TASKS",
+    "BatchedNavEnv",
+    "NavEnv",
+    "Task",
+    "TaskError",
+    "load_task",
+    "parse_task",
+]
 
 
 def _register() -> None:

@@ -101,7 +101,9 @@ def invalid_start_reason(task: Task, state: np.ndarray) -> str | None:
     width, height = task.size
     for label, (x, y) in (("start", state[:2]), ("goal", state[2:])):
         if not (0.0 < x < width and 0.0 < y < height):
-            return f"the {label} ({x:g}, {y:g}) is not strictly inside the {width:g} x {height:g} map"
+            return (
+                f"the {label} ({x:g}, {y:g}) is not strictly inside the {width:g} x {height:g} map"
+            )
     point = state[None, :2]
     if segments_touch(point, point, task.wall_array)[0]:
         return f"the start ({state[0]:g}, {state[1]:g}) lies on a wall"

@@ -12,7 +12,9 @@ GOAL = np.array([76, 175, 80], dtype=np.uint8)
 AGENT = np.array([33, 110, 220], dtype=np.uint8)
 
 
-def _distance_to_segment(px: np.ndarray, py: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def _distance_to_segment(
+    px: np.ndarray, py: np.ndarray, a: np.ndarray, b: np.ndarray
+) -> np.ndarray:
     d = b - a
     t = np.clip(((px - a[0]) * d[0] + (py - a[1]) * d[1]) / float(d @ d), 0.0, 1.0)
     return np.hypot(px - (a[0] + t * d[0]), py - (a[1] + t * d[1]))
@@ -23,8 +25,8 @@ def render_frame(task: Task, state: np.ndarray, pixels_per_unit: int = 20) -> np
 
     Image rows run top to bottom, so ``y`` is flipped to keep the map's y axis upwards.
     """
-    width = int(round(task.size[0] * pixels_per_unit))
-    height = int(round(task.size[1] * pixels_per_unit))
+    width = round(task.size[0] * pixels_per_unit)
+    height = round(task.size[1] * pixels_per_unit)
     cols = (np.arange(width) + 0.5) / pixels_per_unit
     rows = task.size[1] - (np.arange(height) + 0.5) / pixels_per_unit
     px, py = np.meshgrid(cols, rows)

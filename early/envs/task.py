@@ -86,7 +86,10 @@ class Task:
             "max_steps": self.max_steps,
             "r_query": self.r_query,
             "walls": [[list(a), list(b)] for a, b in self.walls],
-            "start": {"x": [self.start.x.lo, self.start.x.hi], "y": [self.start.y.lo, self.start.y.hi]},
+            "start": {
+                "x": [self.start.x.lo, self.start.x.hi],
+                "y": [self.start.y.lo, self.start.y.hi],
+            },
             "goal": {"x": [self.goal.x.lo, self.goal.x.hi], "y": [self.goal.y.lo, self.goal.y.hi]},
         }
 
@@ -102,7 +105,9 @@ class Task:
         states = states.astype(np.float32)
         for i in range(n):
             while invalid_start_reason(self, states[i]) is not None:
-                fresh = np.concatenate([self.start.sample(rng, 1), self.goal.sample(rng, 1)], axis=1)
+                fresh = np.concatenate(
+                    [self.start.sample(rng, 1), self.goal.sample(rng, 1)], axis=1
+                )
                 states[i] = fresh[0].astype(np.float32)
         return states
 

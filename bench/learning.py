@@ -1,0 +1,114 @@
+"""Learning benchmark: steps-to-converge of methods on a task, several seeds, in one call.
+
+Each (method, seed) is one ``early train --inline`` process; ``--jobs`` of them run
+at once, sharing the machine's cores. Finished runs (a completed ``summary.json``)
+are reused, so an interrupted benchmark resumes. The last line prints each
+method's median steps-to-converge and its ratio to the baseline method (the last
+one listed), measured in the same call::
+
+    python bench/learning.py --task nav-1 --methods early,sac --seeds 0,1,2 --steps 100000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+
+def run_one(
+    task: str, method: str, seed: int, steps: int, out: Path, threads: int, extra: list[str]
+) -> dict:
+    run_dir = out / f"{Path(task).stem}-{method}-{seed}"
+    summary_path = run_dir / "summary.json"
+    if summary_path.is_file():
+        summary = json.loads(summary_path.read_text())
+        if summary.get("status") == "completed" and summary.get("env_steps") == steps:
+            return summary
+    env = {**os.environ, "EARLY_TORCH_THREADS": str(threads)}
+    command = [
+        sys.executable,
+        "-m",
+        "early",
+        "train",
+        "--inline",
+        "--task",
+        task,
+        "--method",
+        method,
+        "--seed",
+        str(seed),
+        "--steps",
+        str(steps),
+        "--run-dir",
+        str(run_dir),
+        *extra,
+    ]
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with (run_dir / "train.log").open("w") as log:
+        subprocess.run(command, check=True, stdout=log, stderr=subprocess.STDOUT, env=env)
+    return json.loads(summary_path.read_text())
+
+
+def median_steps(runs: list[dict], never: float) -> float:
+    """Median steps-to-converge, counting a run that never converged as ``never``."""
+    return statistics.median(
+        never if r["steps_to_converge"] is None else r["steps_to_converge"] for r in runs
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", default="nav-1")
+    parser.add_argument("--methods", default="early,sac")
+    parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--steps", type=int, default=100_000)
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=Path("bench/out/learning"))
+    parser.add_argument("extra", nargs="*", help="more `early train` options, after --")
+    args = parser.parse_args()
+    methods = args.methods.split(",")
+    seeds = [int(s) for s in args.seeds.split(",")]
+    threads = max(1, (os.cpu_count() or 1) // args.jobs)
+    started = time.perf_counter()
+    jobs = [(m, s) for m in methods for s in seeds]
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        futures = {
+            job: pool.submit(
+                run_one, args.task, job[0], job[1], args.steps, args.out, threads, args.extra
+            )
+            for job in jobs
+        }
+        results = {job: future.result() for job, future in futures.items()}
+    print(
+        f"{'method':<10} {'seed':>4} {'converged at':>13} {'final':>6} {'best':>6} "
+        f"{'demos':>5} {'wall s':>7}"
+    )
+    for (method, seed), r in results.items():
+        conv = "never" if r["steps_to_converge"] is None else str(r["steps_to_converge"])
+        print(
+            f"{method:<10} {seed:>4} {conv:>13} {r['final_success_rate']:>6.3f} "
+            f"{r['best_success_rate']:>6.3f} {r['demos_used']:>5} {r['wall_seconds']:>7.0f}"
+        )
+    never = float(args.steps)  # a run that never converges counts as the whole budget
+    medians = {m: median_steps([results[(m, s)] for s in seeds], never) for m in methods}
+    baseline = methods[-1]
+    print(f"total wall time {time.perf_counter() - started:.0f} s")
+    print(
+        "; ".join(
+            f"{m} median steps_to_converge {medians[m]:.0f}"
+            + ("" if m == baseline else f" ({medians[m] / medians[baseline]:.2f}x {baseline})")
+            for m in methods
+        )
+        + f" [never converged counted as {never:.0f}]"
+    )
+
+
+if __name__ == "__main__":
+    main()

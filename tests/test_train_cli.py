@@ -1,0 +1,151 @@
+"""End to end: ``early train --inline`` and ``early eval`` as a user runs them."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from early.demo_store import DemoStore
+
+EARLY = [sys.executable, "-m", "early"]
+
+
+def run_cli(args: list[str], tmp_path: Path, timeout: float = 300) -> subprocess.CompletedProcess:
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache"), "EARLY_TORCH_THREADS": "1"}
+    return subprocess.run(EARLY + args, capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def short_run(run_dir: Path, tmp_path: Path, seed: int = 0, method: str = "early"):
+    return run_cli(
+        [
+            "train",
+            "--inline",
+            "--task",
+            "nav-1",
+            "--method",
+            method,
+            "--steps",
+            "1200",
+            "--eval-every",
+            "400",
+            "--eval-episodes",
+            "20",
+            "--seed",
+            str(seed),
+            "--run-dir",
+            str(run_dir),
+        ],
+        tmp_path,
+    )
+
+
+@pytest.fixture(scope="module")
+def early_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    tmp = tmp_path_factory.mktemp("train")
+    result = short_run(tmp / "run", tmp)
+    assert result.returncode == 0, result.stderr
+    return tmp / "run"
+
+
+def test_inline_run_writes_every_file(early_run: Path):
+    for name in (
+        "config.json",
+        "metrics.csv",
+        "queries.csv",
+        "summary.json",
+        "demos.sqlite",
+        "policy.pt",
+        "learning_curve.png",
+    ):
+        assert (early_run / name).is_file(), name
+
+
+def test_summary_and_metrics_hold_the_promised_fields(early_run: Path):
+    summary = json.loads((early_run / "summary.json").read_text())
+    for key in (
+        "task",
+        "method",
+        "seed",
+        "env_steps",
+        "demos_used",
+        "expert_success_rate",
+        "final_success_rate",
+        "best_success_rate",
+        "steps_to_converge",
+        "wall_seconds",
+    ):
+        assert key in summary, key
+    assert summary["env_steps"] == 1200 and summary["task"] == "nav-1"
+    assert 0 < summary["demos_used"] <= 60
+    assert summary["expert_success_rate"] >= 0.95
+    rows = list(csv.DictReader((early_run / "metrics.csv").open()))
+    assert [int(r["env_step"]) for r in rows] == [400, 800, 1200]
+    assert {"env_step", "success_rate", "mean_return", "demos_used"} <= set(rows[0])
+
+
+def test_queries_and_demo_store_agree(early_run: Path):
+    queries = list(csv.DictReader((early_run / "queries.csv").open()))
+    demos = DemoStore(early_run / "demos.sqlite").load()
+    summary = json.loads((early_run / "summary.json").read_text())
+    assert len(queries) == len(demos) == summary["demos_used"]
+    for row, demo in zip(queries, demos, strict=True):
+        assert row["query_id"] == demo.query_id
+        start = demo.trajectory.initial_state
+        assert float(row["x"]) == pytest.approx(float(start[0]), abs=1e-4)
+        assert float(row["uncertainty"]) >= float(row["trigger_uncertainty"])
+        assert float(row["trigger_uncertainty"]) > float(row["threshold"])
+        assert demo.trajectory.success
+
+
+def test_eval_re_evaluates_the_saved_policy(early_run: Path, tmp_path: Path):
+    result = run_cli(["eval", "--run-dir", str(early_run)], tmp_path)
+    assert result.returncode == 0, result.stderr
+    record = json.loads((early_run / "eval.json").read_text())
+    last = list(csv.DictReader((early_run / "metrics.csv").open()))[-1]
+    assert record["success_rate"] == pytest.approx(float(last["success_rate"]))
+
+
+def test_same_seed_gives_the_same_metrics(early_run: Path, tmp_path: Path):
+    again = tmp_path / "again"
+    assert short_run(again, tmp_path).returncode == 0
+
+    def strip(path: Path) -> list[dict[str, str]]:
+        return [
+            {k: v for k, v in row.items() if k != "wall_seconds"}
+            for row in csv.DictReader(path.open())
+        ]
+
+    assert strip(again / "metrics.csv") == strip(early_run / "metrics.csv")
+    assert (again / "queries.csv").read_text() == (early_run / "queries.csv").read_text()
+
+
+def test_sac_method_asks_for_no_demos(tmp_path: Path):
+    result = short_run(tmp_path / "sac", tmp_path, method="sac")
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((tmp_path / "sac" / "summary.json").read_text())
+    assert summary["demos_used"] == 0 and summary["method"] == "sac"
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--task", "nav-9"], "no task 'nav-9'"),
+        (["--method", "magic"], "unknown method"),
+        (["--steps", "0"], "steps must be at least 1"),
+    ],
+)
+def test_bad_input_gets_a_clear_error(args: list[str], message: str, tmp_path: Path):
+    result = run_cli(["train", "--inline", "--run-dir", str(tmp_path / "r"), *args], tmp_path)
+    assert result.returncode == 2
+    assert message in result.stderr
+
+
+def test_eval_without_checkpoint_fails_clearly(tmp_path: Path):
+    result = run_cli(["eval", "--run-dir", str(tmp_path)], tmp_path)
+    assert result.returncode == 2 and "no policy.pt" in result.stderr
