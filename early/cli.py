@@ -81,7 +81,7 @@ def train(
     task: Annotated[
         str, typer.Option(help="Built-in task (nav-1, nav-2, nav-3) or a task TOML file.")
     ] = "nav-1",
-    method: Annotated[str, typer.Option(help="Learning method: early or sac.")] = "early",
+    method: Annotated[str, typer.Option(help="Learning method: early, sac or sac-lfd.")] = "early",
     steps: Annotated[int, typer.Option(help="Environment steps to train for.")] = 100_000,
     seed: Annotated[int, typer.Option(help="Seed of the run (policy, env and demonstrator).")] = 0,
     run_dir: Annotated[
@@ -101,6 +101,9 @@ def train(
     alpha: Annotated[
         float, typer.Option(help="SAC temperature (the start value if learned).")
     ] = 0.2,
+    target_entropy: Annotated[
+        float | None, typer.Option(help="Entropy the tuned temperature aims for; default -2.")
+    ] = None,
     random_steps: Annotated[int, typer.Option(help="Uniform random actions first.")] = 0,
     reward_scale: Annotated[
         float, typer.Option(help="Multiply rewards by this for learning.")
@@ -128,7 +131,12 @@ def train(
         demo_budget=demo_budget,
         r_query=r_query,
         random_steps=random_steps,
-        sac=SACConfig(autotune_entropy=autotune_entropy, alpha=alpha, reward_scale=reward_scale),
+        sac=SACConfig(
+            autotune_entropy=autotune_entropy,
+            alpha=alpha,
+            reward_scale=reward_scale,
+            target_entropy=target_entropy,
+        ),
     )
     try:
         config.validate()

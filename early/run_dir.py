@@ -25,6 +25,7 @@ METRICS_FIELDS = (
     "mean_length",
     "demos_used",
     "episodes",
+    "train_success_rate",
     "updates",
     "critic_loss",
     "actor_loss",

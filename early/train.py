@@ -36,7 +36,8 @@ from early.torch_setup import configure_torch
 from early.trajectory import Trajectory
 from early.uncertainty import trajectory_uncertainty
 
-METHODS = ("early", "sac")
+METHODS = ("early", "sac", "sac-lfd")
+UPFRONT_METHODS = ("sac-lfd",)  # demo-then-train: the whole budget before the first step
 
 
 @dataclass
@@ -111,7 +112,7 @@ class EpisodeRecorder:
 
 def make_query_rule(config: TrainConfig, task: Task) -> EarlyQuery | None:
     """The method's query rule; ``None`` for methods that never ask."""
-    if config.method == "sac":
+    if config.method not in ("early",):
         return None
     ratio = task.r_query if config.r_query is None else config.r_query
     return EarlyQuery(history=config.history, ratio=ratio, budget=config.demo_budget)
@@ -173,6 +174,24 @@ def train(
     obs, _ = env.reset(seed=config.seed)
     recorder = EpisodeRecorder(obs)
 
+    replay_demo_ids: list[str] = []
+    recent_success: list[bool] = []
+
+    def take_demo(query_id: str, feature: np.ndarray) -> Trajectory:
+        """Ask the oracle, store the demo durably, then give it to the learner."""
+        demo = oracle.demonstrate(feature)
+        store.add(query_id, demo, env_step=env_steps, source="rrt")
+        replay.add_demo(demo)
+        replay_demo_ids.append(query_id)
+        return demo
+
+    if config.method in UPFRONT_METHODS:
+        # Demo starts drawn uniformly from the task's start distribution, as a person
+        # or script would pick them without the agent's guidance.
+        upfront_rng = np.random.default_rng([config.seed, 0xD3])
+        for i, feature in enumerate(task.sample_initial_states(upfront_rng, config.demo_budget)):
+            take_demo(f"u{i:04d}", feature)
+
     def evaluate_now() -> None:
         nonlocal best
         result = evaluator.evaluate(lambda o: sac.act(o, deterministic=True))
@@ -187,6 +206,7 @@ def train(
                 "mean_length": result.mean_length,
                 "demos_used": len(replay_demo_ids),
                 "episodes": episodes,
+                "train_success_rate": float(np.mean(recent_success)) if recent_success else None,
                 "updates": sac.updates,
                 "critic_loss": None if losses is None else losses.critic,
                 "actor_loss": None if losses is None else losses.actor,
@@ -206,7 +226,6 @@ def train(
                 )
             )
 
-    replay_demo_ids: list[str] = []
     try:
         while env_steps < config.steps:
             if env_steps < config.random_steps:
@@ -230,6 +249,7 @@ def train(
             if terminated or truncated:
                 episodes += 1
                 rollout = recorder.finish(terminated, truncated)
+                recent_success = [*recent_success[-99:], rollout.success]
                 if rule is not None:
                     u = trajectory_uncertainty(
                         rollout, sac.critic, sac.actor, config.sac.gamma, config.sac.reward_scale
@@ -237,10 +257,7 @@ def train(
                     decision = rule.decide(rollout.initial_state, u)
                     if decision.feature is not None:
                         query_id = f"q{rule.used:04d}"
-                        demo = oracle.demonstrate(decision.feature)
-                        store.add(query_id, demo, env_step=env_steps, source="rrt")
-                        replay.add_demo(demo)
-                        replay_demo_ids.append(query_id)
+                        demo = take_demo(query_id, decision.feature)
                         x, y, xg, yg = (float(v) for v in decision.feature)
                         run.queries.append(
                             {
