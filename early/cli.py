@@ -11,12 +11,15 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeRemainingColumn
 
+from early.sac import SACConfig
+
 app = typer.Typer(
     help="EARLY: episodic active reinforcement learning from demonstrations.",
     no_args_is_help=True,
     add_completion=False,
 )
 console = Console(stderr=True)
+SAC_DEFAULTS = SACConfig()
 
 
 def default_run_dir(task: str, method: str, seed: int) -> Path:
@@ -97,17 +100,19 @@ def train(
     eval_episodes: Annotated[int, typer.Option(help="Test episodes per evaluation.")] = 1000,
     demo_budget: Annotated[int, typer.Option(help="Most demos the run may ask for.")] = 60,
     r_query: Annotated[float | None, typer.Option(help="Query ratio; default: the task's.")] = None,
-    autotune_entropy: Annotated[bool, typer.Option(help="Learn SAC's temperature.")] = True,
+    autotune_entropy: Annotated[
+        bool, typer.Option(help="Learn SAC's temperature.")
+    ] = SAC_DEFAULTS.autotune_entropy,
     alpha: Annotated[
         float, typer.Option(help="SAC temperature (the start value if learned).")
-    ] = 0.2,
+    ] = SAC_DEFAULTS.alpha,
     target_entropy: Annotated[
         float | None, typer.Option(help="Entropy the tuned temperature aims for; default -2.")
     ] = None,
     random_steps: Annotated[int, typer.Option(help="Uniform random actions first.")] = 0,
     reward_scale: Annotated[
         float, typer.Option(help="Multiply rewards by this for learning.")
-    ] = 1.0,
+    ] = SAC_DEFAULTS.reward_scale,
 ) -> None:
     """Train an agent and write its run directory."""
     from early.envs import TaskError, load_task

@@ -25,16 +25,23 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 @dataclass
 class SACConfig:
-    """SAC hyper-parameters; the defaults are the reference code's."""
+    """SAC hyper-parameters.
+
+    Network sizes, learning rate, discount, batch and target rate are the reference
+    code's. The nav rewards are +-1000, so they are scaled by 0.01 before learning
+    and the temperature is fixed at 0.02 (2 on the raw scale): with raw rewards the
+    Q gradients saturate the tanh policy and a tuned temperature climbs without end,
+    and learning is unstable (see docs/results.md, "Choosing the SAC settings").
+    """
 
     hidden: int = 256
     learning_rate: float = 3e-4
     gamma: float = 0.99
     tau: float = 0.01  # soft target update rate
     batch_size: int = 128
-    reward_scale: float = 1.0  # rewards are multiplied by this before learning (Haarnoja 2018)
-    autotune_entropy: bool = True  # learn the temperature alpha towards target_entropy
-    alpha: float = 0.2  # the fixed temperature, or the starting one when autotuned
+    reward_scale: float = 0.01  # rewards are multiplied by this before learning (Haarnoja 2018)
+    autotune_entropy: bool = False  # learn the temperature alpha towards target_entropy
+    alpha: float = 0.02  # the fixed temperature, or the starting one when autotuned
     target_entropy: float | None = None  # None: -action_dim
 
 

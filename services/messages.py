@@ -1,0 +1,432 @@
+"""What goes over the bus: one frozen dataclass per message, a msgpack codec, checks on receipt.
+
+Every message has a class-level ``KIND`` and a ``version`` field. On the wire it is
+one msgpack map ``{"kind": KIND, "version": 1, <field>: <value>, ...}``; numpy
+arrays travel as ``{"dtype": "<f4", "shape": [N, 4], "data": <raw bytes>}``.
+No pickle, ever: a payload from the network is data, never code::
+
+    payload = encode(DemoAck(query_id="q0007", stored=True, duplicate=False))
+    ack = decode(payload, DemoAck)         # -> DemoAck, or raises BadMessage
+    try:
+        decode(b"\\xc1garbage", DemoAck)
+    except BadMessage as err:
+        err.reason                         # "not_msgpack": a short label for metrics
+
+:func:`decode` trusts nothing: the payload size, the kind, the version, every
+field present with its type and no unknown one, array dtypes and shapes (named
+dimensions such as ``"N"`` must agree across fields), and every float finite.
+:func:`encode` runs the same checks, so a sender learns about a NaN before the
+network does, and whatever it sends is something a receiver accepts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+import operator
+import time
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, TypeVar
+
+import msgpack
+import numpy as np
+
+from early.trajectory import Trajectory
+
+SCHEMA_VERSION = 1
+MiB = 1 << 20
+DEFAULT_MAX_BYTES = 8 * MiB
+
+FLOAT32 = "<f4"  # little-endian on the wire whatever the host: dtype.str, not dtype.name
+
+# The reasons a payload is refused; they label the rejected-messages counter, to which
+# services.bus.subscribe adds "handler_error" (the receiving code raised) and "decode_error".
+REASONS = (
+    "too_large",
+    "not_msgpack",
+    "bad_type",
+    "wrong_kind",
+    "bad_version",
+    "missing_field",
+    "unknown_field",
+    "bad_dtype",
+    "bad_shape",
+    "not_finite",
+)
+
+
+class BadMessage(ValueError):
+    """A payload that is not a valid message; ``reason`` is one of :data:`REASONS`."""
+
+    def __init__(self, reason: str, detail: str = ""):
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+        self.detail = detail
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    """An array field: its dtype and shape, ``int`` fixed, ``str`` named, ``None`` free."""
+
+    shape: tuple[int | str | None, ...]
+    dtype: str = FLOAT32
+
+
+def array(*shape: int | str | None, dtype: str = FLOAT32) -> Any:
+    """Declare a numpy array field of a message: ``obs: np.ndarray = array("N", 4)``."""
+    return field(metadata={"array": ArraySpec(tuple(shape), dtype)})
+
+
+def now() -> float:
+    """Wall-clock seconds, the clock of every ``*_at`` field (compared across machines)."""
+    return time.time()
+
+
+class Message:
+    """Base of every message; subclasses are frozen, keyword-only dataclasses."""
+
+    KIND: ClassVar[str]
+    MAX_BYTES: ClassVar[int] = DEFAULT_MAX_BYTES
+    _FIELDS: ClassVar[dict[str, Any]]  # field name -> type hint or ArraySpec
+
+    version: int
+
+    def check(self) -> None:
+        """Relations between fields that shapes cannot say; raise :class:`BadMessage`."""
+
+
+M = TypeVar("M", bound=Message)
+MESSAGE_TYPES: dict[str, type[Message]] = {}
+
+
+def message(kind: str) -> typing.Callable[[type[M]], type[M]]:
+    """Class decorator: make ``cls`` a frozen message dataclass of ``kind`` and register it."""
+
+    def wrap(cls: type[M]) -> type[M]:
+        if kind in MESSAGE_TYPES:
+            raise ValueError(f"message kind {kind!r} is declared twice")
+        cls = dataclass(frozen=True, kw_only=True)(cls)
+        hints = typing.get_type_hints(cls)
+        cls.KIND = kind
+        cls._FIELDS = {
+            f.name: f.metadata.get("array", hints[f.name]) for f in dataclasses.fields(cls)
+        }
+        MESSAGE_TYPES[kind] = cls
+        return cls
+
+    return wrap
+
+
+# --------------------------------------------------------------------------- the messages
+
+MetaValue = float | int | str | bool
+
+
+@message("transitions")
+class TransitionBatch(Message):
+    """``N`` roll-out steps of one actor, numbered by ``seq`` so the learner can count losses.
+
+    Sent best-effort (see :func:`services.bus.publisher`): a lost batch is lost
+    off-policy data, and the gap in ``seq`` makes the loss visible.
+    """
+
+    actor_id: str
+    seq: int
+    policy_version: int
+    obs: np.ndarray = array("N", 4)
+    actions: np.ndarray = array("N", 2)
+    rewards: np.ndarray = array("N")
+    next_obs: np.ndarray = array("N", 4)
+    terminated: np.ndarray = array("N")  # 1.0 where the episode ended (no bootstrap)
+    sent_at: float = field(default_factory=now)
+    version: int = SCHEMA_VERSION
+
+
+@message("episode")
+class EpisodeSummary(Message):
+    """What the query broker needs from one finished episode: ``phi = s0`` and its uncertainty."""
+
+    actor_id: str
+    episode: int
+    policy_version: int
+    phi: np.ndarray = array(4)
+    uncertainty: float
+    episode_return: float
+    length: int
+    success: bool
+    env_steps: int  # the actor's total env steps when the episode ended
+    sent_at: float = field(default_factory=now)
+    version: int = SCHEMA_VERSION
+
+
+@message("weights")
+class Weights(Message):
+    """Policy parameters of ``version``: ``state_dict`` tensors as float32 numpy arrays."""
+
+    MAX_BYTES: ClassVar[int] = 64 * MiB
+    MAX_TENSORS: ClassVar[int] = 1024
+
+    policy_version: int
+    tensors: dict[str, np.ndarray]
+    sent_at: float = field(default_factory=now)
+    version: int = SCHEMA_VERSION
+
+
+@message("demo_request")
+class DemoRequest(Message):
+    """The broker asks one demonstrator for an episode from ``feature``; retries keep the id."""
+
+    query_id: str
+    feature: np.ndarray = array(4)
+    attempt: int
+    issued_at: float
+    deadline: float  # wall-clock seconds; an answer after it may be ignored
+    env_step: int  # the learner's env step when the query was made
+    version: int = SCHEMA_VERSION
+
+
+@message("demo")
+class Demo(Message):
+    """A demonstrator's answer to ``query_id``: a whole episode from the queried state.
+
+    ``meta`` carries small facts about how it was made, e.g. ``{"human_seconds": 41.0}``.
+    """
+
+    query_id: str
+    worker_id: str
+    observations: np.ndarray = array("T+1", 4)
+    actions: np.ndarray = array("T", 2)
+    rewards: np.ndarray = array("T")
+    terminated: bool
+    truncated: bool
+    meta: dict[str, MetaValue] = field(default_factory=dict)
+    sent_at: float = field(default_factory=now)
+    version: int = SCHEMA_VERSION
+
+    def check(self) -> None:
+        steps = len(self.actions)
+        if steps < 1 or len(self.observations) != steps + 1:
+            raise BadMessage(
+                "bad_shape", f"observations {len(self.observations)} for {steps} actions"
+            )
+
+    @property
+    def trajectory(self) -> Trajectory:
+        return Trajectory(
+            self.observations, self.actions, self.rewards, self.terminated, self.truncated
+        )
+
+    @classmethod
+    def from_trajectory(
+        cls,
+        query_id: str,
+        worker_id: str,
+        trajectory: Trajectory,
+        meta: Mapping[str, MetaValue] | None = None,
+    ) -> Demo:
+        return cls(
+            query_id=query_id,
+            worker_id=worker_id,
+            observations=trajectory.observations,
+            actions=trajectory.actions,
+            rewards=trajectory.rewards,
+            terminated=bool(trajectory.terminated),
+            truncated=bool(trajectory.truncated),
+            meta=dict(meta or {}),
+        )
+
+
+@message("demo_ack")
+class DemoAck(Message):
+    """The learner's answer to a :class:`Demo`, sent only after the demo is durably stored.
+
+    ``stored`` is true when the demo is on disk, now or from an earlier copy
+    (then ``duplicate`` is true too); ``stored=False`` is a refusal, not a
+    transport failure, so a sender stops resending.
+    """
+
+    query_id: str
+    stored: bool
+    duplicate: bool
+    sent_at: float = field(default_factory=now)
+    version: int = SCHEMA_VERSION
+
+
+@message("credit")
+class Credit(Message):
+    """Flow control from the learner: actor ``actor_id`` may step until its total reaches ``grant``.
+
+    ``grant`` is cumulative, not an increment, so a lost or repeated credit is
+    harmless: the latest one wins.
+    """
+
+    actor_id: str
+    grant: int
+    env_step: int  # the learner's count of env steps received, for the actor's metrics
+    sent_at: float = field(default_factory=now)
+    version: int = SCHEMA_VERSION
+
+
+# --------------------------------------------------------------------------- the codec
+
+
+def encode(msg: Message) -> bytes:
+    """The msgpack bytes of ``msg``, checked as a receiver would check them."""
+    cls = type(msg)
+    wire: dict[str, Any] = {"kind": cls.KIND}
+    for name, spec in cls._FIELDS.items():
+        wire[name] = _to_wire(name, spec, getattr(msg, name))
+    _from_wire(wire, cls)  # the same checks as decode: never send what a receiver refuses
+    return msgpack.packb(wire, use_bin_type=True)
+
+
+def decode(payload: bytes, expected: type[M], max_bytes: int | None = None) -> M:
+    """The ``expected`` message in ``payload``, or :class:`BadMessage` with the reason."""
+    limit = expected.MAX_BYTES if max_bytes is None else max_bytes
+    if len(payload) > limit:
+        raise BadMessage("too_large", f"{len(payload)} bytes > {limit}")
+    try:
+        wire = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except (ValueError, TypeError, msgpack.UnpackException) as err:  # ExtraData, FormatError, ..
+        raise BadMessage("not_msgpack", type(err).__name__) from None
+    return _from_wire(wire, expected)
+
+
+def _to_wire(name: str, spec: Any, value: Any) -> Any:
+    """Python value -> msgpack value. Lenient about numpy scalars and float64 arrays, which
+    senders have everywhere; anything else is passed on as it is for the checks to refuse."""
+    if isinstance(spec, ArraySpec):
+        return _array_to_wire(name, value, spec.dtype)
+    if spec is int and isinstance(value, numbers.Integral) and not isinstance(value, bool):
+        return operator.index(value)  # np.int64 yes, 3.7 no
+    if spec is float and isinstance(value, numbers.Real) and not isinstance(value, bool):
+        return float(value)
+    if spec is bool and isinstance(value, np.bool_):
+        return bool(value)
+    if spec == dict[str, np.ndarray] and isinstance(value, Mapping):
+        return {k: _array_to_wire(f"{name}[{k}]", v, FLOAT32) for k, v in value.items()}
+    if spec == dict[str, MetaValue] and isinstance(value, Mapping):
+        return {k: v.item() if isinstance(v, np.generic) else v for k, v in value.items()}
+    return value
+
+
+def _array_to_wire(name: str, value: Any, dtype: str) -> dict[str, Any]:
+    try:
+        a = np.ascontiguousarray(value, dtype=dtype)
+    except (TypeError, ValueError):
+        raise BadMessage("bad_type", f"{name} is not a numeric array") from None
+    return {"dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
+
+
+def _from_wire(wire: Any, cls: type[M]) -> M:
+    if not isinstance(wire, dict):
+        raise BadMessage("bad_type", f"top level is {type(wire).__name__}, not a map")
+    if "kind" not in wire:
+        raise BadMessage("missing_field", "kind")
+    if wire["kind"] != cls.KIND:
+        raise BadMessage("wrong_kind", f"{str(wire['kind'])[:40]!r}, expected {cls.KIND!r}")
+    # The version comes before the fields: another version may have other fields.
+    if "version" not in wire:
+        raise BadMessage("missing_field", "version")
+    if type(wire["version"]) is not int or wire["version"] != SCHEMA_VERSION:
+        raise BadMessage("bad_version", f"{wire['version']!r}, expected {SCHEMA_VERSION}")
+    unknown = set(wire) - set(cls._FIELDS) - {"kind"}
+    if unknown:
+        raise BadMessage("unknown_field", ", ".join(sorted(str(k)[:40] for k in unknown)))
+    values: dict[str, Any] = {}
+    dims: dict[str, int] = {}
+    for name, spec in cls._FIELDS.items():
+        if name not in wire:
+            raise BadMessage("missing_field", name)
+        if isinstance(spec, ArraySpec):
+            values[name] = _array_from_wire(name, spec, wire[name], dims)
+        else:
+            values[name] = _scalar_from_wire(name, spec, wire[name])
+    msg = cls(**values)
+    msg.check()
+    return msg
+
+
+def _scalar_from_wire(name: str, spec: Any, value: Any) -> Any:
+    if spec is str:
+        return _expect(name, value, str)
+    if spec is bool:
+        return _expect(name, value, bool)
+    if spec is int:
+        if type(value) is not int:  # bool is an int to Python, not to us
+            raise BadMessage("bad_type", f"{name} is {type(value).__name__}, expected int")
+        return value
+    if spec is float:
+        if type(value) not in (float, int):
+            raise BadMessage("bad_type", f"{name} is {type(value).__name__}, expected float")
+        if not math.isfinite(value):
+            raise BadMessage("not_finite", name)
+        return float(value)
+    if spec == dict[str, np.ndarray]:
+        tensors = _expect(name, value, dict)
+        if len(tensors) > Weights.MAX_TENSORS:
+            raise BadMessage("too_large", f"{len(tensors)} tensors in {name}")
+        return {
+            _key(name, k): _array_from_wire(f"{name}[{k}]", _ANY_FLOAT32, v, {}, any_rank=True)
+            for k, v in tensors.items()
+        }
+    if spec == dict[str, MetaValue]:
+        meta = _expect(name, value, dict)
+        for k, v in meta.items():
+            _key(name, k)
+            if type(v) not in (float, int, str, bool):
+                raise BadMessage("bad_type", f"{name}[{k}] is {type(v).__name__}")
+            if type(v) is float and not math.isfinite(v):
+                raise BadMessage("not_finite", f"{name}[{k}]")
+        return meta
+    raise TypeError(f"no wire rule for field {name}: {spec!r}")  # a schema bug, not bad input
+
+
+def _array_from_wire(
+    name: str, spec: ArraySpec, value: Any, dims: dict[str, int], any_rank: bool = False
+) -> np.ndarray:
+    if not isinstance(value, dict) or set(value) != {"dtype", "shape", "data"}:
+        raise BadMessage("bad_type", f"{name} is not an array map")
+    dtype, shape, data = value["dtype"], value["shape"], value["data"]
+    if dtype != spec.dtype:
+        raise BadMessage("bad_dtype", f"{name} is {str(dtype)[:20]!r}, expected {spec.dtype!r}")
+    if (
+        not isinstance(shape, list)
+        or not all(type(d) is int and d >= 0 for d in shape)
+        or not isinstance(data, bytes)
+    ):
+        raise BadMessage("bad_type", f"{name} shape or data")
+    if not any_rank:
+        if len(shape) != len(spec.shape):
+            raise BadMessage("bad_shape", f"{name} has shape {shape}, expected {spec.shape}")
+        for got, want in zip(shape, spec.shape, strict=True):
+            if isinstance(want, str):
+                want = dims.setdefault(want, got)
+            if want is not None and got != want:
+                raise BadMessage("bad_shape", f"{name} has shape {shape}, expected {spec.shape}")
+    itemsize = np.dtype(spec.dtype).itemsize
+    if len(data) != math.prod(shape) * itemsize:
+        raise BadMessage("bad_shape", f"{name}: {len(data)} bytes for shape {shape}")
+    # A copy: frombuffer over bytes is read-only, and receivers may write (torch, replay).
+    a = np.frombuffer(data, dtype=spec.dtype).reshape(shape).copy()
+    if not np.isfinite(a).all():
+        raise BadMessage("not_finite", name)
+    return a
+
+
+_ANY_FLOAT32 = ArraySpec(())  # a weights tensor: float32 of any shape
+
+
+def _expect(name: str, value: Any, typ: type) -> Any:
+    if type(value) is not typ:
+        raise BadMessage("bad_type", f"{name} is {type(value).__name__}, expected {typ.__name__}")
+    return value
+
+
+def _key(name: str, key: Any) -> str:
+    if type(key) is not str or not key:
+        raise BadMessage("bad_type", f"{name} has a key that is not a non-empty string")
+    return key

@@ -1,0 +1,509 @@
+"""The bus: message codec and checks, and real zenoh sessions on loopback.
+
+Every session is opened through the ``bus`` fixture on a free port and closed at
+the end of its test; waits are events with timeouts, not sleeps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+from prometheus_client import CollectorRegistry
+
+from early.demo_store import DemoStore
+from services.bus import (
+    BusConfig,
+    DeliveryFailed,
+    Keys,
+    RejectCounter,
+    ReliableSender,
+    declare_alive,
+    loopback_endpoint,
+    open_session,
+    publisher,
+    subscribe,
+    watch_alive,
+)
+from services.messages import (
+    BadMessage,
+    Credit,
+    Demo,
+    DemoAck,
+    DemoRequest,
+    EpisodeSummary,
+    Message,
+    TransitionBatch,
+    Weights,
+    decode,
+    encode,
+)
+
+WAIT = 5.0  # seconds: the bound on any one wait; loopback needs milliseconds
+rng = np.random.default_rng(0)
+
+
+def examples() -> list[Message]:
+    """One of each message type, with arrays that are not all zeros."""
+    f32 = np.float32
+    return [
+        TransitionBatch(
+            actor_id="actor-0",
+            seq=3,
+            policy_version=7,
+            obs=rng.random((5, 4), dtype=f32),
+            actions=rng.uniform(-1, 1, (5, 2)).astype(f32),
+            rewards=-np.ones(5, f32),
+            next_obs=rng.random((5, 4), dtype=f32),
+            terminated=np.array([0, 0, 0, 0, 1], f32),
+        ),
+        EpisodeSummary(
+            actor_id="actor-1",
+            episode=12,
+            policy_version=7,
+            phi=np.array([4, 5, 10, 16], f32),
+            uncertainty=0.25,
+            episode_return=-37.0,
+            length=38,
+            success=True,
+            env_steps=4200,
+        ),
+        Weights(
+            policy_version=8,
+            tensors={
+                "body.0.weight": rng.random((256, 4), dtype=f32),
+                "body.0.bias": rng.random(256, dtype=f32),
+                "obs_scale": np.full(4, 0.05, f32),
+                "big": rng.random((1024, 1024), dtype=f32),  # 4 MiB: zenoh fragments it
+            },
+        ),
+        DemoRequest(
+            query_id="q0007",
+            feature=np.array([1, 2, 3, 4], f32),
+            attempt=2,
+            issued_at=time.time(),
+            deadline=time.time() + 60,
+            env_step=4200,
+        ),
+        demo("q0007"),
+        DemoAck(query_id="q0007", stored=True, duplicate=False),
+        Credit(actor_id="actor-0", grant=5000, env_step=4100),
+    ]
+
+
+def demo(query_id: str, steps: int = 3) -> Demo:
+    obs = np.cumsum(np.ones((steps + 1, 4), np.float32), axis=0)
+    return Demo(
+        query_id=query_id,
+        worker_id="rrt-0",
+        observations=obs,
+        actions=np.full((steps, 2), 0.5, np.float32),
+        rewards=np.array([-1.0] * (steps - 1) + [100.0], np.float32),
+        terminated=True,
+        truncated=False,
+        meta={"planning_seconds": 0.8, "nodes": 311, "planner": "rrt*"},
+    )
+
+
+def assert_same(a: Message, b: Message) -> None:
+    assert type(a) is type(b)
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray):
+            assert y.dtype == x.dtype and y.shape == x.shape, f.name
+            np.testing.assert_array_equal(y, x, err_msg=f.name)
+        elif f.name == "tensors":
+            assert x.keys() == y.keys()
+            for name in x:
+                np.testing.assert_array_equal(y[name], x[name], err_msg=name)
+        else:
+            assert x == y and type(x) is type(y), f.name
+
+
+class Inbox:
+    """Collects messages from a subscriber thread; ``wait(n)`` for the first ``n``."""
+
+    def __init__(self) -> None:
+        self.items: list[Any] = []
+        self._cond = threading.Condition()
+
+    def __call__(self, item: Any) -> None:
+        with self._cond:
+            self.items.append(item)
+            self._cond.notify_all()
+
+    def wait(self, n: int, timeout: float = WAIT) -> bool:
+        with self._cond:
+            return self._cond.wait_for(lambda: len(self.items) >= n, timeout)
+
+
+@pytest.fixture
+def bus() -> Iterator[Callable[[BusConfig], zenoh.Session]]:
+    """Open sessions; every one is closed when the test ends."""
+    opened: list[zenoh.Session] = []
+
+    def open_(config: BusConfig) -> zenoh.Session:
+        opened.append(open_session(config))
+        return opened[-1]
+
+    yield open_
+    for session in opened:
+        session.close()
+
+
+@pytest.fixture
+def pair(bus: Callable[[BusConfig], zenoh.Session]) -> tuple[zenoh.Session, zenoh.Session]:
+    """Two peers on loopback: the first listens on a free port, the second connects to it."""
+    endpoint = loopback_endpoint()
+    return bus(BusConfig(listen=[endpoint])), bus(BusConfig(connect=[endpoint]))
+
+
+@pytest.fixture
+def rejected() -> RejectCounter:
+    return RejectCounter("test", registry=CollectorRegistry())
+
+
+keys = Keys("test-run")
+
+
+# --------------------------------------------------------------------------- codec
+
+
+@pytest.mark.parametrize("msg", examples(), ids=lambda m: m.KIND)
+def test_every_message_round_trips_through_the_codec(msg: Message):
+    assert_same(decode(encode(msg), type(msg)), msg)
+
+
+def changed(msg: Message, **fields: Any) -> bytes:
+    """The payload of ``msg`` with wire fields replaced (``None``: removed)."""
+    wire = msgpack.unpackb(encode(msg))
+    for name, value in fields.items():
+        if value is None:
+            del wire[name]
+        else:
+            wire[name] = value
+    return packed(wire)
+
+
+def packed(wire: Any) -> bytes:
+    return msgpack.packb(wire, use_bin_type=True)
+
+
+def arr(*shape: int, dtype: type = np.float32, fill: float = 0.0) -> dict[str, Any]:
+    """An array as the wire carries it."""
+    a = np.full(shape, fill, dtype)
+    return {"dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
+
+
+BATCH, SUMMARY, WEIGHTS, *_ = examples()
+DEMO, ACK = demo("q1"), DemoAck(query_id="q1", stored=True, duplicate=False)
+
+MALFORMED: list[tuple[str, type[Message], bytes, str]] = [
+    ("garbage", Demo, b"\xc1\x00\xff garbage", "not_msgpack"),
+    ("trailing bytes", DemoAck, encode(ACK) + b"x", "not_msgpack"),
+    ("not a map", Demo, packed([1, 2, 3]), "bad_type"),
+    ("wrong kind", Demo, encode(ACK), "wrong_kind"),
+    ("no kind", Demo, changed(DEMO, kind=None), "missing_field"),
+    ("wrong version", Demo, changed(DEMO, version=2), "bad_version"),
+    ("missing field", Demo, changed(DEMO, worker_id=None), "missing_field"),
+    ("unknown field", Demo, changed(DEMO, pickle="no"), "unknown_field"),
+    ("int is bool", EpisodeSummary, changed(SUMMARY, length=True), "bad_type"),
+    ("str for float", EpisodeSummary, changed(SUMMARY, uncertainty="0.1"), "bad_type"),
+    ("array not a map", EpisodeSummary, changed(SUMMARY, phi=[1, 2, 3, 4]), "bad_type"),
+    ("wrong shape", EpisodeSummary, changed(SUMMARY, phi=arr(5)), "bad_shape"),
+    ("wrong rank", TransitionBatch, changed(BATCH, rewards=arr(5, 1)), "bad_shape"),
+    ("N disagrees", TransitionBatch, changed(BATCH, actions=arr(4, 2)), "bad_shape"),
+    ("T+1 disagrees", Demo, changed(DEMO, observations=arr(3, 4)), "bad_shape"),
+    ("short data", EpisodeSummary, changed(SUMMARY, phi=arr(4) | {"data": b""}), "bad_shape"),
+    ("wrong dtype", EpisodeSummary, changed(SUMMARY, phi=arr(4, dtype=np.float64)), "bad_dtype"),
+    ("NaN in array", TransitionBatch, changed(BATCH, rewards=arr(5, fill=np.nan)), "not_finite"),
+    ("inf scalar", EpisodeSummary, changed(SUMMARY, episode_return=-math.inf), "not_finite"),
+    ("NaN in meta", Demo, changed(DEMO, meta={"x": math.nan}), "not_finite"),
+    ("list in meta", Demo, changed(DEMO, meta={"x": [1]}), "bad_type"),
+    ("inf in weights", Weights, changed(WEIGHTS, tensors={"w": arr(1, fill=np.inf)}), "not_finite"),
+    ("oversize", Demo, bytes(Demo.MAX_BYTES + 1), "too_large"),
+]
+
+
+@pytest.mark.parametrize(
+    ("payload", "expected", "reason"),
+    [(payload, expected, reason) for _, expected, payload, reason in MALFORMED],
+    ids=[case[0] for case in MALFORMED],
+)
+def test_malformed_payloads_are_refused_with_their_reason(
+    payload: bytes, expected: type[Message], reason: str
+):
+    with pytest.raises(BadMessage) as refused:
+        decode(payload, expected)
+    assert refused.value.reason == reason, refused.value
+
+
+def test_encode_is_lenient_about_numpy_scalars_and_float64_but_not_about_meaning():
+    msg = Credit(actor_id="a", grant=np.int64(10), env_step=np.int32(3), sent_at=np.float32(2))
+    assert decode(encode(msg), Credit).grant == 10
+    as_f64 = dataclasses.replace(SUMMARY, phi=SUMMARY.phi.astype(np.float64))
+    assert decode(encode(as_f64), EpisodeSummary).phi.dtype == np.float32
+    with pytest.raises(BadMessage, match="not_finite"):
+        encode(dataclasses.replace(SUMMARY, uncertainty=float("nan")))
+    with pytest.raises(BadMessage, match="bad_type"):
+        encode(dataclasses.replace(SUMMARY, length=3.7))
+
+
+def test_size_limits_are_per_kind_and_can_be_overridden():
+    payload = encode(WEIGHTS)  # a little over 4 MiB: fine for weights, too big for others
+    assert len(payload) > 4 << 20
+    decode(payload, Weights)
+    with pytest.raises(BadMessage, match="too_large"):
+        decode(payload, Weights, max_bytes=1 << 20)
+
+
+# --------------------------------------------------------------------------- pub / sub
+
+
+@pytest.mark.parametrize("msg", examples(), ids=lambda m: m.KIND)
+def test_every_message_round_trips_over_pub_sub(
+    pair: tuple[zenoh.Session, zenoh.Session], rejected: RejectCounter, msg: Message
+):
+    sender, receiver = pair
+    key = f"{keys.root}/roundtrip/{msg.KIND}"
+    inbox = Inbox()
+    subscribe(receiver, key, type(msg), inbox, rejected)
+    out = publisher(sender, key, reliable=not isinstance(msg, TransitionBatch))
+    assert out.wait_matching(WAIT)
+    out.send(msg)
+    assert inbox.wait(1)
+    assert_same(inbox.items[0], msg)
+
+
+def test_bad_payloads_are_counted_and_dropped_and_the_subscriber_keeps_working(
+    pair: tuple[zenoh.Session, zenoh.Session],
+    rejected: RejectCounter,
+    caplog: pytest.LogCaptureFixture,
+):
+    sender, receiver = pair
+    inbox = Inbox()
+
+    def handle(msg: EpisodeSummary) -> None:
+        if msg.episode == 13:
+            raise RuntimeError("a handler bug")
+        inbox(msg)
+
+    subscribe(receiver, keys.episodes, EpisodeSummary, handle, rejected)
+    out = publisher(sender, keys.episodes, reliable=True)
+    assert out.wait_matching(WAIT)
+    bad = [case for case in MALFORMED if case[1] is EpisodeSummary]
+    with caplog.at_level(logging.WARNING, logger="services.bus"):
+        for _, _, payload, _ in bad + bad:  # each reason twice: logged once
+            out.put(payload)
+        out.put(b"\xc1 not msgpack")
+        out.put(encode(DemoAck(query_id="q", stored=True, duplicate=False)))
+        out.put(b"\x00" * (EpisodeSummary.MAX_BYTES + 1))
+        out.send(dataclasses.replace(SUMMARY, episode=13))  # valid, but the handler raises
+        out.send(dataclasses.replace(SUMMARY, episode=14))
+        assert inbox.wait(1)  # same publisher, reliable: every earlier put was handled first
+    assert [m.episode for m in inbox.items] == [14]
+    reasons = [reason for *_, reason in bad]
+    for reason in set(reasons):
+        assert rejected.count("episode", reason) == 2 * reasons.count(reason), reason
+    for reason in ("not_msgpack", "wrong_kind", "too_large", "handler_error"):
+        assert rejected.count("episode", reason) == 1, reason
+    logged = [r.getMessage() for r in caplog.records if "dropped" in r.getMessage()]
+    assert len(logged) == len(set(reasons) | {"not_msgpack", "wrong_kind", "too_large"}) + 1
+    out.send(dataclasses.replace(SUMMARY, episode=15))
+    assert inbox.wait(2)
+
+
+def test_a_burst_on_a_reliable_publisher_all_arrives(
+    pair: tuple[zenoh.Session, zenoh.Session], rejected: RejectCounter
+):
+    sender, receiver = pair
+    n = 2000
+    inbox = Inbox()
+    subscribe(receiver, keys.credit("actor-0"), Credit, inbox, rejected)
+    out = publisher(sender, keys.credit("actor-0"), reliable=True)
+    assert out.wait_matching(WAIT)
+    payloads = [encode(Credit(actor_id="actor-0", grant=i, env_step=i)) for i in range(n)]
+    start = time.monotonic()
+    for payload in payloads:
+        out.put(payload)
+    assert inbox.wait(n, timeout=10.0), f"{len(inbox.items)} of {n} arrived"
+    assert [m.grant for m in inbox.items] == list(range(n))  # all, and in order
+    assert time.monotonic() - start < 10.0
+
+
+def test_peers_of_a_hub_talk_through_it_as_clients(
+    bus: Callable[[BusConfig], zenoh.Session], rejected: RejectCounter
+):
+    endpoint = loopback_endpoint()
+    bus(BusConfig.hub(endpoint))
+    actor, learner = bus(BusConfig.spoke(endpoint)), bus(BusConfig.spoke(endpoint))
+    inbox = Inbox()
+    subscribe(learner, keys.transitions, TransitionBatch, inbox, rejected)
+    out = publisher(actor, keys.transitions, reliable=False)
+    assert out.wait_matching(WAIT)
+    out.send(BATCH)
+    assert inbox.wait(1)
+
+
+def test_peers_that_each_listen_mesh_through_gossip(
+    bus: Callable[[BusConfig], zenoh.Session], rejected: RejectCounter
+):
+    seed = loopback_endpoint()
+    bus(BusConfig(listen=[seed], gossip=True))
+    actor, learner = (
+        bus(BusConfig(listen=[loopback_endpoint()], connect=[seed], gossip=True)) for _ in "ab"
+    )
+    inbox = Inbox()
+    subscribe(learner, keys.transitions, TransitionBatch, inbox, rejected)
+    out = publisher(actor, keys.transitions, reliable=True)
+    assert out.wait_matching(WAIT)
+    out.send(BATCH)
+    assert inbox.wait(1)
+
+
+# --------------------------------------------------------------------------- acked demos
+
+
+class Learner:
+    """The receiving end of demos as the learner does it: store, then ack every copy."""
+
+    def __init__(
+        self, session: zenoh.Session, store: DemoStore, rejected: RejectCounter, lose: str = ""
+    ):
+        self.store, self.lose = store, lose  # lose the first "demo" or the first "ack"
+        self.copies: list[str] = []
+        self.acks = publisher(session, keys.demo_ack, reliable=True)
+        self.sub = subscribe(session, keys.demo_answer, Demo, self.on_demo, rejected)
+
+    def on_demo(self, msg: Demo) -> None:
+        self.copies.append(msg.query_id)
+        first = len(self.copies) == 1
+        if first and self.lose == "demo":
+            return
+        added = self.store.add(msg.query_id, msg.trajectory, env_step=0, source=msg.worker_id)
+        if first and self.lose == "ack":
+            return
+        self.acks.send(DemoAck(query_id=msg.query_id, stored=True, duplicate=not added))
+
+
+@pytest.fixture
+def store(tmp_path: Path) -> Iterator[DemoStore]:
+    store = DemoStore(tmp_path / "demos.sqlite")
+    yield store
+    store.close()
+
+
+@pytest.mark.parametrize("lose", ["demo", "ack"])
+def test_a_lost_demo_or_ack_is_resent_with_the_same_query_id(
+    pair: tuple[zenoh.Session, zenoh.Session],
+    rejected: RejectCounter,
+    store: DemoStore,
+    lose: str,
+):
+    oracle, session = pair
+    learner = Learner(session, store, rejected, lose=lose)
+    sender = ReliableSender(oracle, keys.demo_answer, keys.demo_ack, rejected, ack_timeout=0.3)
+    delivery = sender.send(demo("q0001"))
+    assert delivery.attempts == 2 and learner.copies == ["q0001", "q0001"]
+    assert delivery.ack.query_id == "q0001" and delivery.ack.stored
+    assert delivery.ack.duplicate == (lose == "ack")  # the first copy was stored, its ack lost
+    assert len(store) == 1 and store.load()[0].trajectory.length == 3
+    sender.close()
+
+
+def test_a_demo_sent_twice_is_stored_once_and_acked_as_a_duplicate(
+    pair: tuple[zenoh.Session, zenoh.Session], rejected: RejectCounter, store: DemoStore
+):
+    oracle, session = pair
+    Learner(session, store, rejected)
+    sender = ReliableSender(oracle, keys.demo_answer, keys.demo_ack, rejected, ack_timeout=1.0)
+    first, second = sender.send(demo("q0002")), sender.send(demo("q0002"))
+    assert (first.ack.duplicate, second.ack.duplicate) == (False, True)
+    assert first.attempts == second.attempts == 1 and len(store) == 1
+
+
+def test_with_no_learner_the_sender_gives_up_after_its_attempts(
+    pair: tuple[zenoh.Session, zenoh.Session], rejected: RejectCounter
+):
+    oracle, _ = pair
+    sender = ReliableSender(
+        oracle, keys.demo_answer, keys.demo_ack, rejected, ack_timeout=0.1, attempts=3
+    )
+    start = time.monotonic()
+    with pytest.raises(DeliveryFailed) as failed:
+        sender.send(demo("q0003"))
+    assert (failed.value.reason, failed.value.attempts) == ("no_ack", 3)
+    assert 0.3 <= time.monotonic() - start < 2.0
+
+
+def test_a_sender_without_a_limit_stops_when_cancelled(
+    pair: tuple[zenoh.Session, zenoh.Session], rejected: RejectCounter
+):
+    oracle, _ = pair
+    sender = ReliableSender(
+        oracle, keys.demo_answer, keys.demo_ack, rejected, ack_timeout=0.05, attempts=None
+    )
+    timer = threading.Timer(0.3, sender.cancel, args=("q0004",))
+    timer.start()
+    with pytest.raises(DeliveryFailed) as failed:
+        sender.send(demo("q0004"))
+    timer.join()
+    assert failed.value.reason == "cancelled" and failed.value.attempts > 1
+
+
+# --------------------------------------------------------------------------- liveliness
+
+
+def test_a_token_is_seen_while_its_session_lives_and_its_loss_when_it_closes(
+    pair: tuple[zenoh.Session, zenoh.Session],
+):
+    oracle, broker = pair
+    token = declare_alive(oracle, keys, "oracle", "rrt-0")  # before the watcher: history has it
+    changes = Inbox()
+    watch_alive(broker, keys, lambda role, ident, alive: changes((role, ident, alive)), "oracle")
+    assert changes.wait(1)
+    assert changes.items == [("oracle", "rrt-0", True)]
+    oracle.close()  # the token goes with its session (it would go if dropped, too)
+    assert changes.wait(2)
+    assert changes.items[1] == ("oracle", "rrt-0", False)
+    del token
+
+
+# --------------------------------------------------------------------------- config, keys
+
+
+def test_keys_of_a_run_and_the_names_they_refuse():
+    k = Keys("run-42")
+    assert k.transitions == "early/run-42/transitions"
+    assert k.demo_request("rrt-0") == "early/run-42/demo/request/rrt-0"
+    assert k.credit("actor-3") == "early/run-42/credit/actor-3"
+    assert k.alive("actor", "3") == "early/run-42/alive/actor/3"
+    assert k.parse_alive(k.alive("actor", "3")) == ("actor", "3")
+    assert k.parse_alive("early/other/alive/actor/3") is None
+    for name in ["", "a/b", "a*", "$x", "a?", "a#b", "@x", " a"]:
+        with pytest.raises(ValueError):
+            Keys(name)
+    with pytest.raises(ValueError):
+        k.credit("actor/0")
+
+
+def test_bus_config_refuses_what_cannot_work():
+    with pytest.raises(ValueError):
+        BusConfig(mode="router")  # type: ignore[arg-type]
+    with pytest.raises(ValueError):
+        BusConfig(mode="client")
+    with pytest.raises(ValueError):
+        BusConfig(connect=["127.0.0.1:7447"])
+    config = BusConfig.hub("tcp/127.0.0.1:7447").to_zenoh()
+    assert config.get_json("scouting/multicast/enabled") == "false"
+    assert config.get_json("listen/endpoints") == '["tcp/127.0.0.1:7447"]'
