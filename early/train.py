@@ -70,6 +70,16 @@ class TrainConfig:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """The inverse of :meth:`to_dict` (as read back from ``config.json``)."""
+        data = dict(data)
+        sac = SACConfig(**data.pop("sac", {}))
+        oracle_fields = dict(data.pop("oracle", {}))
+        if "margins" in oracle_fields:
+            oracle_fields["margins"] = tuple(oracle_fields["margins"])
+        return cls(**data, sac=sac, oracle=OracleConfig(**oracle_fields))
+
 
 @dataclass
 class Progress:

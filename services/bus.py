@@ -185,6 +185,10 @@ class Keys:
     def credit(self, actor: str) -> str:
         return f"{self.root}/credit/{check_chunk('actor id', actor)}"
 
+    @property
+    def status(self) -> str:
+        return f"{self.root}/status"
+
     def alive(self, role: str, ident: str) -> str:
         return f"{self.root}/alive/{check_chunk('role', role)}/{check_chunk('id', ident)}"
 

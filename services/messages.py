@@ -270,6 +270,26 @@ class Credit(Message):
     version: int = SCHEMA_VERSION
 
 
+@message("status")
+class LearnerStatus(Message):
+    """The learner's progress, a few times a second: what the launcher's progress bar shows.
+
+    ``success_rate`` is -1 before the first evaluation; ``done`` is set once, when
+    the run directory's summary is written.
+    """
+
+    env_step: int
+    total_steps: int
+    updates: int
+    success_rate: float
+    demos_used: int
+    demo_budget: int
+    steps_per_second: float
+    done: bool
+    sent_at: float = field(default_factory=now)
+    version: int = SCHEMA_VERSION
+
+
 # --------------------------------------------------------------------------- the codec
 
 

@@ -1,0 +1,138 @@
+"""What every service process shares: options, its bus session, metrics and a clean stop.
+
+A service is thin: it wires one piece of :mod:`early` to the bus. This module
+gives each one the same start and stop::
+
+    with ServiceRuntime(options, role="learner", ident="0") as runtime:
+        subscribe(runtime.session, runtime.keys.transitions, TransitionBatch, on_batch,
+                  runtime.rejected)
+        while not runtime.stopping.wait(0.05):
+            ...  # the service's own loop
+
+``SIGTERM`` and ``SIGINT`` set :attr:`ServiceRuntime.stopping`; leaving the
+``with`` block closes the session (which withdraws the liveliness token) and
+stops the metrics server.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType, TracebackType
+
+import zenoh
+from prometheus_client import CollectorRegistry, start_http_server
+
+from services.bus import BusConfig, Keys, RejectCounter, declare_alive, open_session
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ServiceOptions:
+    """The options every ``early <service>`` command takes.
+
+    ``connect`` lists the endpoints of the hub (embedded runs) or the site's zenoh
+    router (many machines); ``mode`` is ``client`` for both. ``metrics_port`` 0
+    picks a free port.
+    """
+
+    run: str
+    connect: list[str] = field(default_factory=list)
+    listen: list[str] = field(default_factory=list)
+    mode: str = "client"
+    metrics_port: int = 0
+    metrics_host: str = "127.0.0.1"
+    connect_timeout: float = 20.0  # seconds to keep trying to reach the hub or router
+
+    def bus_config(self) -> BusConfig:
+        return BusConfig(mode=self.mode, listen=list(self.listen), connect=list(self.connect))
+
+
+def open_session_retrying(config: BusConfig, timeout: float) -> zenoh.Session:
+    """Open a session, retrying while the hub or router is not up yet.
+
+    A zenoh client fails at once when nothing listens; services started side by
+    side must not depend on which process wins the race.
+    """
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return open_session(config)
+        except zenoh.ZError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
+class ServiceRuntime:
+    """A service's session, keys, metrics registry and HTTP server, and its stop flag."""
+
+    def __init__(self, options: ServiceOptions, role: str, ident: str):
+        self.options = options
+        self.role = role
+        self.ident = ident
+        self.keys = Keys(options.run)
+        self.registry = CollectorRegistry()
+        self.rejected = RejectCounter(role, registry=self.registry)
+        self.stopping = threading.Event()
+        self.session: zenoh.Session | None = None
+        self.metrics_port: int | None = None
+        self._token: object | None = None
+        self._http: object | None = None
+
+    @property
+    def metrics_url(self) -> str:
+        return f"http://{self.options.metrics_host}:{self.metrics_port}/metrics"
+
+    def __enter__(self) -> ServiceRuntime:
+        server, _thread = start_http_server(
+            self.options.metrics_port, addr=self.options.metrics_host, registry=self.registry
+        )
+        self._http = server
+        self.metrics_port = int(server.server_address[1])
+        self.session = open_session_retrying(
+            self.options.bus_config(), self.options.connect_timeout
+        )
+        self._token = declare_alive(self.session, self.keys, self.role, self.ident)
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, self._on_signal)
+            signal.signal(signal.SIGINT, self._on_signal)
+        log.info("%s %s up; metrics at %s", self.role, self.ident, self.metrics_url)
+        return self
+
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
+        log.info("%s %s: signal %d, stopping", self.role, self.ident, signum)
+        self.stopping.set()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.stopping.set()
+        self._token = None
+        if self.session is not None:
+            self.session.close()
+        if self._http is not None:
+            self._http.shutdown()  # type: ignore[attr-defined]
+            self._http.server_close()  # type: ignore[attr-defined]
+
+
+def setup_logging(level: str = "INFO", log_file: Path | None = None) -> None:
+    """One log format for every service: time, role, message; to stderr and a file."""
+    handlers: list[logging.Handler] = [logging.StreamHandler()]
+    if log_file is not None:
+        log_file.parent.mkdir(parents=True, exist_ok=True)
+        handlers.append(logging.FileHandler(log_file))
+    logging.basicConfig(
+        level=level,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        handlers=handlers,
+        force=True,
+    )
