@@ -11,6 +11,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeRemainingColumn
 
+from early.learner import Progress as LearnerProgress
 from early.sac import SACConfig
 
 app = typer.Typer(
@@ -28,7 +29,7 @@ def default_run_dir(task: str, method: str, seed: int) -> Path:
 
 
 class TrainProgress:
-    """A rich progress bar fed by the trainer's :class:`early.train.Progress` reports."""
+    """A rich progress bar fed by the learner's :class:`early.learner.Progress` reports."""
 
     def __init__(self) -> None:
         self.bar = Progress(
@@ -56,7 +57,7 @@ class TrainProgress:
     def __exit__(self, *exc: object) -> None:
         self.bar.__exit__(*exc)
 
-    def __call__(self, report) -> None:  # early.train.Progress
+    def __call__(self, report: LearnerProgress) -> None:
         if report.phase == "expert":
             self.bar.update(
                 self.expert, visible=True, total=report.total_steps, completed=report.env_step
@@ -116,7 +117,6 @@ def train(
 ) -> None:
     """Train an agent and write its run directory."""
     from early.envs import TaskError, load_task
-    from early.sac import SACConfig
     from early.train import METHODS, TrainConfig
     from early.train import train as run_training
 

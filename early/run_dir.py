@@ -43,6 +43,10 @@ QUERIES_FIELDS = (
     "threshold",
     "trigger_uncertainty",
     "demo_length",
+    # Filled by the distributed query broker; empty in inline runs.
+    "worker_id",
+    "attempts",
+    "latency_seconds",
 )
 
 
@@ -98,6 +102,10 @@ class RunDirectory:
         if self._queries is None:
             self._queries = CsvLog(self.path / "queries.csv", QUERIES_FIELDS)
         return self._queries
+
+    def create_logs(self) -> None:
+        """Create ``metrics.csv`` and ``queries.csv`` with their headers now."""
+        _ = self.metrics, self.queries
 
     @property
     def demos_path(self) -> Path:

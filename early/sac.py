@@ -28,10 +28,10 @@ class SACConfig:
     """SAC hyper-parameters.
 
     Network sizes, learning rate, discount, batch and target rate are the reference
-    code's. The nav rewards are +-1000, so they are scaled by 0.01 before learning
-    and the temperature is fixed at 0.02 (2 on the raw scale): with raw rewards the
-    Q gradients saturate the tanh policy and a tuned temperature climbs without end,
-    and learning is unstable (see docs/results.md, "Choosing the SAC settings").
+    code's; rewards are learned on their raw +-1000 scale with a tuned temperature.
+    ``reward_scale`` with a fixed temperature is the alternative that made
+    demo-then-train learn fastest but let EARLY stall (docs/results.md, "Choosing
+    the SAC settings").
     """
 
     hidden: int = 256
@@ -39,9 +39,9 @@ class SACConfig:
     gamma: float = 0.99
     tau: float = 0.01  # soft target update rate
     batch_size: int = 128
-    reward_scale: float = 0.01  # rewards are multiplied by this before learning (Haarnoja 2018)
-    autotune_entropy: bool = False  # learn the temperature alpha towards target_entropy
-    alpha: float = 0.02  # the fixed temperature, or the starting one when autotuned
+    reward_scale: float = 1.0  # rewards are multiplied by this before learning (Haarnoja 2018)
+    autotune_entropy: bool = True  # learn the temperature alpha towards target_entropy
+    alpha: float = 0.2  # the fixed temperature, or the starting one when autotuned
     target_entropy: float | None = None  # None: -action_dim
 
 

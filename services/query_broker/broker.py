@@ -1,0 +1,413 @@
+"""The query broker service: the EARLY rule over the bus, with demos asked of live demonstrators.
+
+It owns the run's one :class:`~early.query.EarlyQuery` (the shifting history, in the
+arrival order of episode summaries) and a :class:`Dispatcher` (the queries in flight).
+Zenoh threads only put events on a queue; one loop applies them in order, so the rule and
+the table need no locks::
+
+    run_broker(ServiceOptions(run="run-42", connect=["tcp/127.0.0.1:7447"]),
+               TrainConfig(task="nav-1", method="early", demo_budget=60),
+               run_dir=Path("runs/run-42"), request_timeout=30.0)   # until SIGTERM
+
+Bus: summaries on ``keys.episodes``; requests out on ``keys.demo_request(worker)``; the
+demos themselves on ``keys.demo_answer`` (only to learn their length and maker for
+``queries.csv``) and the learner's acks on ``keys.demo_ack``; demonstrators from their
+``alive/demonstrator/<id>`` tokens; the learner's env step from ``keys.status``.
+
+Files, in the run directory: ``queries.csv`` (a row per answered query) and
+``broker_state.json`` (the rule's history, pending and answered ids). The snapshot is
+written before a new query's request leaves, and read back on start: a restarted broker
+reissues its pending queries under their ids and never reuses an id or respends budget.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+
+from early.envs import load_task
+from early.envs.dynamics import invalid_start_reason
+from early.query import EarlyQuery
+from early.run_dir import RunDirectory
+from early.train import UPFRONT_METHODS, TrainConfig, make_query_rule, upfront_demo_starts
+from services.bus import Publisher, publisher, subscribe, watch_alive
+from services.messages import Demo, DemoAck, DemoRequest, EpisodeSummary, LearnerStatus
+from services.query_broker.dispatcher import Answered, Dispatcher, Send
+from services.service import ServiceOptions, ServiceRuntime
+
+log = logging.getLogger(__name__)
+
+DEMONSTRATOR = "demonstrator"  # the liveliness role every demonstrator declares
+STATE_FILE = "broker_state.json"
+LATENCY_BUCKETS = (0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120, 300, 600, 1800)
+
+
+class BrokerMetrics:
+    """The broker's Prometheus metrics, on the service's own registry."""
+
+    def __init__(self, registry: CollectorRegistry):
+        self.episodes = Counter(
+            "early_broker_episodes", "Episode summaries received", registry=registry
+        )
+        self.issued = Counter(
+            "early_queries_issued", "Demo queries made (resends not counted)", registry=registry
+        )
+        self.answered = Counter(
+            "early_queries_answered", "Queries answered by a stored demo", registry=registry
+        )
+        self.resends = Counter(
+            "early_query_resends",
+            "Requests sent again under the same query id, by why",
+            ["reason"],
+            registry=registry,
+        )
+        self.acks = Counter(
+            "early_broker_acks",
+            "Demo acks heard, by what they did (answered, duplicate, unknown, refused)",
+            ["outcome"],
+            registry=registry,
+        )
+        self.remaining = Gauge(
+            "early_demo_budget_remaining",
+            "Demos that may still be asked for (budget less pending and answered)",
+            registry=registry,
+        )
+        self.pending = Gauge("early_queries_pending", "Queries not answered yet", registry=registry)
+        self.queued = Gauge(
+            "early_queries_queued", "Pending queries waiting for a free demonstrator",
+            registry=registry,
+        )
+        self.alive = Gauge(
+            "early_demonstrators_alive", "Demonstrators with a liveliness token", registry=registry
+        )
+        self.latency = Histogram(
+            "early_demo_latency_seconds",
+            "Seconds from a query to the learner's ack of its demo",
+            buckets=LATENCY_BUCKETS,
+            registry=registry,
+        )
+        self.threshold = Gauge(
+            "early_uncertainty_threshold",
+            "The query rule's current uncertainty threshold",
+            registry=registry,
+        )
+        for reason in ("timeout", "worker_lost", "restart"):  # show zeros before the first
+            self.resends.labels(reason)
+
+
+class Broker:
+    """The service's state and its event loop; :func:`run_broker` is how to run one."""
+
+    def __init__(
+        self,
+        runtime: ServiceRuntime,
+        config: TrainConfig,
+        run_dir: Path,
+        request_timeout: float,
+        record_grace: float = 5.0,
+        clock: Callable[[], float] = time.monotonic,
+    ):
+        config.validate()
+        self.runtime = runtime
+        self.config = config
+        self.clock = clock
+        self.task = load_task(config.task)
+        self.rule: EarlyQuery | None = make_query_rule(config, self.task)
+        asks = self.rule is not None or config.method in UPFRONT_METHODS
+        self.dispatcher = Dispatcher(config.demo_budget if asks else 0, request_timeout, record_grace)
+        self.run = RunDirectory(run_dir)
+        self.metrics = BrokerMetrics(runtime.registry)
+        self.events: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
+        self.episodes = 0
+        self.learner_step: int | None = None
+        self._requests: dict[str, Publisher] = {}
+        self._subscriptions: list[Any] = []
+        self._dirty = False
+        self._saved_at = -1e9
+        self.restored = self._restore()
+
+    # ----------------------------------------------------------------- wiring
+
+    def start(self) -> None:
+        """Declare the subscriptions; from here on, events queue up for :meth:`serve`."""
+        session, keys, rejected = self.runtime.session, self.runtime.keys, self.runtime.rejected
+        assert session is not None
+
+        def enqueue(kind: str) -> Callable[[Any], None]:
+            return lambda msg: self.events.put((kind, msg))
+
+        self._subscriptions = [
+            subscribe(session, keys.episodes, EpisodeSummary, enqueue("episode"), rejected),
+            subscribe(session, keys.demo_answer, Demo, enqueue("demo"), rejected),
+            subscribe(session, keys.demo_ack, DemoAck, enqueue("ack"), rejected),
+            subscribe(session, keys.status, LearnerStatus, enqueue("status"), rejected),
+            watch_alive(
+                session,
+                keys,
+                lambda _role, ident, alive: self.events.put(("alive", (ident, alive))),
+                role=DEMONSTRATOR,
+            ),
+        ]
+
+    def serve(self, tick: float = 0.1) -> None:
+        """Apply events in order until the runtime stops; check timeouts every ``tick``."""
+        if self.config.method in UPFRONT_METHODS and not self.restored:
+            for i, feature in enumerate(upfront_demo_starts(self.config, self.task)):
+                self._issue(f"u{i:04d}", feature, {"env_step": 0})
+        self._save(force=True)  # the file appears once we listen: a sign of readiness
+        while not self.runtime.stopping.is_set():
+            try:
+                kind, payload = self.events.get(timeout=tick)
+            except queue.Empty:
+                pass
+            else:
+                try:
+                    self.handle(kind, payload)
+                except Exception:  # one bad event must not stop the broker
+                    log.exception("broker failed on a %s event", kind)
+            now = self.clock()
+            self._publish(self.dispatcher.on_tick(now))
+            for record in self.dispatcher.pop_records(now):
+                self._write_row(record)
+            self._update_gauges()
+            self._save()
+        self._save(force=True)
+
+    def close(self) -> None:
+        for sub in self._subscriptions:
+            sub.undeclare()
+        for pub in self._requests.values():
+            pub.close()
+        self.run.close()
+
+    # ----------------------------------------------------------------- events
+
+    def handle(self, kind: str, payload: Any) -> None:
+        now = self.clock()
+        if kind == "episode":
+            self._on_episode(payload)
+        elif kind == "ack":
+            self._on_ack(payload, now)
+        elif kind == "demo":
+            self.dispatcher.on_demo(
+                payload.query_id, payload.worker_id, len(payload.actions), payload.meta
+            )
+        elif kind == "alive":
+            worker_id, alive = payload
+            if alive:
+                log.info("demonstrator %s is up", worker_id)
+                sends = self.dispatcher.on_worker_up(worker_id, now)
+            else:
+                log.warning(
+                    "demonstrator %s is gone (it held %s)",
+                    worker_id,
+                    self.dispatcher.busy_with(worker_id) or "nothing",
+                )
+                sends = self.dispatcher.on_worker_down(worker_id, now)
+            self._save(force=True)
+            self._publish(sends)
+        elif kind == "status":
+            self.learner_step = payload.env_step
+        else:
+            raise ValueError(f"unknown event {kind!r}")
+
+    def _on_episode(self, msg: EpisodeSummary) -> None:
+        self.episodes += 1
+        self.metrics.episodes.inc()
+        if self.rule is None:
+            return
+        reason = invalid_start_reason(self.task, msg.phi)
+        if reason is not None:  # a demonstrator could never answer it: keep it out of H
+            self.runtime.rejected.reject("episode", "bad_feature", reason, self.runtime.keys.episodes)
+            return
+        decision = self.rule.decide(msg.phi, msg.uncertainty)
+        self._dirty = True
+        if decision.threshold is not None:
+            self.metrics.threshold.set(decision.threshold)
+        if decision.feature is None:
+            return
+        # The id the inline trainer gives the same query: q0001 is the first.
+        query_id = f"q{self.rule.used:04d}"
+        info = {
+            # The learner's count when we have heard it; a lone actor's own count is the same.
+            "env_step": self.learner_step if self.learner_step is not None else msg.env_steps,
+            "uncertainty": decision.feature_uncertainty,
+            "threshold": decision.threshold,
+            "trigger_uncertainty": msg.uncertainty,
+            "actor_id": msg.actor_id,
+        }
+        self._issue(query_id, decision.feature, info)
+
+    def _issue(self, query_id: str, feature: np.ndarray, info: dict[str, Any]) -> None:
+        info = {**info, "issued_at": time.time()}
+        sends = self.dispatcher.on_query(query_id, feature, self.clock(), info)
+        self.metrics.issued.inc()
+        log.info("query %s for %s", query_id, np.round(feature, 3).tolist())
+        self._save(force=True)  # before the request leaves: a restart must not reuse the id
+        self._publish(sends)
+
+    def _on_ack(self, ack: DemoAck, now: float) -> None:
+        result = self.dispatcher.on_ack(ack.query_id, ack.stored, now)
+        self.metrics.acks.labels(result.outcome).inc()
+        if result.outcome == "answered":
+            record = self.dispatcher.answered[ack.query_id]
+            self.metrics.answered.inc()
+            self.metrics.latency.observe(record.latency)
+            log.info(
+                "query %s answered after %d attempt(s) in %.2f s",
+                ack.query_id,
+                record.attempts,
+                record.latency,
+            )
+            self._save(force=True)
+        elif result.outcome == "refused":
+            log.warning("the learner refused a demo for %s; the timeout will resend", ack.query_id)
+        self._publish(result.sends)
+
+    # ----------------------------------------------------------------- outputs
+
+    def _publish(self, sends: list[Send]) -> None:
+        for send in sends:
+            if send.reason != "new":
+                self.metrics.resends.labels(send.reason).inc()
+                log.info(
+                    "resending %s to %s (attempt %d, %s)",
+                    send.query_id,
+                    send.worker_id,
+                    send.attempt,
+                    send.reason,
+                )
+            request = DemoRequest(
+                query_id=send.query_id,
+                feature=send.feature,
+                attempt=send.attempt,
+                issued_at=float(send.info.get("issued_at", time.time())),
+                deadline=time.time() + send.timeout,
+                env_step=int(send.info.get("env_step") or 0),
+            )
+            try:
+                self._request_publisher(send.worker_id).send(request)
+            except Exception:  # the request stays pending: its timeout sends it again
+                log.exception("could not send %s to %s", send.query_id, send.worker_id)
+
+    def _request_publisher(self, worker_id: str) -> Publisher:
+        pub = self._requests.get(worker_id)
+        if pub is None:
+            assert self.runtime.session is not None
+            key = self.runtime.keys.demo_request(worker_id)
+            pub = self._requests[worker_id] = publisher(self.runtime.session, key, reliable=True)
+            # A worker subscribes before it shows its token, so this is quick; a put before
+            # the route is known would reach no one and wait for the timeout.
+            if not pub.wait_matching(2.0):
+                log.warning("no subscriber matches %s yet; sending anyway", key)
+        return pub
+
+    def _write_row(self, record: Answered) -> None:
+        x, y, x_goal, y_goal = (float(v) for v in record.feature)
+        info = record.info
+        self.run.queries.append(
+            {
+                "env_step": info.get("env_step"),
+                "query_id": record.query_id,
+                "x": x,
+                "y": y,
+                "x_goal": x_goal,
+                "y_goal": y_goal,
+                "uncertainty": info.get("uncertainty"),
+                "threshold": info.get("threshold"),
+                "trigger_uncertainty": info.get("trigger_uncertainty"),
+                "demo_length": record.demo_length,
+                "worker_id": record.worker_id,
+                "attempts": record.attempts,
+                "latency_seconds": record.latency,
+            }
+        )
+
+    def _update_gauges(self) -> None:
+        d = self.dispatcher
+        self.metrics.remaining.set(d.remaining)
+        self.metrics.pending.set(len(d.pending))
+        self.metrics.queued.set(len(d.queue))
+        self.metrics.alive.set(len(d.workers))
+
+    # ----------------------------------------------------------------- the snapshot
+
+    def state(self) -> dict[str, Any]:
+        rule = None
+        if self.rule is not None:
+            rule = {
+                "used": self.rule.used,
+                "threshold": self.rule.threshold,
+                "features": [f.tolist() for f in self.rule.features],
+                "uncertainties": list(self.rule.uncertainties),
+            }
+        return {
+            "run": self.runtime.keys.run,
+            "task": self.config.task,
+            "method": self.config.method,
+            "episodes": self.episodes,
+            "learner_env_step": self.learner_step,
+            "rule": rule,
+            **self.dispatcher.snapshot(),
+            "updated_at": time.time(),
+        }
+
+    def _save(self, force: bool = False) -> None:
+        now = self.clock()
+        if force or (self._dirty and now - self._saved_at >= 1.0):
+            self.run.write_json(STATE_FILE, self.state())
+            self._dirty, self._saved_at = False, now
+
+    def _restore(self) -> bool:
+        path = self.run.path / STATE_FILE
+        if not path.is_file():
+            return False
+        state = self.run.read_json(STATE_FILE)
+        if (state.get("task"), state.get("method")) != (self.config.task, self.config.method):
+            raise ValueError(
+                f"{path} is from a {state.get('method')} run on {state.get('task')}, "
+                f"not {self.config.method} on {self.config.task}"
+            )
+        self.dispatcher.restore(state, self.clock())
+        self.episodes = int(state.get("episodes", 0))
+        self.learner_step = state.get("learner_env_step")
+        rule_state = state.get("rule")
+        if self.rule is not None and rule_state:
+            spent = len(self.dispatcher.pending) + len(self.dispatcher.answered)
+            self.rule.used = max(int(rule_state["used"]), spent)
+            self.rule.threshold = rule_state.get("threshold")
+            self.rule.features.extend(np.asarray(f, np.float32) for f in rule_state["features"])
+            self.rule.uncertainties.extend(float(u) for u in rule_state["uncertainties"])
+        log.info(
+            "restored %s: %d answered, %d pending",
+            path,
+            len(self.dispatcher.answered),
+            len(self.dispatcher.pending),
+        )
+        return True
+
+
+def run_broker(
+    options: ServiceOptions,
+    config: TrainConfig,
+    run_dir: Path,
+    request_timeout: float = 30.0,
+    *,
+    tick: float = 0.1,
+    record_grace: float = 5.0,
+) -> None:
+    """Run the query broker of ``options.run`` until SIGTERM or SIGINT."""
+    with ServiceRuntime(options, role="broker", ident="0") as runtime:
+        broker = Broker(runtime, config, run_dir, request_timeout, record_grace)
+        broker.start()
+        try:
+            broker.serve(tick)
+        finally:
+            broker.close()
