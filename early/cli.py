@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
@@ -21,6 +22,12 @@ app = typer.Typer(
 )
 console = Console(stderr=True)
 SAC_DEFAULTS = SACConfig()
+
+
+# How `early train` runs without --inline. The library cannot import the services
+# (early/ never imports services/), so the services' CLI registers the launcher here.
+DistributedRunner = Callable[[Any, Path, dict[str, Any], Callable[[Any], None]], dict[str, Any]]
+DISTRIBUTED_RUNNER: DistributedRunner | None = None
 
 
 def default_run_dir(task: str, method: str, seed: int) -> Path:
@@ -101,6 +108,10 @@ def train(
     eval_episodes: Annotated[int, typer.Option(help="Test episodes per evaluation.")] = 1000,
     demo_budget: Annotated[int, typer.Option(help="Most demos the run may ask for.")] = 60,
     r_query: Annotated[float | None, typer.Option(help="Query ratio; default: the task's.")] = None,
+    distinct_queries: Annotated[
+        bool,
+        typer.Option(help="Variant: a queried start leaves the history (never asked twice)."),
+    ] = False,
     autotune_entropy: Annotated[
         bool, typer.Option(help="Learn SAC's temperature.")
     ] = SAC_DEFAULTS.autotune_entropy,
@@ -111,6 +122,16 @@ def train(
         float | None, typer.Option(help="Entropy the tuned temperature aims for; default -2.")
     ] = None,
     random_steps: Annotated[int, typer.Option(help="Uniform random actions first.")] = 0,
+    actors: Annotated[int, typer.Option(help="Actor processes (distributed runs).")] = 2,
+    oracle_workers: Annotated[
+        int, typer.Option(help="RRT* demonstrator processes (distributed runs).")
+    ] = 1,
+    ray: Annotated[
+        bool, typer.Option("--ray", help="Actors and RRT* workers as Ray actors (local Ray).")
+    ] = False,
+    ray_address: Annotated[
+        str | None, typer.Option(help="An existing Ray cluster, HOST:PORT (implies --ray).")
+    ] = None,
     reward_scale: Annotated[
         float, typer.Option(help="Multiply rewards by this for learning.")
     ] = SAC_DEFAULTS.reward_scale,
@@ -135,6 +156,7 @@ def train(
         eval_episodes=eval_episodes,
         demo_budget=demo_budget,
         r_query=r_query,
+        distinct_queries=distinct_queries,
         random_steps=random_steps,
         sac=SACConfig(
             autotune_entropy=autotune_entropy,
@@ -147,11 +169,22 @@ def train(
         config.validate()
     except ValueError as error:
         _fail(str(error))
+    if actors < 1:
+        _fail(f"--actors must be at least 1, got {actors}")
     run_dir = run_dir or default_run_dir(task, method, seed)
-    # Until the distributed system lands, the embedded default runs inline too.
     console.print(f"run directory: [bold]{run_dir}[/bold]")
+    distributed = not inline and DISTRIBUTED_RUNNER is not None
     with TrainProgress() as progress:
-        summary = run_training(config, run_dir, progress)
+        if distributed:
+            options = {
+                "actors": actors,
+                "oracle_workers": oracle_workers,
+                "ray": ray or ray_address is not None,
+                "ray_address": ray_address,
+            }
+            summary = DISTRIBUTED_RUNNER(config, run_dir, options, progress)
+        else:
+            summary = run_training(config, run_dir, progress)
     console.print_json(json.dumps(summary))
 
 

@@ -36,9 +36,16 @@ class EarlyQuery:
     ``round(history * ratio)``; a roll-out strictly above it triggers a query for
     the most uncertain feature in the history (not necessarily its own), while
     fewer than ``budget`` demos were asked for. Then the oldest entry is dropped.
+
+    ``distinct=True`` is a variant, not the paper's rule: the queried entry leaves
+    the history instead of the oldest one, so one feature is never asked for twice
+    while it would otherwise stay the history's maximum (in the paper's rule it is
+    asked for again at every trigger until it ages out).
     """
 
-    def __init__(self, history: int = 20, ratio: float = 0.35, budget: int = 60):
+    def __init__(
+        self, history: int = 20, ratio: float = 0.35, budget: int = 60, distinct: bool = False
+    ):
         if history < 1:
             raise ValueError(f"history must be at least 1, got {history}")
         if not 0.0 <= ratio <= 1.0:
@@ -48,6 +55,7 @@ class EarlyQuery:
         self.history = history
         self.ratio = ratio
         self.budget = budget
+        self.distinct = distinct
         self.threshold_index = round(history * ratio)
         self.features: deque[np.ndarray] = deque()
         self.uncertainties: deque[float] = deque()
@@ -73,12 +81,15 @@ class EarlyQuery:
         ordered = sorted(self.uncertainties, reverse=True)
         self.threshold = ordered[self.threshold_index]
         decision = QueryDecision(None, self.threshold)
+        leaving = 0  # the oldest entry
         if uncertainty > self.threshold and self.used < self.budget:
             most = int(np.argmax(self.uncertainties))
             decision = QueryDecision(
                 self.features[most].copy(), self.threshold, self.uncertainties[most]
             )
             self.used += 1
-        self.features.popleft()
-        self.uncertainties.popleft()
+            if self.distinct:
+                leaving = most
+        del self.features[leaving]
+        del self.uncertainties[leaving]
         return decision

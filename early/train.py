@@ -45,6 +45,7 @@ class TrainConfig:
     demo_budget: int = 60
     history: int = 20
     r_query: float | None = None
+    distinct_queries: bool = False  # a variant of the rule: see EarlyQuery(distinct=True)
     buffer_capacity: int = 1_000_000
     random_steps: int = 0  # uniform random actions before the policy takes over
     sac: SACConfig = field(default_factory=SACConfig)
@@ -101,7 +102,12 @@ def make_query_rule(config: TrainConfig, task: Task) -> EarlyQuery | None:
     if config.method not in ("early",):
         return None
     ratio = task.r_query if config.r_query is None else config.r_query
-    return EarlyQuery(history=config.history, ratio=ratio, budget=config.demo_budget)
+    return EarlyQuery(
+        history=config.history,
+        ratio=ratio,
+        budget=config.demo_budget,
+        distinct=config.distinct_queries,
+    )
 
 
 def upfront_demo_starts(config: TrainConfig, task: Task) -> np.ndarray:

@@ -99,3 +99,14 @@ def test_rejects_bad_arguments():
 def test_ratio_zero_never_queries_because_nothing_beats_the_maximum():
     rule = EarlyQuery(history=2, ratio=0.0, budget=5)
     assert feed(rule, [1, 2, 3, 4, 5]) == [None] * 5
+
+
+def test_distinct_variant_removes_the_queried_entry_instead_of_the_oldest():
+    paper = EarlyQuery(history=4, ratio=0.5, budget=10)
+    distinct = EarlyQuery(history=4, ratio=0.5, budget=10, distinct=True)
+    for rule in (paper, distinct):
+        feed(rule, [1, 2, 3, 4, 5])  # both query feature 5
+    assert list(paper.uncertainties) == [2, 3, 4, 5]
+    assert list(distinct.uncertainties) == [1, 2, 3, 4]
+    np.testing.assert_array_equal(paper.observe(feature(4.5), 4.5), feature(5))
+    np.testing.assert_array_equal(distinct.observe(feature(4.5), 4.5), feature(4.5))
