@@ -141,10 +141,24 @@ class Learner:
         self, query_id: str, demo: Trajectory, source: str, meta: dict[str, Any] | None = None
     ) -> bool:
         """Store a demo durably, then learn from it; ``False`` if this id was stored already."""
-        fresh = self.store.add(query_id, demo, env_step=self.env_steps, source=source, meta=meta)
+        fresh = self.store_demo(query_id, demo, source, meta)
         if fresh:
-            self.replay.add_demo(demo)
+            self.learn_demo(demo)
         return fresh
+
+    def store_demo(
+        self, query_id: str, demo: Trajectory, source: str, meta: dict[str, Any] | None = None
+    ) -> bool:
+        """The durable half of :meth:`add_demo`; ``False`` if this id was stored already.
+
+        It touches only the demo store, so a service may call it from the thread that
+        receives demos (to ack them at once) while another thread trains.
+        """
+        return self.store.add(query_id, demo, env_step=self.env_steps, source=source, meta=meta)
+
+    def learn_demo(self, demo: Trajectory) -> None:
+        """The learning half of :meth:`add_demo`: the demo joins the demo buffer."""
+        self.replay.add_demo(demo)
 
     def update(self) -> Losses | None:
         """One SAC gradient step on a half-agent, half-demo batch, once a batch is there."""

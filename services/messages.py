@@ -141,6 +141,9 @@ class TransitionBatch(Message):
     rewards: np.ndarray = array("N")
     next_obs: np.ndarray = array("N", 4)
     terminated: np.ndarray = array("N")  # 1.0 where the episode ended (no bootstrap)
+    # The actor's total env steps after this batch, lost batches included: what credit
+    # counts in (0: unknown, the learner then counts what it received).
+    env_steps: int = 0
     sent_at: float = field(default_factory=now)
     version: int = SCHEMA_VERSION
 

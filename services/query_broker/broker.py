@@ -23,6 +23,7 @@ reissues its pending queries under their ids and never reuses an id or respends 
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import time
 from collections.abc import Callable
@@ -81,7 +82,8 @@ class BrokerMetrics:
         )
         self.pending = Gauge("early_queries_pending", "Queries not answered yet", registry=registry)
         self.queued = Gauge(
-            "early_queries_queued", "Pending queries waiting for a free demonstrator",
+            "early_queries_queued",
+            "Pending queries waiting for a free demonstrator",
             registry=registry,
         )
         self.alive = Gauge(
@@ -121,7 +123,8 @@ class Broker:
         self.task = load_task(config.task)
         self.rule: EarlyQuery | None = make_query_rule(config, self.task)
         asks = self.rule is not None or config.method in UPFRONT_METHODS
-        self.dispatcher = Dispatcher(config.demo_budget if asks else 0, request_timeout, record_grace)
+        budget = config.demo_budget if asks else 0
+        self.dispatcher = Dispatcher(budget, request_timeout, record_grace)
         self.run = RunDirectory(run_dir)
         self.metrics = BrokerMetrics(runtime.registry)
         self.events: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
@@ -170,14 +173,17 @@ class Broker:
             else:
                 try:
                     self.handle(kind, payload)
-                except Exception:  # one bad event must not stop the broker
-                    log.exception("broker failed on a %s event", kind)
+                except Exception:  # counted and logged like a bad message; the broker goes on
+                    kind_label = getattr(payload, "KIND", kind)
+                    self.runtime.rejected.reject(kind_label, "handler_error", exc_info=True)
             now = self.clock()
             self._publish(self.dispatcher.on_tick(now))
             for record in self.dispatcher.pop_records(now):
                 self._write_row(record)
             self._update_gauges()
             self._save()
+        for record in self.dispatcher.pop_records(math.inf):  # answered, demo not seen yet
+            self._write_row(record)
         self._save(force=True)
 
     def close(self) -> None:
@@ -211,6 +217,9 @@ class Broker:
                     self.dispatcher.busy_with(worker_id) or "nothing",
                 )
                 sends = self.dispatcher.on_worker_down(worker_id, now)
+                gone = self._requests.pop(worker_id, None)
+                if gone is not None:  # worker ids may be per process: do not collect them
+                    gone.close()
             self._save(force=True)
             self._publish(sends)
         elif kind == "status":
@@ -225,7 +234,10 @@ class Broker:
             return
         reason = invalid_start_reason(self.task, msg.phi)
         if reason is not None:  # a demonstrator could never answer it: keep it out of H
-            self.runtime.rejected.reject("episode", "bad_feature", reason, self.runtime.keys.episodes)
+            detail = f"{msg.actor_id}: {reason}"
+            self.runtime.rejected.reject(
+                "episode", "bad_feature", detail, self.runtime.keys.episodes
+            )
             return
         decision = self.rule.decide(msg.phi, msg.uncertainty)
         self._dirty = True

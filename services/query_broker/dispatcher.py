@@ -19,7 +19,7 @@ The policy:
   first) until a live worker is free.
 - A request is resent, same query id and ``attempt + 1``, when it times out or when its
   worker's liveliness token goes. A resend prefers a free worker that has not had the
-  query yet, and falls back to the one that has (then it is the only one there is).
+  query yet, and falls back to one that has (then it is the only one free).
 - On a timeout the old worker counts as free again: it may still answer (the ack settles
   the query whoever sends it), and one stuck worker must not hold a query forever.
 - The first ``DemoAck`` with ``stored=True`` answers a query; later acks (copies that
@@ -226,9 +226,7 @@ class Dispatcher:
 
     def on_tick(self, now: float) -> list[Send]:
         """Resend every request whose deadline has passed."""
-        expired = [
-            e for e in self.pending.values() if e.deadline is not None and e.deadline <= now
-        ]
+        expired = [e for e in self.pending.values() if e.deadline is not None and e.deadline <= now]
         for entry in sorted(expired, key=lambda e: e.issued, reverse=True):
             assert entry.worker is not None
             self._free(entry.worker, now)
@@ -236,7 +234,7 @@ class Dispatcher:
         return self._assign(now) if expired else []
 
     def pop_records(self, now: float) -> list[Answered]:
-        """Answered queries ready for ``queries.csv``: their demo seen, or waited for long enough."""
+        """Answered queries ready for ``queries.csv``: their demo seen, or waited for enough."""
         ready = []
         for record in self.answered.values():
             if record.recorded:
@@ -265,9 +263,7 @@ class Dispatcher:
                 break
             entry = self.pending[self.queue.popleft()]
             # Someone new first (a worker that timed out may be stuck), then the longest idle.
-            worker_id = min(
-                free, key=lambda w: (w in entry.tried, self.workers[w].idle_since, w)
-            )
+            worker_id = min(free, key=lambda w: (w in entry.tried, self.workers[w].idle_since, w))
             sends.append(self._send(entry, worker_id, now))
         return sends
 

@@ -1,0 +1,156 @@
+"""Flow control between actors and the learner, in the spirit of Reverb's rate limiters.
+
+The learner gives each actor a cumulative allowance of env steps,
+``Credit.grant``, counted as the actor counts its own steps. The learner's side
+of it is this bookkeeping, with no bus and no clock of its own::
+
+    flow = FlowControl(total_steps=100_000, window=1000, episode_steps=200)
+    flow.join("a1")
+    flow.grants(backlog=0)                           # {"a1": 1000}
+    count = flow.arrived("a1", seq=0, env_steps=57, steps=57)   # a batch came in
+    flow.consumed("a1", count)                       # ... and was trained on
+    flow.grants(backlog=0)                           # {"a1": 1057}
+
+Three rules bound a grant:
+
+1. lag: an actor may be at most ``window`` steps past its last batch the learner
+   has consumed (received and trained on at the update-to-data ratio);
+2. backpressure: no credit at all while the learner's backlog (steps received,
+   not yet trained on) exceeds ``window``;
+3. budget: the credit outstanding over all live actors never exceeds the steps
+   the run still needs, except that an actor may always finish the episode it is
+   in: batches are whole episodes, so an episode cut short by the budget would
+   never arrive and the run would wait for it for ever. The run so collects at
+   most about one episode per actor beyond its budget.
+
+Counting in the actor's own steps makes lost batches harmless: the next batch's
+``env_steps`` covers them. A batch lost while its actor waits for credit would
+leave nothing to cover it, so the actor's (reliable) episode summaries stand in
+for a batch that has not come ``loss_timeout`` seconds after its summary. An
+actor that leaves (its liveliness token goes) takes its outstanding credit off
+the books.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class Account:
+    """What the learner knows of one actor, in the actor's count of env steps."""
+
+    grant: int = 0  # cumulative steps the actor may take
+    known: int = 0  # the actor's count at its last batch that arrived
+    consumed: int = 0  # the actor's count at its last batch the learner trained on
+    last_seq: int = -1
+    pending: int = 0  # batches arrived and not yet trained on
+    reported: int = 0  # env steps of its latest episode summary
+    reported_seq: int = -1
+    reported_at: float = 0.0
+
+    @property
+    def outstanding(self) -> int:
+        return max(0, self.grant - self.known)
+
+
+class FlowControl:
+    """Per-actor credit from what the learner has received and consumed; see the module doc."""
+
+    def __init__(
+        self, total_steps: int, window: int, episode_steps: int, loss_timeout: float = 5.0
+    ):
+        if window < episode_steps:
+            # An actor granted less than an episode past what it sent may stop mid-episode
+            # with nothing sent, and the learner waits for it: a deadlock.
+            raise ValueError(f"window ({window}) must be at least an episode ({episode_steps})")
+        self.total_steps = total_steps
+        self.window = window
+        self.episode_steps = episode_steps
+        self.loss_timeout = loss_timeout
+        self.accounts: dict[str, Account] = {}
+        self.gone: set[str] = set()
+        self.received = 0  # steps arrived, from every actor, live or not
+        self.lost_batches = 0
+
+    # ------------------------------------------------------------------ what happens
+
+    def join(self, actor_id: str) -> bool:
+        """A live actor (seen by liveliness or a first batch); ``True`` if it is new."""
+        self.gone.discard(actor_id)
+        if actor_id in self.accounts:
+            return False
+        self.accounts[actor_id] = Account()
+        return True
+
+    def leave(self, actor_id: str) -> None:
+        """The actor is gone: its credit no longer holds back the budget."""
+        self.accounts.pop(actor_id, None)
+        self.gone.add(actor_id)
+
+    def arrived(self, actor_id: str, seq: int, env_steps: int, steps: int) -> int:
+        """A batch of ``steps`` came in; the actor's count at it (for :meth:`consumed`)."""
+        self.received += steps
+        if actor_id not in self.accounts and actor_id not in self.gone:
+            self.join(actor_id)  # discovered by its first batch
+        account = self.accounts.get(actor_id)
+        if account is None:  # a straggler from an actor that has left
+            return env_steps
+        if seq > account.last_seq + 1 and account.last_seq >= 0:
+            self.lost_batches += seq - account.last_seq - 1
+        account.last_seq = max(account.last_seq, seq)
+        # env_steps 0: a sender that does not count; then count what arrived.
+        count = env_steps if env_steps > 0 else account.known + steps
+        account.known = max(account.known, count)
+        account.pending += 1
+        return count
+
+    def consumed(self, actor_id: str, count: int) -> None:
+        """The learner has trained on the batch :meth:`arrived` returned ``count`` for."""
+        account = self.accounts.get(actor_id)
+        if account is not None:
+            account.consumed = max(account.consumed, count)
+            account.pending = max(0, account.pending - 1)
+
+    def reported(self, actor_id: str, episode: int, env_steps: int, now: float) -> None:
+        """An episode summary: the actor had taken ``env_steps`` when episode ``episode`` ended."""
+        account = self.accounts.get(actor_id)
+        if account is not None and env_steps > account.reported:
+            account.reported, account.reported_seq, account.reported_at = env_steps, episode, now
+
+    # ------------------------------------------------------------------ the rules
+
+    def grants(self, backlog: int, now: float = 0.0, hold: bool = False) -> dict[str, int]:
+        """Every live actor's grant after applying the rules; grants never shrink.
+
+        ``backlog`` is the learner's steps received and not yet trained on; ``hold``
+        grants nothing new (e.g. while demo-then-train waits for its demos).
+        """
+        self._write_off_lost_batches(now)
+        if not hold and backlog <= self.window and self.received < self.total_steps:
+            free = self.total_steps - self.received - self.outstanding
+            # The actor with the least credit in hand is served first.
+            for account in sorted(self.accounts.values(), key=lambda a: a.outstanding):
+                lag_limit = account.consumed + self.window
+                within_budget = account.grant + max(0, min(lag_limit - account.grant, free))
+                finish_episode = min(lag_limit, account.known + self.episode_steps)
+                grant = max(account.grant, within_budget, finish_episode)
+                free -= grant - account.grant
+                account.grant = grant
+        return {actor_id: account.grant for actor_id, account in self.accounts.items()}
+
+    @property
+    def outstanding(self) -> int:
+        """Steps granted to live actors that have not arrived (taken or not)."""
+        return sum(account.outstanding for account in self.accounts.values())
+
+    def _write_off_lost_batches(self, now: float) -> None:
+        for account in self.accounts.values():
+            overdue = now - account.reported_at >= self.loss_timeout
+            if account.reported > account.known and overdue:
+                if account.reported_seq > account.last_seq:
+                    self.lost_batches += account.reported_seq - account.last_seq
+                    account.last_seq = account.reported_seq
+                account.known = account.reported
+                if account.pending == 0:  # nothing else of it waits to be trained on
+                    account.consumed = max(account.consumed, account.reported)

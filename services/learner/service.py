@@ -1,0 +1,453 @@
+"""The learner service: :class:`early.learner.Learner` fed by actors and demonstrators over zenoh.
+
+It trains exactly as the inline loop does, one SAC update per env step (times
+``utd``) once the agent buffer holds a batch, only on episodes that arrive as
+:class:`TransitionBatch` es rather than one step at a time::
+
+    summary = run_learner(ServiceOptions(run="run-42", connect=["tcp/127.0.0.1:7447"]),
+                          TrainConfig(method="sac", steps=100_000), Path("runs/run-42"))
+
+Threads. zenoh's callbacks only put events on a queue; the replay buffer and SAC
+are touched by the main loop alone. Demos are the exception: the callback
+stores a demo durably (SQLite) and acks it at once, so an ack never waits for a
+long evaluation, and queues it for the main loop to learn from.
+
+The main loop, in the order the inline loop does things: take the next episode,
+train until the updates owed for it are done, then evaluate if an ``eval_every``
+mark was passed; stop once ``config.steps`` env steps have arrived and been
+trained on. Between chunks of updates it serves the bus: credit (see
+:mod:`services.learner.flow`), weights every ``publish_every`` updates and
+status a few times a second.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+
+from early.envs import load_task
+from early.learner import Learner
+from early.run_dir import RunDirectory
+from early.train import UPFRONT_METHODS, TrainConfig
+from early.trajectory import Trajectory
+from services.actor.episodes import batch_trajectory
+from services.bus import check_chunk, publisher, subscribe, watch_alive
+from services.learner.flow import FlowControl
+from services.learner.weights import sac_tensors
+from services.messages import (
+    Credit,
+    Demo,
+    DemoAck,
+    EpisodeSummary,
+    LearnerStatus,
+    TransitionBatch,
+    Weights,
+)
+from services.service import ServiceOptions, ServiceRuntime
+
+log = logging.getLogger(__name__)
+
+STATUS_EVERY = 0.25  # seconds between status messages
+CREDIT_EVERY = 0.5  # seconds between re-sends of every grant (they are cumulative)
+WEIGHTS_RETRY_EVERY = 1.0  # seconds between re-sends of weights to actors that have none
+TRAIN_SLICE = 0.05  # seconds of updates between two looks at the bus
+IDLE_WAIT = 0.05  # seconds to wait for an event when there is nothing to train on
+
+
+class LearnerMetrics:
+    """The learner's Prometheus metrics, on the service's own registry."""
+
+    def __init__(self, registry: CollectorRegistry):
+        def gauge(name: str, doc: str) -> Gauge:
+            return Gauge(name, doc, registry=registry)
+
+        def counter(name: str, doc: str) -> Counter:
+            return Counter(name, doc, registry=registry)
+
+        self.env_steps = counter("early_learner_env_steps", "Env steps received and learned from")
+        self.updates = counter("early_learner_updates", "SAC gradient updates")
+        self.agent_size = gauge("early_learner_replay_agent_size", "Agent buffer transitions")
+        self.demo_size = gauge("early_learner_replay_demo_size", "Demo buffer transitions")
+        self.demos = counter("early_learner_demos", "Demos in the replay (stored, then learned)")
+        self.duplicates = counter(
+            "early_learner_demos_duplicate", "Demos received again under a stored query id"
+        )
+        self.store_seconds = Histogram(
+            "early_learner_demo_store_seconds",
+            "Time to store a demo durably before acking it",
+            buckets=(0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0),
+            registry=registry,
+        )
+        self.weight_version = gauge("early_learner_weight_version", "Last published weights")
+        self.success_rate = gauge("early_learner_success_rate", "Last evaluation's success rate")
+        self.backlog = gauge("early_learner_update_backlog", "Updates owed for data received")
+        self.lost = counter(
+            "early_learner_transition_batches_lost", "Transition batches missing from seq gaps"
+        )
+        self.consumed = gauge(
+            "early_learner_consumed_steps",
+            "Env steps received and trained on (what credit follows)",
+        )
+        self.actors = gauge("early_learner_actors", "Live actors")
+        self.success_rate.set(math.nan)
+
+
+@dataclass
+class Arrival:
+    """A batch that has arrived and waits to be learned from."""
+
+    batch: TransitionBatch
+    count: int  # the actor's env steps at it, as flow control counts them
+
+
+class LearnerService:
+    """One run's learner: the bus around an :class:`early.learner.Learner`."""
+
+    def __init__(
+        self,
+        runtime: ServiceRuntime,
+        learner: Learner,
+        utd: float,
+        publish_every: int,
+        window: int,
+    ):
+        self.runtime = runtime
+        self.learner = learner
+        self.config = learner.config
+        self.utd = utd
+        self.publish_every = publish_every
+        self.metrics = LearnerMetrics(runtime.registry)
+        self.metrics.demos.inc(learner.demos_used)  # reloaded from the demo store
+        self.flow = FlowControl(self.config.steps, window, learner.task.max_steps)
+        self.events: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
+        self.arrived: deque[Arrival] = deque()
+        self.current: Arrival | None = None  # the batch being trained on
+        self.skipped = 0  # updates owed that could not run (no batch in the buffer)
+        self.version = -1
+        self.weights: Weights | None = None  # the last version published, for re-sends
+        self.published_at_update = 0
+        self.sent_grants: dict[str, int] = {}
+        self._next_status = self._next_credit = self._next_weights_retry = 0.0
+        self._demo_lock = threading.Lock()
+        self._closed = False
+
+        session, keys = runtime.session, runtime.keys
+        assert session is not None
+        self.weights_out = publisher(session, keys.weights, reliable=True)
+        self.status_out = publisher(session, keys.status, reliable=True)
+        self.acks_out = publisher(session, keys.demo_ack, reliable=True)
+        self.credit_out: dict[str, Any] = {}
+        rejected = runtime.rejected
+        self.subscriptions = [
+            subscribe(session, keys.transitions, TransitionBatch, self._on_batch, rejected),
+            subscribe(session, keys.episodes, EpisodeSummary, self._on_summary, rejected),
+            subscribe(session, keys.demo_answer, Demo, self._on_demo, rejected),
+            watch_alive(session, keys, self._on_alive, role="actor"),
+        ]
+
+    # ------------------------------------------------------------------ zenoh's threads
+
+    def _on_batch(self, batch: TransitionBatch) -> None:
+        # Checks the codec cannot make: ids must make keys, episodes fit the task.
+        try:
+            check_chunk("actor id", batch.actor_id)
+        except ValueError:
+            self.runtime.rejected.reject(batch.KIND, "bad_actor_id", batch.actor_id[:40])
+            return
+        if len(batch.rewards) > self.learner.task.max_steps:
+            self.runtime.rejected.reject(batch.KIND, "too_long", f"{len(batch.rewards)} steps")
+            return
+        self.events.put(("batch", batch))
+
+    def _on_summary(self, summary: EpisodeSummary) -> None:
+        self.events.put(("summary", (summary, time.monotonic())))
+
+    def _on_alive(self, role: str, ident: str, alive: bool) -> None:
+        self.events.put(("alive", (ident, alive)))
+
+    def _on_demo(self, demo: Demo) -> None:
+        """Store, then ack (every copy: an ack can be lost), then queue it for learning."""
+        trajectory = demo.trajectory
+        with self._demo_lock:
+            if self._closed:
+                return  # not stored, so not acked: the sender keeps it
+            start = time.perf_counter()
+            fresh = self.learner.store_demo(
+                demo.query_id, trajectory, source=demo.worker_id, meta=dict(demo.meta)
+            )
+            self.metrics.store_seconds.observe(time.perf_counter() - start)
+        self.acks_out.send(DemoAck(query_id=demo.query_id, stored=True, duplicate=not fresh))
+        if fresh:
+            log.info("demo %s from %s stored", demo.query_id, demo.worker_id)
+            self.events.put(("demo", trajectory))
+        else:
+            self.metrics.duplicates.inc()
+
+    # ------------------------------------------------------------------ the main loop
+
+    def run(self) -> dict[str, Any]:
+        self.publish_weights()  # version 0: actors start with it
+        status = "completed"
+        while True:
+            if self.runtime.stopping.is_set():
+                status = "interrupted"
+                break
+            self.handle_events(wait=0.0)
+            self.serve_bus()
+            if self.owed() > 0:
+                self.train(TRAIN_SLICE)
+                continue
+            self.finish_batch()
+            if self.learner.maybe_evaluate() is not None:
+                self.on_evaluated()
+            if self.learner.env_steps >= self.config.steps:
+                break
+            if self.arrived:
+                self.learn_from(self.arrived.popleft())
+            else:
+                self.handle_events(wait=IDLE_WAIT)
+        return self.finish(status)
+
+    def handle_events(self, wait: float) -> None:
+        """Everything the callbacks queued; wait up to ``wait`` seconds for the first."""
+        try:
+            event = self.events.get(timeout=wait) if wait > 0 else self.events.get_nowait()
+        except queue.Empty:
+            return
+        while True:
+            self.handle(*event)
+            try:
+                event = self.events.get_nowait()
+            except queue.Empty:
+                return
+
+    def handle(self, kind: str, item: Any) -> None:
+        if kind == "batch":
+            batch: TransitionBatch = item
+            lost = self.flow.lost_batches
+            count = self.flow.arrived(
+                batch.actor_id, batch.seq, batch.env_steps, len(batch.rewards)
+            )
+            self.metrics.lost.inc(self.flow.lost_batches - lost)
+            self.arrived.append(Arrival(batch, count))
+        elif kind == "summary":
+            summary, at = item
+            lost = self.flow.lost_batches
+            self.flow.reported(summary.actor_id, summary.episode, summary.env_steps, at)
+            self.metrics.lost.inc(self.flow.lost_batches - lost)
+        elif kind == "demo":
+            trajectory: Trajectory = item
+            self.learner.learn_demo(trajectory)
+            self.metrics.demos.inc()
+        elif kind == "alive":
+            ident, alive = item
+            if alive:
+                if self.flow.join(ident):
+                    log.info("actor %s joined", ident)
+                    self._next_weights_retry = 0.0  # it needs weights now
+            else:
+                log.info("actor %s left", ident)
+                self.flow.leave(ident)
+                self.sent_grants.pop(ident, None)
+                publisher_ = self.credit_out.pop(ident, None)
+                if publisher_ is not None:
+                    publisher_.close()
+
+    def learn_from(self, arrival: Arrival) -> None:
+        """The batch into the agent buffer: its steps count, its updates become owed."""
+        batch = arrival.batch
+        self.learner.add_transitions(
+            batch.obs, batch.actions, batch.rewards, batch.next_obs, batch.terminated
+        )
+        self.learner.end_episode(batch_trajectory(batch).success)
+        self.metrics.env_steps.inc(len(batch.rewards))
+        self.current = arrival
+
+    def finish_batch(self) -> None:
+        if self.current is not None:
+            self.flow.consumed(self.current.batch.actor_id, self.current.count)
+            self.current = None
+
+    def target_updates(self, env_steps: int) -> int:
+        """The updates the inline loop would have done after ``env_steps`` steps, times ``utd``.
+
+        Inline: one per step from the step at which the buffer first holds a batch.
+        """
+        eligible = max(0, env_steps - self.config.sac.batch_size + 1)
+        return math.floor(self.utd * eligible + 1e-9)
+
+    def owed(self) -> int:
+        done = self.learner.sac.updates + self.skipped
+        return self.target_updates(self.learner.env_steps) - done
+
+    def train(self, seconds: float) -> None:
+        """Updates owed, for at most ``seconds``; publish weights on every ``publish_every``."""
+        deadline = time.perf_counter() + seconds
+        before = self.learner.sac.updates
+        while self.owed() > 0:
+            if self.learner.update() is None:
+                self.skipped += 1  # a buffer smaller than a batch: owed, but impossible
+            if self.learner.sac.updates - self.published_at_update >= self.publish_every:
+                self.publish_weights()
+            if time.perf_counter() > deadline:
+                break
+        self.metrics.updates.inc(self.learner.sac.updates - before)
+
+    # ------------------------------------------------------------------ the bus
+
+    def backlog_steps(self) -> int:
+        """Env steps received and not yet trained on (queued, or in the current batch)."""
+        queued = sum(len(a.batch.rewards) for a in self.arrived)
+        current = len(self.current.batch.rewards) if self.current is not None else 0
+        return queued + current
+
+    def serve_bus(self) -> None:
+        now = time.monotonic()
+        queued = sum(len(a.batch.rewards) for a in self.arrived)
+        self.metrics.backlog.set(self.owed() + math.floor(self.utd * queued))
+        current = len(self.current.batch.rewards) if self.current is not None else 0
+        self.metrics.consumed.set(self.learner.env_steps - current)
+        self.metrics.agent_size.set(len(self.learner.replay.agent))
+        self.metrics.demo_size.set(len(self.learner.replay.demo))
+        self.metrics.actors.set(len(self.flow.accounts))
+        self.send_credit(now)
+        if now >= self._next_weights_retry:
+            self._next_weights_retry = now + WEIGHTS_RETRY_EVERY
+            # An actor that has sent nothing may have missed every weights message.
+            if any(a.last_seq < 0 for a in self.flow.accounts.values()):
+                self.publish_weights(republish=True)
+        if now >= self._next_status:
+            self.publish_status()
+
+    def send_credit(self, now: float) -> None:
+        hold = self.config.method in UPFRONT_METHODS and (
+            self.learner.demos_used < self.config.demo_budget
+        )
+        grants = self.flow.grants(self.backlog_steps(), now, hold=hold)
+        resend = now >= self._next_credit
+        if resend:
+            self._next_credit = now + CREDIT_EVERY
+        for actor_id, grant in grants.items():
+            if resend or self.sent_grants.get(actor_id) != grant:
+                self.sent_grants[actor_id] = grant
+                self.credit(actor_id).send(
+                    Credit(actor_id=actor_id, grant=grant, env_step=self.learner.env_steps)
+                )
+
+    def credit(self, actor_id: str) -> Any:
+        if actor_id not in self.credit_out:
+            session = self.runtime.session
+            assert session is not None
+            self.credit_out[actor_id] = publisher(
+                session, self.runtime.keys.credit(actor_id), reliable=True
+            )
+        return self.credit_out[actor_id]
+
+    def publish_weights(self, republish: bool = False) -> None:
+        """The current weights as the next version, or (``republish``) the last version again."""
+        if not republish or self.weights is None:
+            self.version += 1
+            self.published_at_update = self.learner.sac.updates
+            tensors = sac_tensors(self.learner.sac)
+            self.weights = Weights(policy_version=self.version, tensors=tensors)
+            self.metrics.weight_version.set(self.version)
+        self.weights_out.send(self.weights)
+
+    def publish_status(self, done: bool = False) -> None:
+        self._next_status = time.monotonic() + STATUS_EVERY
+        learner = self.learner
+        rate = learner.last_success_rate
+        elapsed = time.perf_counter() - learner.started
+        self.status_out.send(
+            LearnerStatus(
+                env_step=learner.env_steps,
+                total_steps=self.config.steps,
+                updates=learner.sac.updates,
+                success_rate=-1.0 if rate is None else rate,
+                demos_used=learner.demos_used,
+                demo_budget=self.config.demo_budget,
+                steps_per_second=learner.env_steps / max(elapsed, 1e-9),
+                done=done,
+            )
+        )
+
+    def on_evaluated(self) -> None:
+        rate = self.learner.last_success_rate
+        log.info(
+            "env step %d: success rate %.3f, %d updates, %d demos",
+            self.learner.env_steps,
+            rate,
+            self.learner.sac.updates,
+            self.learner.demos_used,
+        )
+        self.metrics.success_rate.set(math.nan if rate is None else rate)
+        self.publish_status()
+
+    def finish(self, status: str) -> dict[str, Any]:
+        """Stop taking demos, write the run's files, then tell everyone: final weights, done."""
+        with self._demo_lock:
+            self._closed = True
+        for subscription in self.subscriptions:
+            subscription.undeclare()
+        summary = self.learner.finish(status)
+        self.publish_weights()
+        self.publish_status(done=True)
+        log.info(
+            "run %s: %d env steps, %d updates, final success rate %s",
+            status,
+            summary["env_steps"],
+            summary["updates"],
+            summary["final_success_rate"],
+        )
+        return summary
+
+
+def check_learner_options(config: TrainConfig, utd: float, publish_every: int, window: int) -> None:
+    """``ValueError`` unless the options can work for ``config``'s task."""
+    if utd <= 0:
+        raise ValueError(f"utd must be positive, got {utd}")
+    if publish_every < 1:
+        raise ValueError(f"publish_every must be at least 1, got {publish_every}")
+    episode_steps = load_task(config.task).max_steps
+    if window < episode_steps:
+        # Batches are whole episodes: an actor stopped mid-episode for want of credit would
+        # send nothing, and the learner would wait for it for ever.
+        raise ValueError(f"window must be at least one episode ({episode_steps} steps)")
+
+
+def run_learner(
+    options: ServiceOptions,
+    config: TrainConfig,
+    run_dir: Path,
+    *,
+    utd: float = 1.0,
+    publish_every: int = 100,
+    window: int = 1000,
+) -> dict[str, Any]:
+    """Serve one run's learner until ``config.steps`` env steps are learned from; the summary.
+
+    ``utd`` is updates per env step; ``publish_every`` is updates between weights;
+    ``window`` is how many env steps an actor may run ahead of what was trained on.
+    """
+    check_learner_options(config, utd, publish_every, window)
+    with ServiceRuntime(options, role="learner", ident="0") as runtime:
+        learner = Learner(config, RunDirectory(run_dir), mode="distributed")
+        service = LearnerService(runtime, learner, utd, publish_every, window)
+        log.info(
+            "learner of run %s: %d steps, utd %g, window %d, metrics at %s",
+            options.run,
+            config.steps,
+            utd,
+            window,
+            runtime.metrics_url,
+        )
+        return service.run()

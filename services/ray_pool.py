@@ -1,0 +1,113 @@
+"""Actors and RRT* workers as Ray actors, restarted by Ray when they die.
+
+The launcher uses this with ``early train --ray`` (a local Ray instance) or
+``--ray-address HOST:PORT`` (an existing cluster, see deploy/ray-cluster.yaml)::
+
+    pool = RayPool(address=None)
+    pool.start("actor", "a0", options, config, seed=7)
+    pool.start("demonstrator", "rrt-0", options, config)
+    ...
+    pool.shutdown()
+
+Each Ray actor runs its service on a thread started in its constructor, so when
+Ray restarts a dead actor (``max_restarts=-1``) the service comes back by
+itself, under the same id, and rejoins the bus.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import threading
+from typing import Any
+
+import ray
+
+from early.train import TrainConfig
+from services.bus import free_port
+from services.service import ServiceOptions, setup_logging
+
+
+@ray.remote(max_restarts=-1, max_task_retries=-1, num_cpus=0.5, max_concurrency=4)
+class ServiceHost:
+    """One service process under Ray: an actor (role ``actor``) or an RRT* worker."""
+
+    def __init__(
+        self,
+        role: str,
+        ident: str,
+        options: dict[str, Any],
+        config: dict[str, Any],
+        extra: dict[str, Any],
+    ):
+        setup_logging()
+        os.environ.setdefault("EARLY_TORCH_THREADS", "1")
+        self.host = ray.util.get_node_ip_address()
+        self.port = free_port("0.0.0.0")
+        service_options = ServiceOptions(
+            **{**options, "metrics_port": self.port, "metrics_host": "0.0.0.0"}
+        )
+        train_config = TrainConfig.from_dict(config)
+        if role == "actor":
+            from services.actor.service import run_actor
+
+            target, kwargs = run_actor, {"actor_id": ident, **extra}
+        elif role == "demonstrator":
+            from services.oracle.rrt_worker import run_rrt_worker
+
+            target, kwargs = run_rrt_worker, {"worker_id": ident, **extra}
+        else:
+            raise ValueError(f"Ray hosts actors and demonstrators, not {role!r}")
+        self.thread = threading.Thread(
+            target=target, args=(service_options, train_config), kwargs=kwargs, daemon=True
+        )
+        self.thread.start()
+
+    def pid(self) -> int:
+        return os.getpid()
+
+    def metrics_url(self) -> str:
+        return f"http://{self.host}:{self.port}/metrics"
+
+    def running(self) -> bool:
+        return self.thread.is_alive()
+
+
+class RayPool:
+    """The Ray actors of one run."""
+
+    def __init__(self, address: str | None = None):
+        if not ray.is_initialized():
+            ray.init(
+                address=address,
+                include_dashboard=False,
+                log_to_driver=False,
+                configure_logging=False,
+                runtime_env={"env_vars": {"EARLY_TORCH_THREADS": "1"}},
+            )
+        self.handles: dict[str, Any] = {}
+
+    def start(
+        self, role: str, ident: str, options: ServiceOptions, config: TrainConfig, **extra: Any
+    ) -> Any:
+        handle = ServiceHost.options(name=None).remote(
+            role, ident, dataclasses.asdict(options), config.to_dict(), extra
+        )
+        self.handles[ident] = handle
+        return handle
+
+    def describe(self, timeout: float = 60.0) -> list[dict[str, Any]]:
+        """Each Ray actor's id, pid and metrics URL (waits until they are constructed)."""
+        idents = list(self.handles)
+        pids = ray.get([self.handles[i].pid.remote() for i in idents], timeout=timeout)
+        urls = ray.get([self.handles[i].metrics_url.remote() for i in idents], timeout=timeout)
+        return [
+            {"ident": i, "pid": p, "metrics_url": u}
+            for i, p, u in zip(idents, pids, urls, strict=True)
+        ]
+
+    def shutdown(self) -> None:
+        for handle in self.handles.values():
+            ray.kill(handle, no_restart=True)
+        self.handles.clear()
+        ray.shutdown()

@@ -1,0 +1,245 @@
+"""The actor service against a learner played by the test: credit, weights, what it sends.
+
+``python -m services.actor`` runs as a process, a client of a hub session opened
+here. The test publishes weights from fresh SACs and grants credit by hand, so it
+knows exactly what the actor may do, and checks what the actor did from its
+/metrics page and the batches and summaries it sent. Waits poll with generous
+deadlines: the machine is shared.
+
+    .venv/bin/python -m pytest tests/test_actor_service.py -q
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+import zenoh
+from prometheus_client import CollectorRegistry
+from prometheus_client.parser import text_string_to_metric_families
+
+from early.envs import NavEnv, load_task
+from early.sac import SAC
+from early.train import TrainConfig
+from early.uncertainty import trajectory_uncertainty
+from services.actor.episodes import batch_trajectory, uncertainty_seed
+from services.bus import (
+    BusConfig,
+    Keys,
+    RejectCounter,
+    free_port,
+    loopback_endpoint,
+    open_session,
+    publisher,
+    subscribe,
+)
+from services.learner.weights import sac_tensors
+from services.messages import Credit, EpisodeSummary, LearnerStatus, TransitionBatch, Weights
+
+ROOT = Path(__file__).resolve().parents[1]
+ACTOR, SEED = "a-test", 7
+START_TIMEOUT = 60.0  # seconds for a python process with torch to come up on a loaded machine
+
+
+class Inbox:
+    """Collects messages from a subscriber thread."""
+
+    def __init__(self) -> None:
+        self.items: list[Any] = []
+        self._lock = threading.Lock()
+
+    def __call__(self, item: Any) -> None:
+        with self._lock:
+            self.items.append(item)
+
+    def snapshot(self) -> list[Any]:
+        with self._lock:
+            return list(self.items)
+
+
+def scrape(port: int) -> dict[str, float]:
+    """The unlabelled samples of a /metrics page (all an actor has of its own)."""
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as page:
+        text = page.read().decode()
+    return {
+        s.name: s.value
+        for family in text_string_to_metric_families(text)
+        for s in family.samples
+        if not s.labels
+    }
+
+
+def poll(check: Callable[[], bool], timeout: float, what: str, every: float = 0.1) -> None:
+    deadline = time.monotonic() + timeout
+    while not check():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(every)
+
+
+class PlayedLearner:
+    """The test's side of the bus: weights and credit out; batches and summaries in."""
+
+    def __init__(self, hub: zenoh.Session, keys: Keys, actor_port: int):
+        self.actor_port = actor_port
+        rejected = RejectCounter("test", registry=CollectorRegistry())
+        self.batches, self.summaries = Inbox(), Inbox()
+        self.subscriptions = [
+            subscribe(hub, keys.transitions, TransitionBatch, self.batches, rejected),
+            subscribe(hub, keys.episodes, EpisodeSummary, self.summaries, rejected),
+        ]
+        self.weights_out = publisher(hub, keys.weights, reliable=True)
+        self.credit_out = publisher(hub, keys.credit(ACTOR), reliable=True)
+        self.status_out = publisher(hub, keys.status, reliable=True)
+        self.grant = 0
+        self.readings: list[tuple[float, int]] = []  # (actor env steps, grant then)
+
+    def give(self, grant: int) -> None:
+        self.grant = grant
+        self.credit_out.send(Credit(actor_id=ACTOR, grant=grant, env_step=0))
+
+    def actor_steps(self) -> float:
+        """The actor's env steps now; every reading is checked against the credit given."""
+        steps = scrape(self.actor_port).get("early_actor_env_steps_total", math.nan)
+        self.readings.append((steps, self.grant))
+        return steps
+
+    def wait_steps(self, steps: int, timeout: float = 30.0) -> None:
+        poll(lambda: self.actor_steps() == steps, timeout, f"{steps} actor steps")
+
+    def close(self) -> None:
+        for subscription in self.subscriptions:
+            subscription.undeclare()
+        for out in (self.weights_out, self.credit_out, self.status_out):
+            out.close()
+
+
+@pytest.fixture
+def setup(tmp_path: Path) -> Iterator[tuple[PlayedLearner, subprocess.Popen, Path]]:
+    endpoint = loopback_endpoint()
+    hub = open_session(BusConfig.hub(endpoint))
+    keys = Keys("actor-test")
+    config = TrainConfig(task="nav-1", method="sac", steps=10_000, seed=0, random_steps=0)
+    config_path = tmp_path / "train_config.json"
+    config_path.write_text(json.dumps(config.to_dict()))
+    port = free_port()
+    played = PlayedLearner(hub, keys, port)
+    log = tmp_path / "actor.log"
+    env = {**os.environ, "EARLY_TORCH_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    args = ["--run", keys.run, "--config", str(config_path), "--connect", endpoint]
+    args += ["--actor-id", ACTOR, "--seed", str(SEED), "--metrics-port", str(port)]
+    with log.open("wb") as out:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "services.actor", *args],
+            cwd=ROOT,
+            env=env,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
+    try:
+        yield played, process, log
+    finally:
+        if process.poll() is None:
+            process.send_signal(signal.SIGTERM)
+            try:
+                process.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+        played.close()
+        hub.close()
+
+
+def fresh_sac(seed: int) -> SAC:
+    torch.manual_seed(seed)
+    return SAC(4, 2, NavEnv(load_task("nav-1")).observation_space.high, TrainConfig().sac)
+
+
+def test_the_actor_stays_within_credit_and_reports_what_it_did(
+    setup: tuple[PlayedLearner, subprocess.Popen, Path],
+):
+    played, process, log = setup
+    sacs = {3: fresh_sac(1), 4: fresh_sac(2)}
+    weights = {v: Weights(policy_version=v, tensors=sac_tensors(s)) for v, s in sacs.items()}
+
+    # Its subscribers come up after its liveliness token, so resend until it acts on v3.
+    def started() -> bool:
+        played.weights_out.send(weights[3])
+        played.give(50)
+        try:
+            return scrape(played.actor_port).get("early_actor_policy_version") == 3
+        except OSError:  # its metrics server is not up yet
+            return False
+
+    try:
+        poll(started, START_TIMEOUT, "the actor to take weights v3", every=0.3)
+    except AssertionError:
+        pytest.fail(f"the actor did not start; its log:\n{log.read_text()[-3000:]}")
+
+    played.wait_steps(50)
+    time.sleep(1.0)  # out of credit, it must stay put
+    assert played.actor_steps() == 50
+    assert scrape(played.actor_port)["early_actor_waiting_for_credit_seconds_total"] > 0.5
+
+    played.give(600)  # more credit: it resumes, and stops again at the new grant
+    played.wait_steps(600)
+    played.weights_out.send(weights[4])  # swapped in at its next episode
+    played.give(1200)
+    played.wait_steps(1200)
+    poll(
+        lambda: any(b.policy_version == 4 for b in played.batches.snapshot()),
+        10.0,
+        "a batch acted with weights v4",
+    )
+    time.sleep(0.5)  # let the last batch and summary land
+    assert all(steps <= grant for steps, grant in played.readings), played.readings
+
+    batches, summaries = played.batches.snapshot(), played.summaries.snapshot()
+    assert [b.seq for b in batches] == list(range(len(batches)))
+    versions = [b.policy_version for b in batches]
+    assert versions == sorted(versions) and set(versions) == {3, 4}
+    # env_steps counts every step up to the end of the batch, and never passes the credit.
+    assert [b.env_steps for b in batches] == np.cumsum([len(b.rewards) for b in batches]).tolist()
+    assert batches[-1].env_steps <= 1200
+    assert [s.episode for s in summaries] == [b.seq for b in batches]
+
+    for batch, summary in zip(batches, summaries, strict=True):
+        trajectory = batch_trajectory(batch)
+        np.testing.assert_array_equal(summary.phi, trajectory.initial_state)
+        assert summary.policy_version == batch.policy_version
+        assert (summary.length, summary.env_steps) == (trajectory.length, batch.env_steps)
+        assert summary.success == trajectory.success
+        sac = sacs[batch.policy_version]
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(uncertainty_seed(SEED, summary.episode))
+            expected = trajectory_uncertainty(
+                trajectory, sac.critic, sac.actor, sac.config.gamma, sac.config.reward_scale
+            )
+        assert summary.uncertainty == pytest.approx(expected, rel=1e-5, abs=1e-6)
+
+    # A done status ends it, cleanly.
+    played.status_out.send(
+        LearnerStatus(
+            env_step=1200,
+            total_steps=1200,
+            updates=0,
+            success_rate=0.0,
+            demos_used=0,
+            demo_budget=0,
+            steps_per_second=0.0,
+            done=True,
+        )
+    )
+    assert process.wait(timeout=30) == 0, log.read_text()[-3000:]

@@ -1,0 +1,386 @@
+"""The learner service: flow control alone, then a real run with two actors, demos and faults.
+
+The first tests drive the pure :class:`FlowControl`. The rest share one short run:
+``python -m services.learner`` and two ``python -m services.actor`` as processes,
+all clients of a hub session opened here. While it runs the test sends a real
+RRT* demo (twice), malformed transitions, and SIGKILLs an actor; then it checks
+the run directory. Waits poll with generous deadlines: the machine is shared.
+
+    .venv/bin/python -m pytest tests/test_learner_service.py -q
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+from prometheus_client import CollectorRegistry
+from prometheus_client.parser import text_string_to_metric_families
+
+from early.demo_store import DemoStore
+from early.envs import load_task
+from early.oracle import RRTStarOracle
+from early.run_dir import read_csv
+from early.train import TrainConfig
+from services.bus import (
+    BusConfig,
+    Keys,
+    RejectCounter,
+    ReliableSender,
+    free_port,
+    loopback_endpoint,
+    open_session,
+    publisher,
+    subscribe,
+)
+from services.learner.flow import FlowControl
+from services.messages import Demo, LearnerStatus, TransitionBatch, encode
+
+ROOT = Path(__file__).resolve().parents[1]
+STEPS, EVAL_EVERY, BATCH, WINDOW = 1500, 500, 128, 400
+RUN_TIMEOUT = 150.0  # seconds for the whole run on a loaded two-core machine
+
+
+# --------------------------------------------------------------------------- flow control
+
+
+def test_an_actor_never_gets_more_than_the_window_past_what_was_trained_on():
+    flow = FlowControl(total_steps=100_000, window=300, episode_steps=200)
+    flow.join("a")
+    assert flow.grants(backlog=0) == {"a": 300}
+    count = flow.arrived("a", seq=0, env_steps=120, steps=120)
+    assert flow.grants(backlog=120) == {"a": 300}  # arrived, not trained on: no more
+    flow.consumed("a", count)
+    assert flow.grants(backlog=0) == {"a": 420}
+    flow.arrived("a", seq=1, env_steps=420, steps=300)
+    assert flow.grants(backlog=301) == {"a": 420}  # the backlog is over the window
+
+
+def test_lost_batches_are_counted_and_do_not_shrink_the_window():
+    flow = FlowControl(total_steps=100_000, window=300, episode_steps=200)
+    flow.join("a")
+    flow.grants(backlog=0)
+    flow.consumed("a", flow.arrived("a", seq=0, env_steps=100, steps=100))
+    # seq 1 (100 steps) is lost; seq 2 says the actor is at 250
+    flow.consumed("a", flow.arrived("a", seq=2, env_steps=250, steps=50))
+    assert flow.lost_batches == 1
+    assert flow.grants(backlog=0) == {"a": 550}
+
+
+def test_a_lost_last_batch_is_written_off_from_its_summary():
+    flow = FlowControl(total_steps=100_000, window=300, episode_steps=200, loss_timeout=1.0)
+    flow.join("a")
+    flow.grants(backlog=0)
+    flow.reported("a", episode=0, env_steps=200, now=10.0)  # its batch never comes
+    assert flow.grants(backlog=0, now=10.5) == {"a": 300}
+    assert flow.grants(backlog=0, now=11.0) == {"a": 500}
+    assert flow.lost_batches == 1
+
+
+def test_the_budget_is_shared_and_an_actor_may_always_finish_its_episode():
+    flow = FlowControl(total_steps=500, window=400, episode_steps=200)
+    for actor in "ab":
+        flow.join(actor)
+    # a takes 400 of the 500, b the other 100, then an episode's worth to finish one
+    assert flow.grants(backlog=0) == {"a": 400, "b": 200}
+    flow.consumed("a", flow.arrived("a", seq=0, env_steps=380, steps=380))
+    # budget overspent: a gets no more than the one episode it may be in
+    assert flow.grants(backlog=0) == {"a": 580, "b": 200}
+    flow.leave("b")  # b's credit goes back to the pool
+    assert flow.outstanding == 200
+
+
+def test_a_window_shorter_than_an_episode_is_refused():
+    with pytest.raises(ValueError, match="episode"):
+        FlowControl(total_steps=1000, window=100, episode_steps=200)
+
+
+# --------------------------------------------------------------------------- the service
+
+
+class Inbox:
+    """Collects messages from a subscriber thread; ``wait(pred)`` for one that matches."""
+
+    def __init__(self) -> None:
+        self.items: list[Any] = []
+        self._cond = threading.Condition()
+
+    def __call__(self, item: Any) -> None:
+        with self._cond:
+            self.items.append(item)
+            self._cond.notify_all()
+
+    def wait(self, pred: Callable[[Any], bool], timeout: float) -> Any:
+        with self._cond:
+            found: list[Any] = []
+
+            def seen() -> bool:
+                found[:] = [m for m in self.items if pred(m)]
+                return bool(found)
+
+            assert self._cond.wait_for(seen, timeout), "no such message in time"
+            return found[0]
+
+
+@dataclass
+class Service:
+    name: str
+    process: subprocess.Popen
+    log: Path
+    metrics_port: int
+
+    def tail(self) -> str:
+        return self.log.read_text()[-3000:] if self.log.exists() else ""
+
+
+@dataclass
+class Cluster:
+    hub: zenoh.Session
+    keys: Keys
+    config: TrainConfig
+    run_dir: Path
+    services: dict[str, Service]
+    statuses: Inbox
+    rejected: RejectCounter
+    killed: list[str] = field(default_factory=list)
+
+    def wait_done(self) -> LearnerStatus:
+        learner = self.services["learner"]
+        try:
+            done = self.statuses.wait(lambda s: s.done, RUN_TIMEOUT)
+        except AssertionError:
+            pytest.fail(f"no done status; learner log:\n{learner.tail()}")
+        assert learner.process.wait(timeout=60) == 0, learner.tail()
+        return done
+
+
+def scrape(port: int) -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:
+    """Every sample of a /metrics page, keyed by name and sorted labels."""
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as page:
+        text = page.read().decode()
+    return {
+        (s.name, tuple(sorted(s.labels.items()))): s.value
+        for family in text_string_to_metric_families(text)
+        for s in family.samples
+    }
+
+
+def metric(port: int, name: str, **labels: str) -> float:
+    return scrape(port).get((name, tuple(sorted(labels.items()))), math.nan)
+
+
+def poll(check: Callable[[], bool], timeout: float, what: str, every: float = 0.2) -> None:
+    deadline = time.monotonic() + timeout
+    while not check():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(every)
+
+
+def spawn(module: str, args: list[str], log: Path, tmp: Path) -> subprocess.Popen:
+    env = {
+        **os.environ,
+        "EARLY_TORCH_THREADS": "1",
+        "XDG_CACHE_HOME": str(tmp / "cache"),
+        "PYTHONUNBUFFERED": "1",
+    }
+    with log.open("wb") as out:
+        return subprocess.Popen(
+            [sys.executable, "-m", module, *args],
+            cwd=ROOT,
+            env=env,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
+
+
+def stop(process: subprocess.Popen) -> None:
+    if process.poll() is None:
+        process.send_signal(signal.SIGTERM)
+        try:
+            process.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cluster]:
+    tmp = tmp_path_factory.mktemp("learner")
+    endpoint = loopback_endpoint()
+    hub = open_session(BusConfig.hub(endpoint))
+    keys = Keys("learner-test")
+    rejected = RejectCounter("test", registry=CollectorRegistry())
+    statuses = Inbox()
+    status_sub = subscribe(hub, keys.status, LearnerStatus, statuses, rejected)
+    config = TrainConfig(
+        task="nav-1",
+        method="sac",
+        steps=STEPS,
+        eval_every=EVAL_EVERY,
+        eval_episodes=20,
+        seed=0,
+        random_steps=300,
+    )
+    config_path = tmp / "train_config.json"
+    config_path.write_text(json.dumps(config.to_dict()))
+    run_dir = tmp / "run"
+    common = ["--run", keys.run, "--config", str(config_path), "--connect", endpoint]
+    services: dict[str, Service] = {}
+
+    def start(name: str, module: str, *args: str) -> None:
+        port = free_port()
+        log = tmp / f"{name}.log"
+        process = spawn(module, [*common, "--metrics-port", str(port), *args], log, tmp)
+        services[name] = Service(name, process, log, port)
+
+    try:
+        start("learner", "services.learner", "--run-dir", str(run_dir), "--window", str(WINDOW))
+        for actor in ("a0", "a1"):
+            start(actor, "services.actor", "--actor-id", actor)
+        yield Cluster(hub, keys, config, run_dir, services, statuses, rejected)
+    finally:
+        for service in services.values():
+            stop(service.process)
+        status_sub.undeclare()
+        hub.close()
+
+
+def running(cluster: Cluster) -> LearnerStatus:
+    """The learner's first status: it is up and training (and not done yet)."""
+    learner = cluster.services["learner"]
+    try:
+        status = cluster.statuses.wait(lambda s: True, 60.0)
+    except AssertionError:
+        pytest.fail(f"the learner sent no status; its log:\n{learner.tail()}")
+    assert not any(s.done for s in cluster.statuses.items), "the run ended too soon to test"
+    return status
+
+
+def test_a_demo_is_stored_before_its_ack_and_learned_once(cluster: Cluster):
+    running(cluster)
+    task = load_task(cluster.config.task)
+    start = task.sample_initial_states(np.random.default_rng(5), 1)[0]
+    trajectory = RRTStarOracle(task, cluster.config.oracle).demonstrate(start)
+    sender = ReliableSender(
+        cluster.hub, cluster.keys.demo_answer, cluster.keys.demo_ack, cluster.rejected, 2.0, 10
+    )
+    try:
+        demo = Demo.from_trajectory("q-test-1", "rrt-test", trajectory, {"planner": "rrt*"})
+        first = sender.send(demo)
+        assert first.ack.stored and not first.ack.duplicate
+        again = sender.send(demo)
+        assert again.ack.stored and again.ack.duplicate
+    finally:
+        sender.close()
+    # Stored before the ack: the file already holds it, exactly once.
+    store = DemoStore(cluster.run_dir / "demos.sqlite")
+    try:
+        assert [d.query_id for d in store.load()] == ["q-test-1"]
+        assert store.load()[0].trajectory.length == trajectory.length
+    finally:
+        store.close()
+    cluster.statuses.wait(lambda s: s.demos_used == 1, 30.0)
+    port = cluster.services["learner"].metrics_port
+    assert metric(port, "early_learner_demos_total") == 1
+    assert metric(port, "early_learner_demos_duplicate_total") == 1
+    assert metric(port, "early_learner_demo_store_seconds_count") == 2  # both copies
+    poll(
+        lambda: metric(port, "early_learner_replay_demo_size") == trajectory.length,
+        10.0,
+        "the demo in the demo buffer",
+    )
+
+
+def nan_batch() -> bytes:
+    """A well-formed transitions message whose rewards are NaN (encode refuses to make one)."""
+    batch = TransitionBatch(
+        actor_id="intruder",
+        seq=0,
+        policy_version=0,
+        obs=np.ones((3, 4), np.float32),
+        actions=np.zeros((3, 2), np.float32),
+        rewards=np.zeros(3, np.float32),
+        next_obs=np.ones((3, 4), np.float32),
+        terminated=np.zeros(3, np.float32),
+    )
+    wire = msgpack.unpackb(encode(batch))
+    wire["rewards"]["data"] = np.full(3, np.nan, np.float32).tobytes()
+    return msgpack.packb(wire, use_bin_type=True)
+
+
+def test_malformed_transitions_are_counted_and_dropped(cluster: Cluster):
+    running(cluster)
+    out = publisher(cluster.hub, cluster.keys.transitions, reliable=True)
+    try:
+        out.put(b"\xc1 not msgpack at all")
+        out.put(nan_batch())
+    finally:
+        out.close()
+    port = cluster.services["learner"].metrics_port
+    labels = {"service": "learner", "kind": "transitions"}
+
+    def counted() -> bool:
+        return (
+            metric(port, "early_rejected_messages_total", reason="not_msgpack", **labels) == 1
+            and metric(port, "early_rejected_messages_total", reason="not_finite", **labels) == 1
+        )
+
+    poll(counted, 15.0, "the rejected-messages counter")
+
+
+def test_actors_stay_within_the_window_of_what_the_learner_trained_on(cluster: Cluster):
+    running(cluster)
+    learner, actor = cluster.services["learner"].metrics_port, cluster.services["a0"].metrics_port
+    for _ in range(10):
+        # The actor first: what the learner has consumed only grows, so this order is safe.
+        steps = metric(actor, "early_actor_env_steps_total")
+        consumed = metric(learner, "early_learner_consumed_steps")
+        assert steps <= consumed + WINDOW, (steps, consumed)
+        time.sleep(0.2)
+
+
+def test_the_run_survives_a_killed_actor(cluster: Cluster):
+    status = cluster.statuses.wait(lambda s: s.env_step >= 400 or s.done, RUN_TIMEOUT)
+    assert not status.done, "the run ended before an actor could be killed"
+    victim = cluster.services["a1"].process
+    victim.send_signal(signal.SIGKILL)
+    victim.wait(timeout=10)
+    cluster.killed.append("a1")
+    cluster.wait_done()
+    survivor = cluster.services["a0"]
+    assert survivor.process.wait(timeout=30) == 0, survivor.tail()  # it exits on done
+
+
+def test_the_run_directory_holds_every_file(cluster: Cluster):
+    done = cluster.wait_done()
+    run = cluster.run_dir
+    for name in ("config.json", "metrics.csv", "summary.json", "policy.pt", "demos.sqlite"):
+        assert (run / name).is_file(), name
+    assert json.loads((run / "config.json").read_text())["mode"] == "distributed"
+    summary = json.loads((run / "summary.json").read_text())
+    assert STEPS <= summary["env_steps"] <= STEPS + 2 * load_task("nav-1").max_steps
+    # The inline count: one update per env step from the step the buffer first holds a batch.
+    assert summary["updates"] == summary["env_steps"] - BATCH + 1
+    assert summary["status"] == "completed" and summary["mode"] == "distributed"
+    assert summary["demos_used"] == done.demos_used
+    rows = read_csv(run / "metrics.csv")
+    marks = [int(r["env_step"]) for r in rows]
+    assert len(marks) == STEPS // EVAL_EVERY and marks == sorted(marks)
+    for i, mark in enumerate(marks, start=1):
+        assert i * EVAL_EVERY <= mark < i * EVAL_EVERY + load_task("nav-1").max_steps
+    assert done.env_step == summary["env_steps"] and done.updates == summary["updates"]

@@ -1,0 +1,250 @@
+"""The RRT* demonstrator worker as a process: requests in, planned demos out until acked.
+
+One ``python -m services.oracle`` process serves the whole module, a client of a hub
+session opened here; a responder plays the learner with a real :class:`DemoStore`
+and can hold back the ack of a first copy. The process and sessions are closed by
+their fixtures::
+
+    .venv/bin/python -m pytest tests/test_oracle_worker.py -q
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from prometheus_client import CollectorRegistry
+from prometheus_client.parser import text_string_to_metric_families
+
+from early.demo_store import DemoStore
+from early.envs import Task, load_task
+from early.train import TrainConfig
+from early.trajectory import replay
+from services.bus import (
+    BusConfig,
+    Keys,
+    Publisher,
+    RejectCounter,
+    free_port,
+    loopback_endpoint,
+    open_session,
+    publisher,
+    subscribe,
+    watch_alive,
+)
+from services.messages import Demo, DemoAck, DemoRequest
+
+ROOT = Path(__file__).resolve().parents[1]
+WORKER = "rrt-test"
+keys = Keys("oracle-test")
+
+
+class Learner:
+    """Stores then acks every demo copy, except the first copy of ids in ``hold_first``."""
+
+    def __init__(self, session: zenoh.Session, store: DemoStore):
+        self.store = store
+        self.hold_first: set[str] = set()
+        self.copies: list[Demo] = []
+        self.cond = threading.Condition()
+        rejected = RejectCounter("test-learner", registry=CollectorRegistry())
+        self.acks = publisher(session, keys.demo_ack, reliable=True)
+        self.sub = subscribe(session, keys.demo_answer, Demo, self.on_demo, rejected)
+
+    def on_demo(self, demo: Demo) -> None:
+        with self.cond:
+            held = demo.query_id in self.hold_first
+            self.hold_first.discard(demo.query_id)
+            if not held:  # a held copy is as if lost: the worker must send it again
+                added = self.store.add(demo.query_id, demo.trajectory, 0, demo.worker_id, demo.meta)
+            self.copies.append(demo)  # once stored: a test that sees the copy sees the store
+            self.cond.notify_all()
+        if not held:
+            self.acks.send(DemoAck(query_id=demo.query_id, stored=True, duplicate=not added))
+
+    def wait_copies(self, query_id: str, n: int, timeout: float = 30.0) -> list[Demo]:
+        def mine() -> list[Demo]:
+            return [c for c in self.copies if c.query_id == query_id]
+
+        with self.cond:
+            assert self.cond.wait_for(lambda: len(mine()) >= n, timeout), self.copies
+            return mine()
+
+
+@dataclass
+class Worker:
+    proc: subprocess.Popen[bytes]
+    log: Path
+    metrics_port: int
+    requests: Publisher
+    learner: Learner
+    task: Task
+
+    def request(self, query_id: str, feature: np.ndarray, attempt: int = 1) -> None:
+        now = time.time()
+        self.requests.send(
+            DemoRequest(
+                query_id=query_id,
+                feature=feature,
+                attempt=attempt,
+                issued_at=now,
+                deadline=now + 60,
+                env_step=0,
+            )
+        )
+
+    def metrics(self) -> dict[str, float]:
+        url = f"http://127.0.0.1:{self.metrics_port}/metrics"
+        text = urllib.request.urlopen(url, timeout=5).read().decode()
+        values = {}
+        for family in text_string_to_metric_families(text):
+            for s in family.samples:
+                labels = ",".join(f'{k}="{v}"' for k, v in sorted(s.labels.items()))
+                values[f"{s.name}{{{labels}}}" if labels else s.name] = s.value
+        return values
+
+
+def start_worker(*args: str, log: Path) -> subprocess.Popen[bytes]:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    with log.open("wb") as out:
+        return subprocess.Popen(
+            [sys.executable, "-m", "services.oracle", *args],
+            cwd=ROOT,
+            stdout=out,
+            stderr=out,
+            env=env,
+        )
+
+
+@pytest.fixture(scope="module")
+def worker(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Worker]:
+    tmp = tmp_path_factory.mktemp("oracle")
+    endpoint = loopback_endpoint()
+    hub = open_session(BusConfig.hub(endpoint))
+    config = tmp / "config.json"
+    config.write_text(json.dumps(TrainConfig(task="nav-2", seed=3).to_dict()))
+    store = DemoStore(tmp / "demos.sqlite")
+    learner = Learner(hub, store)
+    ready = threading.Event()
+    watcher = watch_alive(
+        hub,
+        keys,
+        lambda _r, ident, alive: ready.set() if ident == WORKER and alive else None,
+        role="demonstrator",
+    )
+    port = free_port()
+    log = tmp / "worker.log"
+    proc = start_worker(
+        *("--kind", "rrt", "--run", keys.run, "--config", str(config)),
+        *("--worker-id", WORKER, "--connect", endpoint, "--metrics-port", str(port)),
+        log=log,
+    )
+    requests = publisher(hub, keys.demo_request(WORKER), reliable=True)
+    try:
+        assert ready.wait(60), log.read_text()
+        assert requests.wait_matching(10), log.read_text()
+        yield Worker(proc, log, port, requests, learner, load_task("nav-2"))
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        try:
+            code = proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            code = proc.wait()
+        watcher.undeclare()
+        requests.close()
+        learner.sub.undeclare()
+        store.close()
+        hub.close()
+    assert code == 0, log.read_text()  # a clean stop on SIGTERM
+
+
+def starts(task: Task, n: int, seed: int) -> np.ndarray:
+    return task.sample_initial_states(np.random.default_rng(seed), n)
+
+
+def test_a_request_is_answered_by_a_demo_from_exactly_the_queried_state(worker: Worker):
+    feature = starts(worker.task, 1, seed=11)[0]
+    worker.request("w0001", feature)
+    [demo] = worker.learner.wait_copies("w0001", 1)
+    assert demo.worker_id == WORKER
+    np.testing.assert_array_equal(demo.observations[0], feature)  # bit for bit, not close
+    trajectory = demo.trajectory
+    assert trajectory.success and trajectory.terminated
+    again = replay(worker.task, feature, demo.actions)  # the env's own dynamics agree
+    np.testing.assert_array_equal(again.observations, demo.observations)
+    assert again.success
+    assert float(demo.meta["planning_seconds"]) > 0 and demo.meta["request_attempt"] == 1
+    assert "w0001" in worker.learner.store
+
+
+def test_a_demo_is_resent_until_acked_and_stored_once(worker: Worker):
+    worker.learner.hold_first.add("w0002")
+    worker.request("w0002", starts(worker.task, 1, seed=12)[0])
+    first, second = worker.learner.wait_copies("w0002", 2, timeout=30)  # ack timeout 2 s
+    np.testing.assert_array_equal(first.observations, second.observations)
+    assert [d.query_id for d in worker.learner.store.load()].count("w0002") == 1
+
+
+def test_a_repeated_request_is_answered_again_from_the_cache(worker: Worker):
+    feature = starts(worker.task, 1, seed=13)[0]
+    worker.request("w0003", feature)
+    [first] = worker.learner.wait_copies("w0003", 1)
+    planned = worker.metrics()["early_oracle_planning_seconds_count"]
+    worker.request("w0003", feature, attempt=2)  # a broker resend that crossed the ack
+    _, again = worker.learner.wait_copies("w0003", 2)
+    np.testing.assert_array_equal(again.actions, first.actions)
+    metrics = worker.metrics()
+    assert metrics["early_oracle_planning_seconds_count"] == planned  # not planned twice
+    assert metrics["early_oracle_cached_answers_total"] >= 1
+
+
+def test_a_malformed_request_is_counted_and_the_worker_keeps_serving(worker: Worker):
+    before = worker.metrics()
+    worker.requests.put(b"\xc1 not a request")
+    label = (
+        'early_rejected_messages_total{kind="demo_request",reason="not_msgpack",service="oracle"}'
+    )
+    deadline = time.monotonic() + 30
+    while worker.metrics().get(label, 0) < before.get(label, 0) + 1:
+        assert time.monotonic() < deadline, worker.log.read_text()
+        time.sleep(0.05)
+    worker.request("w0004", starts(worker.task, 1, seed=14)[0])
+    [demo] = worker.learner.wait_copies("w0004", 1)
+    assert demo.trajectory.success and worker.proc.poll() is None
+    # Every valid request of the module gets one acked delivery; the count catches up once
+    # the worker has its last ack.
+    while True:
+        metrics = worker.metrics()
+        if metrics["early_oracle_demos_sent_total"] == metrics["early_oracle_requests_total"]:
+            break
+        assert time.monotonic() < deadline, metrics
+        time.sleep(0.05)
+    assert metrics["early_oracle_failures_total"] == 0
+
+
+@pytest.mark.parametrize("kind", ["human"])  # any other kind takes the same path
+def test_a_kind_other_than_rrt_is_refused_with_a_clear_error(kind: str):
+    args = ["--kind", kind, "--run", "r", "--connect", "tcp/127.0.0.1:9"]
+    result = subprocess.run(
+        [sys.executable, "-m", "services.oracle", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode != 0
+    assert "--kind" in result.stderr and repr(kind) in result.stderr and "rrt" in result.stderr
