@@ -1,11 +1,11 @@
-# Prometheus for EARLY runs. Every embedded run writes <run dir>/prometheus_targets.json
-# (one target per service, labelled with its role and name), so Prometheus finds the
-# services of every run under runs/ without further configuration:
+# Prometheus for EARLY runs. While an embedded run runs, its services are listed (one
+# target per service, labelled with run, role and name) in runs/.prometheus/<run>.json,
+# beside the run directories, so Prometheus finds every run without more configuration:
 #   prometheus --config.file=deploy/prometheus.yml --storage.tsdb.path=/tmp/early-prom
 global:
   scrape_interval: 5s
 scrape_configs:
   - job_name: early
     file_sd_configs:
-      - files: ["../runs/*/prometheus_targets.json"]
+      - files: ["../runs/.prometheus/*.json"]
         refresh_interval: 5s

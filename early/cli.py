@@ -122,6 +122,9 @@ def train(
         float | None, typer.Option(help="Entropy the tuned temperature aims for; default -2.")
     ] = None,
     random_steps: Annotated[int, typer.Option(help="Uniform random actions first.")] = 0,
+    initial_std: Annotated[
+        float | None, typer.Option(help="The untrained policy's action std.")
+    ] = SAC_DEFAULTS.initial_std,
     actors: Annotated[int, typer.Option(help="Actor processes (distributed runs).")] = 2,
     oracle_workers: Annotated[
         int, typer.Option(help="RRT* demonstrator processes (distributed runs).")
@@ -163,6 +166,7 @@ def train(
             alpha=alpha,
             reward_scale=reward_scale,
             target_entropy=target_entropy,
+            initial_std=initial_std,
         ),
     )
     try:

@@ -46,7 +46,8 @@ QUERIES_FIELDS = (
     # Filled by the distributed query broker; empty in inline runs.
     "worker_id",
     "attempts",
-    "latency_seconds",
+    "latency_seconds",  # request issued -> demo stored
+    "episode_to_demo_seconds",  # uncertain episode ended -> demo stored
 )
 
 

@@ -28,10 +28,12 @@ class SACConfig:
     """SAC hyper-parameters.
 
     Network sizes, learning rate, discount, batch and target rate are the reference
-    code's; rewards are learned on their raw +-1000 scale with a tuned temperature.
-    ``reward_scale`` with a fixed temperature is the alternative that made
-    demo-then-train learn fastest but let EARLY stall (docs/results.md, "Choosing
-    the SAC settings").
+    code's. The rest was chosen by short nav-1 runs (docs/results.md, "Choosing the
+    SAC settings"): rewards of +-1000 are learned scaled by 0.01 with a fixed
+    temperature of 0.02 (2 on the raw scale), and the untrained policy explores
+    with std 1. With raw rewards and a tuned temperature learning was slow and
+    unstable; with the default small initial std the scaled agent first learned
+    to stand still and never recovered.
     """
 
     hidden: int = 256
@@ -39,10 +41,11 @@ class SACConfig:
     gamma: float = 0.99
     tau: float = 0.01  # soft target update rate
     batch_size: int = 128
-    reward_scale: float = 1.0  # rewards are multiplied by this before learning (Haarnoja 2018)
-    autotune_entropy: bool = True  # learn the temperature alpha towards target_entropy
-    alpha: float = 0.2  # the fixed temperature, or the starting one when autotuned
+    reward_scale: float = 0.01  # rewards are multiplied by this before learning (Haarnoja 2018)
+    autotune_entropy: bool = False  # learn the temperature alpha towards target_entropy
+    alpha: float = 0.02  # the fixed temperature, or the starting one when autotuned
     target_entropy: float | None = None  # None: -action_dim
+    initial_std: float | None = 1.0  # the untrained policy's std; None: exp(-1.5) = 0.22
 
 
 class Batch(NamedTuple):
@@ -65,7 +68,14 @@ class Losses(NamedTuple):
 class Actor(nn.Module):
     """Squashed Gaussian policy: ``a = tanh(mean + std * eps)``, actions in ``[-1, 1]``."""
 
-    def __init__(self, obs_dim: int, action_dim: int, hidden: int, obs_high: np.ndarray):
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        hidden: int,
+        obs_high: np.ndarray,
+        initial_std: float | None = None,
+    ):
         super().__init__()
         # Observations are positions on the map; dividing by the map size keeps inputs in [0, 1].
         self.register_buffer("obs_scale", torch.as_tensor(1.0 / obs_high, dtype=torch.float32))
@@ -74,6 +84,13 @@ class Actor(nn.Module):
         )
         self.mean = nn.Linear(hidden, action_dim)
         self.log_std = nn.Linear(hidden, action_dim)
+        if initial_std is not None:
+            # Start the squashed log-std at log(initial_std): an exploring first policy
+            # instead of one that barely moves (and so rarely meets a wall or the goal).
+            target = (math.log(initial_std) - LOG_STD_MIN) / (0.5 * (LOG_STD_MAX - LOG_STD_MIN)) - 1
+            with torch.no_grad():
+                self.log_std.weight.mul_(0.01)
+                self.log_std.bias.fill_(math.atanh(max(-0.999, min(0.999, target))))
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         h = self.body(obs * self.obs_scale)
@@ -140,7 +157,7 @@ class SAC:
     def __init__(self, obs_dim: int, action_dim: int, obs_high: np.ndarray, config: SACConfig):
         self.config = config
         obs_high = np.asarray(obs_high, dtype=np.float64)
-        self.actor = Actor(obs_dim, action_dim, config.hidden, obs_high)
+        self.actor = Actor(obs_dim, action_dim, config.hidden, obs_high, config.initial_std)
         self.critic = TwinQ(obs_dim, action_dim, config.hidden, obs_high)
         self.critic_target = TwinQ(obs_dim, action_dim, config.hidden, obs_high)
         self.critic_target.load_state_dict(self.critic.state_dict())

@@ -164,6 +164,16 @@ def write_services_json(
         for entry in entries
     ]
     _write_json(run_dir / "prometheus_targets.json", targets)
+    # Prometheus globs only a path's last segment, so the run also registers itself in
+    # one folder beside the run directories, which deploy/prometheus.yml watches.
+    discovery = discovery_path(run_dir)
+    discovery.parent.mkdir(exist_ok=True)
+    _write_json(discovery, targets)
+
+
+def discovery_path(run_dir: Path) -> Path:
+    """``<runs>/.prometheus/<run>.json``: this run's targets while it runs."""
+    return run_dir.resolve().parent / ".prometheus" / f"{run_name_for(run_dir)}.json"
 
 
 def _write_json(path: Path, data: Any) -> None:
@@ -260,6 +270,7 @@ def run_embedded(
         stop_all(services, options.stop_timeout)
         if pool is not None:
             pool.shutdown()
+        discovery_path(run_dir).unlink(missing_ok=True)
         subscriber.undeclare()
         hub.close()
     return json.loads((run_dir / "summary.json").read_text())

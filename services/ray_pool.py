@@ -96,7 +96,7 @@ class RayPool:
         self.handles[ident] = handle
         return handle
 
-    def describe(self, timeout: float = 60.0) -> list[dict[str, Any]]:
+    def describe(self, timeout: float = 180.0) -> list[dict[str, Any]]:
         """Each Ray actor's id, pid and metrics URL (waits until they are constructed)."""
         idents = list(self.handles)
         pids = ray.get([self.handles[i].pid.remote() for i in idents], timeout=timeout)

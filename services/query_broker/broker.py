@@ -254,6 +254,7 @@ class Broker:
             "threshold": decision.threshold,
             "trigger_uncertainty": msg.uncertainty,
             "actor_id": msg.actor_id,
+            "episode_sent_at": msg.sent_at,  # the actor sends its summary as the episode ends
         }
         self._issue(query_id, decision.feature, info)
 
@@ -339,6 +340,7 @@ class Broker:
                 "worker_id": record.worker_id,
                 "attempts": record.attempts,
                 "latency_seconds": record.latency,
+                "episode_to_demo_seconds": _episode_to_demo(info, record.latency),
             }
         )
 
@@ -423,3 +425,10 @@ def run_broker(
             broker.serve(tick)
         finally:
             broker.close()
+
+
+def _episode_to_demo(info: dict[str, Any], latency: float | None) -> float | None:
+    """Seconds from the uncertain episode's end to its demo being stored (acked)."""
+    if latency is None or "episode_sent_at" not in info or "issued_at" not in info:
+        return None
+    return float(info["issued_at"]) - float(info["episode_sent_at"]) + latency

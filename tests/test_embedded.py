@@ -1,0 +1,214 @@
+"""The embedded distributed run as a user starts it: `early train` without --inline.
+
+Real processes on loopback zenoh, killed with real signals, scraped by a real
+Prometheus server (Debian's ``prometheus`` package, installed by .ci/run).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.parse
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from early.demo_store import DemoStore
+
+EARLY = [sys.executable, "-m", "services"]
+
+
+def environment(tmp_path: Path) -> dict[str, str]:
+    return {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache"), "EARLY_TORCH_THREADS": "1"}
+
+
+def start_training(run_dir: Path, tmp_path: Path, *extra: str) -> subprocess.Popen:
+    command = [
+        *EARLY,
+        "train",
+        "--task",
+        "nav-1",
+        "--steps",
+        "1500",
+        "--eval-every",
+        "500",
+        "--eval-episodes",
+        "20",
+        "--run-dir",
+        str(run_dir),
+        *extra,
+    ]
+    return subprocess.Popen(
+        command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=environment(tmp_path)
+    )
+
+
+def wait_for(predicate, timeout: float, what: str, interval: float = 0.2):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(interval)
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+def services(run_dir: Path) -> list[dict]:
+    path = run_dir / "services.json"
+    return json.loads(path.read_text())["services"] if path.is_file() else []
+
+
+def learner_env_steps(run_dir: Path) -> int:
+    for service in services(run_dir):
+        if service["role"] == "learner":
+            try:
+                text = urllib.request.urlopen(service["metrics_url"], timeout=2).read().decode()
+            except OSError:
+                return 0
+            for line in text.splitlines():
+                if line.startswith("early_learner_env_steps_total "):
+                    return int(float(line.split()[1]))
+    return 0
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def finish(process: subprocess.Popen, timeout: float = 240) -> tuple[str, str]:
+    out, err = process.communicate(timeout=timeout)
+    assert process.returncode == 0, err.decode()[-3000:]
+    return out.decode(), err.decode()
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+@pytest.fixture
+def prometheus(tmp_path: Path):
+    """A real Prometheus server discovering the run's services through file_sd."""
+    binary = shutil.which("prometheus")
+    if binary is None:
+        pytest.fail("the prometheus server is not installed (.ci/run installs Debian's package)")
+    port = free_port()
+    targets = tmp_path / "runs" / ".prometheus" / "*.json"
+    config = tmp_path / "prometheus.yml"
+    config.write_text(
+        "global: {scrape_interval: 1s}\n"
+        "scrape_configs:\n"
+        "  - job_name: early\n"
+        f"    file_sd_configs: [{{files: ['{targets}'], refresh_interval: 1s}}]\n"
+    )
+    process = subprocess.Popen(
+        [
+            binary,
+            f"--config.file={config}",
+            f"--storage.tsdb.path={tmp_path / 'tsdb'}",
+            f"--web.listen-address=127.0.0.1:{port}",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    yield f"http://127.0.0.1:{port}"
+    process.terminate()
+    process.wait(timeout=20)
+
+
+def prometheus_value(base: str, query: str) -> float | None:
+    url = f"{base}/api/v1/query?{urllib.parse.urlencode({'query': query})}"
+    try:
+        data = json.loads(urllib.request.urlopen(url, timeout=2).read())
+    except OSError:
+        return None
+    results = data.get("data", {}).get("result", [])
+    return float(results[0]["value"][1]) if results else None
+
+
+def test_embedded_run_survives_a_killed_actor_and_is_scraped_by_prometheus(
+    tmp_path: Path, prometheus: str
+):
+    run_dir = tmp_path / "runs" / "embedded"
+    process = start_training(run_dir, tmp_path, "--actors", "2")
+    wait_for(lambda: learner_env_steps(run_dir) >= 300, 120, "the learner to receive 300 steps")
+    actors = [s for s in services(run_dir) if s["role"] == "actor"]
+    assert len(actors) == 2
+    os.kill(actors[0]["pid"], signal.SIGKILL)
+    # Prometheus found every service from prometheus_targets.json and scrapes the learner.
+    steps = wait_for(
+        lambda: prometheus_value(prometheus, 'early_learner_env_steps_total{role="learner"}'),
+        60,
+        "Prometheus to scrape the learner",
+    )
+    assert steps > 0
+    up = wait_for(
+        lambda: prometheus_value(prometheus, 'count(up{job="early"} == 1)'), 60, "targets up"
+    )
+    assert up >= 4  # learner, broker, oracle, the surviving actor
+    finish(process)
+
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["mode"] == "distributed" and summary["status"] == "completed"
+    assert summary["env_steps"] >= 1500
+    roles = sorted(s["role"] for s in services(run_dir))
+    assert roles == ["actor", "actor", "broker", "demonstrator", "learner"]
+    for name in (
+        "config.json",
+        "metrics.csv",
+        "queries.csv",
+        "summary.json",
+        "demos.sqlite",
+        "policy.pt",
+        "services.json",
+        "prometheus_targets.json",
+    ):
+        assert (run_dir / name).is_file(), name
+    # Every answered query is one stored demo, never more than the budget.
+    demos = DemoStore(run_dir / "demos.sqlite").load()
+    answered = (run_dir / "queries.csv").read_text().strip().splitlines()[1:]
+    assert len(demos) == summary["demos_used"] <= 60
+    assert {row.split(",")[1] for row in answered} <= {d.query_id for d in demos}
+    # Nothing is left running.
+    for service in services(run_dir):
+        assert not alive(service["pid"]), service["name"]
+
+
+def test_ctrl_c_stops_every_service(tmp_path: Path):
+    run_dir = tmp_path / "runs" / "interrupted"
+    process = start_training(run_dir, tmp_path, "--actors", "1")
+    wait_for(lambda: learner_env_steps(run_dir) >= 100, 120, "the run to start")
+    pids = [s["pid"] for s in services(run_dir)]
+    process.send_signal(signal.SIGINT)
+    process.communicate(timeout=60)
+    for pid in pids:
+        wait_for(lambda pid=pid: not alive(pid), 20, f"service {pid} to exit")
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "interrupted"
+
+
+def test_ray_actors_are_restarted_when_killed(tmp_path: Path):
+    run_dir = tmp_path / "runs" / "ray"
+    process = start_training(run_dir, tmp_path, "--actors", "1", "--ray")
+    hosted = wait_for(
+        lambda: [s for s in services(run_dir) if s.get("ray") and s["role"] == "actor"],
+        120,
+        "the Ray actor",
+    )
+    wait_for(lambda: learner_env_steps(run_dir) >= 200, 120, "the Ray actor to send steps")
+    os.kill(hosted[0]["pid"], signal.SIGKILL)  # Ray restarts it; the run goes on
+    finish(process, timeout=300)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "completed" and summary["env_steps"] >= 1500
