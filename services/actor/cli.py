@@ -13,12 +13,18 @@ from __future__ import annotations
 
 import os
 import zlib
-from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from services.learner.cli import read_train_config
+from services.options import (
+    ConfigOption,
+    ConnectOption,
+    MetricsPortOption,
+    RunOption,
+    check_names,
+    read_train_config,
+)
 
 
 def default_seed(run_seed: int, actor_id: str) -> int:
@@ -27,33 +33,23 @@ def default_seed(run_seed: int, actor_id: str) -> int:
 
 
 def actor_command(
-    run: Annotated[str, typer.Option(help="Run name: every key of the run is early/<run>/...")],
-    config: Annotated[Path, typer.Option(help="TrainConfig JSON (or a run's config.json).")],
-    connect: Annotated[
-        list[str],
-        typer.Option(help="Endpoint of the hub or zenoh router, e.g. tcp/127.0.0.1:7447 (repeat)."),
-    ],
+    run: RunOption,
+    config: ConfigOption,
+    connect: ConnectOption,
     actor_id: Annotated[
         str | None, typer.Option(help="This actor's id in the run; default a<pid>.")
     ] = None,
     seed: Annotated[
         int | None, typer.Option(help="Seed of the env and the policy; default from run and id.")
     ] = None,
-    metrics_port: Annotated[
-        int, typer.Option(help="Port of the Prometheus /metrics page; 0 picks a free one.")
-    ] = 0,
+    metrics_port: MetricsPortOption = 0,
 ) -> None:
     """Roll out episodes for the run's learner, within its credit, until the run is done."""
     from services.actor.service import run_actor
-    from services.bus import check_chunk
     from services.service import ServiceOptions, setup_logging
 
     actor_id = actor_id or f"a{os.getpid()}"
-    for name, value, hint in (("run name", run, "--run"), ("actor id", actor_id, "--actor-id")):
-        try:
-            check_chunk(name, value)
-        except ValueError as err:
-            raise typer.BadParameter(str(err), param_hint=hint) from None
+    check_names(run=run, actor_id=actor_id)
     train_config = read_train_config(config)
     setup_logging()
     options = ServiceOptions(run=run, connect=list(connect), metrics_port=metrics_port)

@@ -11,44 +11,29 @@ will come in as ``--kind human`` behind the same requests and demos.
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from services.bus import check_chunk
+from services.options import (
+    ConnectOption,
+    MetricsPortOption,
+    RunOption,
+    check_names,
+    read_train_config,
+)
 
 if TYPE_CHECKING:
-    from early.train import TrainConfig
+    pass
 
 KINDS = ("rrt",)
 
 
-def read_train_config(path: Path | None) -> TrainConfig:
-    """The TrainConfig in ``path`` (bare, or under ``"config"``); the defaults for ``None``."""
-    from early.train import TrainConfig
-
-    if path is None:
-        return TrainConfig()
-    try:
-        data = json.loads(path.read_text())
-        if isinstance(data.get("config"), dict):  # a run directory's config.json
-            data = data["config"]
-        config = TrainConfig.from_dict(data)
-        config.validate()
-    except (OSError, ValueError, TypeError, AttributeError) as err:
-        raise typer.BadParameter(f"{path}: {err}", param_hint="--config") from None
-    return config
-
-
 def oracle_command(
-    run: Annotated[str, typer.Option(help="Run name: every key of the run is early/<run>/...")],
-    connect: Annotated[
-        list[str],
-        typer.Option(help="Endpoint of the hub or zenoh router, e.g. tcp/127.0.0.1:7447 (repeat)."),
-    ],
+    run: RunOption,
+    connect: ConnectOption,
     kind: Annotated[str, typer.Option(help="What answers requests: rrt (the RRT* planner).")] = (
         "rrt"
     ),
@@ -59,9 +44,7 @@ def oracle_command(
     worker_id: Annotated[
         str | None, typer.Option(help="This worker's id on the bus; default rrt-<pid>.")
     ] = None,
-    metrics_port: Annotated[
-        int, typer.Option(help="Port of the Prometheus /metrics page; 0 picks a free one.")
-    ] = 0,
+    metrics_port: MetricsPortOption = 0,
     min_seconds: Annotated[
         float, typer.Option(help="Hold each answer at least this long (a slow teacher).")
     ] = 0.0,
@@ -74,11 +57,7 @@ def oracle_command(
             param_hint="--kind",
         )
     ident = worker_id or f"{kind}-{os.getpid()}"
-    try:
-        check_chunk("worker id", ident)
-        check_chunk("run name", run)
-    except ValueError as err:
-        raise typer.BadParameter(str(err)) from None
+    check_names(run=run, worker_id=ident)
     if min_seconds < 0:
         raise typer.BadParameter("must not be negative", param_hint="--min-seconds")
     train_config = read_train_config(config)

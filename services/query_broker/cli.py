@@ -11,51 +11,32 @@ directory's ``config.json`` (which holds it under ``"config"``).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from services.bus import check_chunk
+from services.options import (
+    ConnectOption,
+    MetricsPortOption,
+    OptionalConfigOption,
+    RunOption,
+    check_names,
+    read_train_config,
+)
 
 if TYPE_CHECKING:
-    from early.train import TrainConfig
-
-
-def read_train_config(path: Path | None) -> TrainConfig:
-    """The TrainConfig in ``path`` (bare, or under ``"config"``); the defaults for ``None``."""
-    from early.train import TrainConfig
-
-    if path is None:
-        return TrainConfig()
-    try:
-        data = json.loads(path.read_text())
-        if isinstance(data.get("config"), dict):  # a run directory's config.json
-            data = data["config"]
-        config = TrainConfig.from_dict(data)
-        config.validate()
-    except (OSError, ValueError, TypeError, AttributeError) as err:
-        raise typer.BadParameter(f"{path}: {err}", param_hint="--config") from None
-    return config
+    pass
 
 
 def broker_command(
-    run: Annotated[str, typer.Option(help="Run name: every key of the run is early/<run>/...")],
+    run: RunOption,
     run_dir: Annotated[
         Path, typer.Option(help="The run directory: queries.csv and broker_state.json go here.")
     ],
-    connect: Annotated[
-        list[str],
-        typer.Option(help="Endpoint of the hub or zenoh router, e.g. tcp/127.0.0.1:7447 (repeat)."),
-    ],
-    config: Annotated[
-        Path | None,
-        typer.Option(help="TrainConfig JSON (or a run's config.json); default: the defaults."),
-    ] = None,
-    metrics_port: Annotated[
-        int, typer.Option(help="Port of the Prometheus /metrics page; 0 picks a free one.")
-    ] = 0,
+    connect: ConnectOption,
+    config: OptionalConfigOption = None,
+    metrics_port: MetricsPortOption = 0,
     request_timeout: Annotated[
         float, typer.Option(help="Seconds a demonstrator has before a request is resent.")
     ] = 30.0,
@@ -64,10 +45,7 @@ def broker_command(
     from services.query_broker.broker import run_broker
     from services.service import ServiceOptions, setup_logging
 
-    try:
-        check_chunk("run name", run)
-    except ValueError as err:
-        raise typer.BadParameter(str(err), param_hint="--run") from None
+    check_names(run=run)
     if request_timeout <= 0:
         raise typer.BadParameter("must be positive", param_hint="--request-timeout")
     train_config = read_train_config(config)
