@@ -249,11 +249,11 @@ def run_embedded(
             service.process = subprocess.Popen(
                 service.command, stdout=service.log, stderr=subprocess.STDOUT, env=env
             )
-        hosted = None
+        write_services_json(run_dir, endpoint, services)
         if options.ray:
+            # Ray takes a while to start its workers; the local services are listed already.
             pool = start_ray_services(config, run, endpoint, options)
-            hosted = pool.describe()
-        write_services_json(run_dir, endpoint, services, hosted)
+            write_services_json(run_dir, endpoint, services, pool.describe())
         learner = services[0].process
         assert learner is not None
         while not done.wait(0.25):

@@ -204,7 +204,7 @@ def test_ray_actors_are_restarted_when_killed(tmp_path: Path):
     process = start_training(run_dir, tmp_path, "--actors", "1", "--ray")
     hosted = wait_for(
         lambda: [s for s in services(run_dir) if s.get("ray") and s["role"] == "actor"],
-        120,
+        300,  # a loaded 2-core machine takes minutes to start Ray and its workers
         "the Ray actor",
     )
     wait_for(lambda: learner_env_steps(run_dir) >= 200, 120, "the Ray actor to send steps")
