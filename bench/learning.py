@@ -56,6 +56,43 @@ def run_one(
     return json.loads(summary_path.read_text())
 
 
+def summarize_metrics(run_dir: Path) -> dict:
+    """Figures of a run from its ``metrics.csv`` alone (for runs stopped before their end)."""
+    from early.evaluate import steps_to_converge
+    from early.run_dir import read_csv
+
+    rows = read_csv(run_dir / "metrics.csv")
+    steps = [int(r["env_step"]) for r in rows]
+    rates = [float(r["success_rate"]) for r in rows]
+    summary_path = run_dir / "summary.json"
+    expert = 1.0  # the oracle's level on nav-1 in every run here; a summary says for sure
+    if summary_path.is_file():
+        expert = json.loads(summary_path.read_text())["expert_success_rate"]
+    return {
+        "steps_to_converge": steps_to_converge(steps, rates, expert),
+        "final_success_rate": rates[-1],
+        "best_success_rate": max(rates),
+        "demos_used": int(rows[-1]["demos_used"]),
+        "wall_seconds": float(rows[-1]["wall_seconds"]),
+        "env_steps": steps[-1],
+    }
+
+
+def report(run_dirs: list[Path]) -> None:
+    """Print the figures of existing run directories, complete or not."""
+    print(
+        f"{'run':<32} {'env steps':>9} {'converged at':>13} {'final':>6} {'best':>6} "
+        f"{'demos':>5} {'wall s':>7}"
+    )
+    for run_dir in run_dirs:
+        r = summarize_metrics(run_dir)
+        conv = "never" if r["steps_to_converge"] is None else str(r["steps_to_converge"])
+        print(
+            f"{run_dir.name:<32} {r['env_steps']:>9} {conv:>13} {r['final_success_rate']:>6.3f} "
+            f"{r['best_success_rate']:>6.3f} {r['demos_used']:>5} {r['wall_seconds']:>7.0f}"
+        )
+
+
 def median_steps(runs: list[dict], never: float) -> float:
     """Median steps-to-converge, counting a run that never converged as ``never``."""
     return statistics.median(
@@ -71,8 +108,17 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=100_000)
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("bench/out/learning"))
+    parser.add_argument(
+        "--report",
+        type=Path,
+        nargs="+",
+        help="only print the figures of these existing run directories",
+    )
     parser.add_argument("extra", nargs="*", help="more `early train` options, after --")
     args = parser.parse_args()
+    if args.report:
+        report(args.report)
+        return
     methods = args.methods.split(",")
     seeds = [int(s) for s in args.seeds.split(",")]
     threads = max(1, (os.cpu_count() or 1) // args.jobs)

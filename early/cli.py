@@ -122,6 +122,9 @@ def train(
         float | None, typer.Option(help="Entropy the tuned temperature aims for; default -2.")
     ] = None,
     random_steps: Annotated[int, typer.Option(help="Uniform random actions first.")] = 0,
+    critic_layer_norm: Annotated[
+        bool, typer.Option(help="Layer norm in the critics' hidden layers.")
+    ] = SAC_DEFAULTS.critic_layer_norm,
     initial_std: Annotated[
         float | None, typer.Option(help="The untrained policy's action std.")
     ] = SAC_DEFAULTS.initial_std,
@@ -167,6 +170,7 @@ def train(
             reward_scale=reward_scale,
             target_entropy=target_entropy,
             initial_std=initial_std,
+            critic_layer_norm=critic_layer_norm,
         ),
     )
     try:

@@ -78,3 +78,27 @@ def plot_learning_curve(run_path: Path) -> Path | None:
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
+
+
+def plot_success_curves(runs: dict[str, Path], out: Path, title: str = "") -> Path:
+    """Success rate against env steps for several runs, one line each (``label -> run dir``)."""
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for label, run_path in runs.items():
+        rows = read_csv(run_path / "metrics.csv")
+        ax.plot(
+            [int(r["env_step"]) for r in rows],
+            [float(r["success_rate"]) for r in rows],
+            label=label,
+            lw=1.3,
+        )
+    ax.axhline(0.95, color="0.5", ls=":", lw=1, label="expert level - 0.05")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("success rate (test starts)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title)
+    ax.legend(fontsize=8, loc="upper left")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

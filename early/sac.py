@@ -28,12 +28,10 @@ class SACConfig:
     """SAC hyper-parameters.
 
     Network sizes, learning rate, discount, batch and target rate are the reference
-    code's. The rest was chosen by short nav-1 runs (docs/results.md, "Choosing the
-    SAC settings"): rewards of +-1000 are learned scaled by 0.01 with a fixed
-    temperature of 0.02 (2 on the raw scale), and the untrained policy explores
-    with std 1. With raw rewards and a tuned temperature learning was slow and
-    unstable; with the default small initial std the scaled agent first learned
-    to stand still and never recovered.
+    code's; rewards are learned on their raw +-1000 scale with a tuned temperature,
+    and the critics' hidden layers are layer-normalised. Without layer norm the
+    critics over-estimated actions they had not seen and the policy collapsed again
+    and again on nav-1 (docs/results.md, "Choosing the SAC settings").
     """
 
     hidden: int = 256
@@ -41,11 +39,12 @@ class SACConfig:
     gamma: float = 0.99
     tau: float = 0.01  # soft target update rate
     batch_size: int = 128
-    reward_scale: float = 0.01  # rewards are multiplied by this before learning (Haarnoja 2018)
-    autotune_entropy: bool = False  # learn the temperature alpha towards target_entropy
-    alpha: float = 0.02  # the fixed temperature, or the starting one when autotuned
+    reward_scale: float = 1.0  # rewards are multiplied by this before learning (Haarnoja 2018)
+    autotune_entropy: bool = True  # learn the temperature alpha towards target_entropy
+    alpha: float = 0.2  # the fixed temperature, or the starting one when autotuned
     target_entropy: float | None = None  # None: -action_dim
-    initial_std: float | None = 1.0  # the untrained policy's std; None: exp(-1.5) = 0.22
+    initial_std: float | None = None  # the untrained policy's std; None: exp(-1.5) = 0.22
+    critic_layer_norm: bool = True  # layer norm in the critics' hidden layers
 
 
 class Batch(NamedTuple):
@@ -122,8 +121,18 @@ class TwinQ(nn.Module):
     cost of one set of kernel launches; the maths is that of two separate MLPs.
     """
 
-    def __init__(self, obs_dim: int, action_dim: int, hidden: int, obs_high: np.ndarray):
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        hidden: int,
+        obs_high: np.ndarray,
+        layer_norm: bool = False,
+    ):
         super().__init__()
+        # Layer norm after each hidden layer bounds how far the critic can extrapolate
+        # to actions it has not seen, which is where over-estimation starts.
+        self.layer_norm = layer_norm
         scale = np.concatenate([1.0 / obs_high, np.ones(action_dim)])
         self.register_buffer("input_scale", torch.as_tensor(scale, dtype=torch.float32))
         sizes = [obs_dim + action_dim, hidden, hidden, 1]
@@ -143,6 +152,8 @@ class TwinQ(nn.Module):
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             h = torch.baddbmm(b, h, w)
             if i < last:
+                if self.layer_norm:
+                    h = F.layer_norm(h, h.shape[-1:])
                 h = F.relu(h)
         return h.squeeze(-1)
 
@@ -158,8 +169,10 @@ class SAC:
         self.config = config
         obs_high = np.asarray(obs_high, dtype=np.float64)
         self.actor = Actor(obs_dim, action_dim, config.hidden, obs_high, config.initial_std)
-        self.critic = TwinQ(obs_dim, action_dim, config.hidden, obs_high)
-        self.critic_target = TwinQ(obs_dim, action_dim, config.hidden, obs_high)
+        self.critic = TwinQ(obs_dim, action_dim, config.hidden, obs_high, config.critic_layer_norm)
+        self.critic_target = TwinQ(
+            obs_dim, action_dim, config.hidden, obs_high, config.critic_layer_norm
+        )
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.learning_rate)

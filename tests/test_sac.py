@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 from torch import nn
 
@@ -22,28 +23,51 @@ def fixed_batch(n: int = 128, seed: int = 0) -> Batch:
     )
 
 
-def test_update_lowers_critic_loss_on_a_fixed_batch():
+@pytest.mark.parametrize(
+    ("config", "fraction"),
+    [
+        # Layer-normalised critics reach Q values near 1000 slowly (their last layer's
+        # weights must grow), so on raw rewards the loss falls slowly but steadily.
+        (SACConfig(), 0.985),
+        (SACConfig(critic_layer_norm=False), 0.8),
+        (SACConfig(reward_scale=0.01), 0.8),
+    ],
+    ids=["default", "no-layer-norm", "scaled-rewards"],
+)
+def test_update_lowers_critic_loss_on_a_fixed_batch(config: SACConfig, fraction: float):
     torch.manual_seed(0)
-    sac = SAC(4, 2, np.full(4, 20.0), SACConfig())
+    sac = SAC(4, 2, np.full(4, 20.0), config)
     batch = fixed_batch()
     first = sac.update(batch).critic
     for _ in range(300):
         last = sac.update(batch).critic
-    assert last < 0.8 * first
+    assert last < fraction * first
     assert sac.updates == 301
 
 
-def test_twin_q_equals_two_separate_mlps():
+@pytest.mark.parametrize("layer_norm", [False, True])
+def test_twin_q_equals_two_separate_mlps(layer_norm: bool):
     torch.manual_seed(0)
-    twin = TwinQ(4, 2, 16, np.full(4, 20.0))
+    twin = TwinQ(4, 2, 16, np.full(4, 20.0), layer_norm=layer_norm)
     obs, act = torch.rand(8, 4) * 20, torch.rand(8, 2) * 2 - 1
     x = torch.cat([obs, act], -1) * twin.input_scale
     for k in range(2):
+
+        def norm() -> nn.Module:
+            return nn.LayerNorm(16, elementwise_affine=False) if layer_norm else nn.Identity()
+
         mlp = nn.Sequential(
-            nn.Linear(6, 16), nn.ReLU(), nn.Linear(16, 16), nn.ReLU(), nn.Linear(16, 1)
+            nn.Linear(6, 16),
+            norm(),
+            nn.ReLU(),
+            nn.Linear(16, 16),
+            norm(),
+            nn.ReLU(),
+            nn.Linear(16, 1),
         )
+        linears = [m for m in mlp if isinstance(m, nn.Linear)]
         with torch.no_grad():
-            for layer, w, b in zip(mlp[::2], twin.weights, twin.biases, strict=True):
+            for layer, w, b in zip(linears, twin.weights, twin.biases, strict=True):
                 layer.weight.copy_(w[k].T)
                 layer.bias.copy_(b[k, 0])
         torch.testing.assert_close(twin(obs, act)[k], mlp(x).squeeze(-1))
