@@ -82,7 +82,7 @@ def plot_learning_curve(run_path: Path) -> Path | None:
 
 def plot_success_curves(runs: dict[str, Path], out: Path, title: str = "") -> Path:
     """Success rate against env steps for several runs, one line each (``label -> run dir``)."""
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig, ax = plt.subplots(figsize=(10, 4.5))
     for label, run_path in runs.items():
         rows = read_csv(run_path / "metrics.csv")
         ax.plot(
@@ -96,7 +96,7 @@ def plot_success_curves(runs: dict[str, Path], out: Path, title: str = "") -> Pa
     ax.set_ylabel("success rate (test starts)")
     ax.set_ylim(-0.02, 1.02)
     ax.set_title(title)
-    ax.legend(fontsize=8, loc="upper left")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside, not over
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)

@@ -278,10 +278,15 @@ def test_every_message_round_trips_over_pub_sub(
     key = f"{keys.root}/roundtrip/{msg.KIND}"
     inbox = Inbox()
     subscribe(receiver, key, type(msg), inbox, rejected)
-    out = publisher(sender, key, reliable=not isinstance(msg, TransitionBatch))
+    reliable = not isinstance(msg, TransitionBatch)
+    out = publisher(sender, key, reliable=reliable)
     assert out.wait_matching(WAIT)
     out.send(msg)
-    assert inbox.wait(1)
+    # Best-effort puts may be dropped by design (a loaded machine does): send again.
+    deadline = time.monotonic() + WAIT
+    while not reliable and not inbox.wait(0.5) and time.monotonic() < deadline:
+        out.send(msg)
+    assert inbox.wait(WAIT)
     assert_same(inbox.items[0], msg)
 
 
