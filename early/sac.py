@@ -162,17 +162,23 @@ class TwinQ(nn.Module):
         return self(obs, action).min(dim=0).values
 
 
+def build_networks(
+    obs_dim: int, action_dim: int, obs_high: np.ndarray, config: SACConfig
+) -> tuple[Actor, TwinQ]:
+    """The policy and twin critics a config describes (for the learner and for actors' copies)."""
+    obs_high = np.asarray(obs_high, dtype=np.float64)
+    actor = Actor(obs_dim, action_dim, config.hidden, obs_high, config.initial_std)
+    critic = TwinQ(obs_dim, action_dim, config.hidden, obs_high, config.critic_layer_norm)
+    return actor, critic
+
+
 class SAC:
     """The SAC agent: actor, twin critics, their target and the temperature."""
 
     def __init__(self, obs_dim: int, action_dim: int, obs_high: np.ndarray, config: SACConfig):
         self.config = config
-        obs_high = np.asarray(obs_high, dtype=np.float64)
-        self.actor = Actor(obs_dim, action_dim, config.hidden, obs_high, config.initial_std)
-        self.critic = TwinQ(obs_dim, action_dim, config.hidden, obs_high, config.critic_layer_norm)
-        self.critic_target = TwinQ(
-            obs_dim, action_dim, config.hidden, obs_high, config.critic_layer_norm
-        )
+        self.actor, self.critic = build_networks(obs_dim, action_dim, obs_high, config)
+        _, self.critic_target = build_networks(obs_dim, action_dim, obs_high, config)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.learning_rate)

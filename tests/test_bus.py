@@ -284,9 +284,9 @@ def test_every_message_round_trips_over_pub_sub(
     out.send(msg)
     # Best-effort puts may be dropped by design (a loaded machine does): send again.
     deadline = time.monotonic() + WAIT
-    while not reliable and not inbox.wait(0.5) and time.monotonic() < deadline:
+    while not reliable and not inbox.wait(1, timeout=0.5) and time.monotonic() < deadline:
         out.send(msg)
-    assert inbox.wait(WAIT)
+    assert inbox.wait(1)
     assert_same(inbox.items[0], msg)
 
 

@@ -25,7 +25,7 @@ import torch
 from prometheus_client import CollectorRegistry, Counter, Gauge
 
 from early.envs import NavEnv, load_task
-from early.sac import Actor, TwinQ
+from early.sac import build_networks
 from early.torch_setup import configure_torch
 from early.train import EpisodeRecorder, TrainConfig
 from early.trajectory import Trajectory
@@ -71,8 +71,7 @@ class PolicyCopy:
 
     def __init__(self, obs_high: np.ndarray, config: TrainConfig):
         obs_high = np.asarray(obs_high, dtype=np.float64)
-        self.actor = Actor(4, 2, config.sac.hidden, obs_high)
-        self.critic = TwinQ(4, 2, config.sac.hidden, obs_high)
+        self.actor, self.critic = build_networks(4, 2, obs_high, config.sac)
 
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
