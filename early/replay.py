@@ -96,9 +96,6 @@ class DualReplay:
     ) -> None:
         self.agent.add(observations, actions, rewards, next_observations, terminated)
 
-    def add_agent_trajectory(self, trajectory: Trajectory) -> None:
-        self.agent.add(*trajectory_transitions(trajectory))
-
     def add_demo(self, trajectory: Trajectory) -> None:
         needed = len(self.demo) + trajectory.length
         if needed > self.demo.capacity:

@@ -16,7 +16,6 @@ import zlib
 import numpy as np
 import torch
 
-from early.envs import dynamics
 from early.replay import trajectory_transitions
 from early.sac import Actor, SACConfig, TwinQ
 from early.trajectory import Trajectory
@@ -56,10 +55,6 @@ def batch_trajectory(batch: TransitionBatch) -> Trajectory:
         terminated=terminated,
         truncated=not terminated,
     )
-
-
-def is_success(batch: TransitionBatch) -> bool:
-    return bool(batch.terminated[-1] > 0.5) and float(batch.rewards[-1]) == dynamics.GOAL_REWARD
 
 
 def uncertainty_seed(seed: int, episode: int) -> int:
