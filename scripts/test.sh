@@ -2,13 +2,17 @@
 # Set up the locked environment and run the test suite (what CI runs).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-# The metrics tests scrape with a real Prometheus server: Debian's package.
-if ! command -v prometheus >/dev/null 2>&1; then
+# Tests use real system programs from Debian's packages: a Prometheus server for
+# the metrics tests and chromium for the teaching station's browser tests.
+missing=()
+command -v prometheus >/dev/null 2>&1 || missing+=(prometheus)
+command -v chromium >/dev/null 2>&1 || missing+=(chromium)
+if [ "${#missing[@]}" -gt 0 ]; then
   if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
     (apt-get update -qq && DEBIAN_FRONTEND=noninteractive \
-      apt-get install -y -qq --no-install-recommends prometheus) >/dev/null
+      apt-get install -y -qq --no-install-recommends "${missing[@]}") >/dev/null
   else
-    echo "note: install Debian's 'prometheus' package, or the metrics test will fail" >&2
+    echo "note: install Debian's ${missing[*]} package(s), or their tests will fail" >&2
   fi
 fi
 python3 -m pip install -q uv
