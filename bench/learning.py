@@ -1,12 +1,15 @@
 """Learning benchmark: steps-to-converge of methods on a task, several seeds, in one call.
 
-Each (method, seed) is one ``early train --inline`` process; ``--jobs`` of them run
-at once, sharing the machine's cores. Finished runs (a completed ``summary.json``)
-are reused, so an interrupted benchmark resumes. The last line prints each
-method's median steps-to-converge and its ratio to the baseline method (the last
-one listed), measured in the same call::
+Each (method, mode, seed) is one ``early train`` process, ``--inline`` or the
+embedded distributed system with ``--actors 1`` (``--modes inline,distributed``);
+``--jobs`` of them run at once, sharing the machine's cores. Finished runs (a
+completed ``summary.json``) are reused, so an interrupted benchmark resumes.
+The last line prints each method's median steps-to-converge and its ratio to
+the baseline (the last method listed; with two modes, the last mode), measured
+in the same call::
 
     python bench/learning.py --task nav-1 --methods early,sac --seeds 0,1,2 --steps 100000
+    python bench/learning.py --task nav-1 --methods early --modes distributed,inline
 """
 
 from __future__ import annotations
@@ -21,11 +24,25 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+MODES = {"inline": ["--inline"], "distributed": ["--actors", "1"]}
+
+
+def run_name(task: str, method: str, mode: str, seed: int) -> str:
+    middle = method if mode == "inline" else f"{method}-{mode}"
+    return f"{Path(task).stem}-{middle}-{seed}"
+
 
 def run_one(
-    task: str, method: str, seed: int, steps: int, out: Path, threads: int, extra: list[str]
+    task: str,
+    method: str,
+    mode: str,
+    seed: int,
+    steps: int,
+    out: Path,
+    threads: int,
+    extra: list[str],
 ) -> dict:
-    run_dir = out / f"{Path(task).stem}-{method}-{seed}"
+    run_dir = out / run_name(task, method, mode, seed)
     summary_path = run_dir / "summary.json"
     if summary_path.is_file():
         summary = json.loads(summary_path.read_text())
@@ -37,7 +54,7 @@ def run_one(
         "-m",
         "early",
         "train",
-        "--inline",
+        *MODES[mode],
         "--task",
         task,
         "--method",
@@ -104,6 +121,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", default="nav-1")
     parser.add_argument("--methods", default="early,sac")
+    parser.add_argument("--modes", default="inline", help="inline, distributed or both")
     parser.add_argument("--seeds", default="0,1,2")
     parser.add_argument("--steps", type=int, default=100_000)
     parser.add_argument("--jobs", type=int, default=2)
@@ -120,37 +138,48 @@ def main() -> None:
         report(args.report)
         return
     methods = args.methods.split(",")
+    modes = args.modes.split(",")
+    unknown = [m for m in modes if m not in MODES]
+    if unknown:
+        parser.error(f"unknown mode(s) {', '.join(unknown)}; choose from {', '.join(MODES)}")
     seeds = [int(s) for s in args.seeds.split(",")]
     threads = max(1, (os.cpu_count() or 1) // args.jobs)
     started = time.perf_counter()
-    jobs = [(m, s) for m in methods for s in seeds]
+    jobs = [(m, mode, s) for m in methods for mode in modes for s in seeds]
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         futures = {
-            job: pool.submit(
-                run_one, args.task, job[0], job[1], args.steps, args.out, threads, args.extra
-            )
+            job: pool.submit(run_one, args.task, *job, args.steps, args.out, threads, args.extra)
             for job in jobs
         }
         results = {job: future.result() for job, future in futures.items()}
     print(
-        f"{'method':<10} {'seed':>4} {'converged at':>13} {'final':>6} {'best':>6} "
-        f"{'demos':>5} {'wall s':>7}"
+        f"{'method':<10} {'mode':<11} {'seed':>4} {'converged at':>13} {'final':>6} "
+        f"{'best':>6} {'demos':>5} {'wall s':>7}"
     )
-    for (method, seed), r in results.items():
+    for (method, mode, seed), r in results.items():
         conv = "never" if r["steps_to_converge"] is None else str(r["steps_to_converge"])
         print(
-            f"{method:<10} {seed:>4} {conv:>13} {r['final_success_rate']:>6.3f} "
+            f"{method:<10} {mode:<11} {seed:>4} {conv:>13} {r['final_success_rate']:>6.3f} "
             f"{r['best_success_rate']:>6.3f} {r['demos_used']:>5} {r['wall_seconds']:>7.0f}"
         )
     never = float(args.steps)  # a run that never converges counts as the whole budget
-    medians = {m: median_steps([results[(m, s)] for s in seeds], never) for m in methods}
-    baseline = methods[-1]
+    groups = [(m, mode) for m in methods for mode in modes]
+    medians = {g: median_steps([results[(*g, s)] for s in seeds], never) for g in groups}
+    baseline = groups[-1]
     print(f"total wall time {time.perf_counter() - started:.0f} s")
+
+    def label(group: tuple[str, str]) -> str:
+        return group[0] if len(modes) == 1 else f"{group[0]} {group[1]}"
+
     print(
         "; ".join(
-            f"{m} median steps_to_converge {medians[m]:.0f}"
-            + ("" if m == baseline else f" ({medians[m] / medians[baseline]:.2f}x {baseline})")
-            for m in methods
+            f"{label(g)} median steps_to_converge {medians[g]:.0f}"
+            + (
+                ""
+                if g == baseline
+                else f" ({medians[g] / medians[baseline]:.2f}x {label(baseline)})"
+            )
+            for g in groups
         )
         + f" [never converged counted as {never:.0f}]"
     )
