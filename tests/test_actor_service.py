@@ -195,7 +195,7 @@ def test_the_actor_stays_within_credit_and_reports_what_it_did(
 
     played.give(600)  # more credit: it resumes, and stops again at the new grant
     played.wait_steps(600)
-    played.weights_out.send(weights[4])  # swapped in at its next episode
+    played.weights_out.send(weights[4])  # swapped in at its next step
     played.give(1200)
     played.wait_steps(1200)
     poll(

@@ -8,8 +8,8 @@ uniformly random while the learner's env step is below ``config.random_steps``
 and from the stochastic policy after, never past its ``Credit.grant``. Each
 finished episode is scored with the actor's copy of the critics and sent as a
 :class:`TransitionBatch` (best effort) and an :class:`EpisodeSummary`
-(reliable), both tagged with the policy version that acted; newer weights are
-swapped in between episodes, so one episode is one version. It stops on
+(reliable), both tagged with the newest policy version that acted: newer
+weights are swapped in at any step, as inline. It stops on
 SIGTERM or when the learner says the run is done.
 """
 
@@ -160,7 +160,6 @@ class RolloutWorker:
             return
         obs, _ = self.env.reset(seed=self.seed)
         while True:
-            self.swap_weights()
             rollout = self.roll_out(obs)
             if rollout is None:
                 return
@@ -187,6 +186,10 @@ class RolloutWorker:
         while True:
             if not self.wait_for_credit():
                 return None
+            # Newer weights take over mid-episode, as the inline trainer's policy changes
+            # after every update: waiting for the episode's end made early episodes run
+            # on a policy hundreds of updates old.
+            self.swap_weights()
             action = self.act(obs)
             obs, reward, terminated, truncated, _ = self.env.step(action)
             recorder.record(action, reward, obs)

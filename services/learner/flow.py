@@ -35,6 +35,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+# How far an actor's policy may lag the learner's. Inline, the policy acting is the one
+# just trained; here an actor acts on weights up to ``publish_every`` updates old and
+# may run ``window`` steps past what the learner trained on. Early nav episodes are
+# short (10-30 steps), so a 1000-step window would let an actor play dozens of
+# episodes on a policy hundreds of updates old before the learner caught up.
+DEFAULT_PUBLISH_EVERY = 25
+DEFAULT_WINDOW = None  # None: one episode of the task, the least that cannot deadlock
+
 
 @dataclass
 class Account:
