@@ -49,6 +49,20 @@ QUERIES_FIELDS = (
     "latency_seconds",  # request issued -> demo stored
     "episode_to_demo_seconds",  # uncertain episode ended -> demo stored
 )
+# Runs taught by people (services/teaching): one row per demo a person gave ...
+HUMAN_DEMOS_FIELDS = ("query_id", "station_id", "seconds", "retries")
+# ... and one NASA-TLX form (six 0-20 scales) per teaching session.
+TASK_LOAD_FIELDS = (
+    "station_id",
+    "session_seconds",
+    "demos",
+    "mental",
+    "physical",
+    "temporal",
+    "performance",
+    "effort",
+    "frustration",
+)
 
 
 class CsvLog:
@@ -91,6 +105,8 @@ class RunDirectory:
         self.path.mkdir(parents=True, exist_ok=True)
         self._metrics: CsvLog | None = None
         self._queries: CsvLog | None = None
+        self._human_demos: CsvLog | None = None
+        self._task_load: CsvLog | None = None
 
     @property
     def metrics(self) -> CsvLog:
@@ -103,6 +119,21 @@ class RunDirectory:
         if self._queries is None:
             self._queries = CsvLog(self.path / "queries.csv", QUERIES_FIELDS)
         return self._queries
+
+    @property
+    def human_demos(self) -> CsvLog:
+        """``human_demos.csv``: seconds from a request appearing to its demo being accepted,
+        and the retries it took; created by the first demo a person gives."""
+        if self._human_demos is None:
+            self._human_demos = CsvLog(self.path / "human_demos.csv", HUMAN_DEMOS_FIELDS)
+        return self._human_demos
+
+    @property
+    def task_load(self) -> CsvLog:
+        """``task_load.csv``: one NASA-TLX form per teaching session."""
+        if self._task_load is None:
+            self._task_load = CsvLog(self.path / "task_load.csv", TASK_LOAD_FIELDS)
+        return self._task_load
 
     def create_logs(self) -> None:
         """Create ``metrics.csv`` and ``queries.csv`` with their headers now."""
@@ -127,6 +158,9 @@ class RunDirectory:
         return json.loads((self.path / name).read_text())
 
     def close(self) -> None:
-        for log in (self._metrics, self._queries):
+        for log in (self._metrics, self._queries, self._human_demos, self._task_load):
             if log is not None:
                 log.close()
+        # A form may come in after the run's files are closed (a person fills it in at
+        # the end): these two reopen, appending, rather than write to a closed file.
+        self._human_demos = self._task_load = None

@@ -182,6 +182,25 @@ class Keys:
     def demo_ack(self) -> str:
         return f"{self.root}/demo/ack"
 
+    @property
+    def demo_return(self) -> str:
+        """Requests given back unanswered (a teaching station whose page closed)."""
+        return f"{self.root}/demo/return"
+
+    @property
+    def task_load(self) -> str:
+        """NASA-TLX forms from teaching stations, for the learner."""
+        return f"{self.root}/task_load/form"
+
+    @property
+    def task_load_ack(self) -> str:
+        return f"{self.root}/task_load/ack"
+
+    @property
+    def broker_status(self) -> str:
+        """The broker's history and budget, for teaching stations to draw."""
+        return f"{self.root}/broker/status"
+
     def credit(self, actor: str) -> str:
         return f"{self.root}/credit/{check_chunk('actor id', actor)}"
 

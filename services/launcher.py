@@ -10,6 +10,12 @@ learner's status for the progress bar and stops everything at the end::
 
 Each service's output goes to ``<run dir>/logs/<name>.log``; ``services.json``
 lists each service's role, pid and metrics URL.
+
+``demonstrator="human"`` starts a teaching station (``teach-0``, worker id ``human-0``)
+instead of the RRT* workers and prints its URL; ``"mixed"`` starts both, people first,
+the oracle answering what no person took within ``human_timeout`` seconds::
+
+    run_embedded(config, run_dir, EmbeddedOptions(demonstrator="human", teach_port=8765))
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import secrets
 import signal
 import subprocess
 import sys
@@ -48,6 +55,23 @@ class EmbeddedOptions:
     ray_address: str | None = None  # an existing Ray cluster; None starts a local Ray
     stop_timeout: float = 10.0  # seconds between SIGTERM and SIGKILL at shutdown
     learner_args: list[str] = field(default_factory=list)  # extra `early learner` options
+    demonstrator: str = "rrt"  # rrt, human (a teaching station) or mixed (both)
+    teach_port: int = 0  # the station's web port; 0 picks a free one
+    teach_host: str = "127.0.0.1"
+    teach_rate: float = 10.0  # env steps per second while a person drives
+    human_timeout: float = 600.0  # seconds a person has per request (mixed: before the oracle)
+    task_load_wait: float = 600.0  # seconds a finished run waits for an open session's form
+
+    @property
+    def people(self) -> bool:
+        return self.demonstrator in ("human", "mixed")
+
+    @property
+    def planners(self) -> bool:
+        return self.demonstrator in ("rrt", "mixed")
+
+
+DEMONSTRATORS = ("rrt", "human", "mixed")
 
 
 @dataclass
@@ -88,11 +112,26 @@ def plan_services(
         command = _module_command(module, *common, "--metrics-port", str(port), *args)
         services.append(ServiceProcess(name, role, command, port))
 
-    add("learner", "learner", "services.learner", "--run-dir", str(run_dir), *options.learner_args)
-    add("broker", "broker", "services.query_broker", "--run-dir", str(run_dir))
+    learner_args, broker_args = list(options.learner_args), []
+    if options.people:
+        learner_args += ["--task-load-wait", str(options.task_load_wait)]
+        broker_args += ["--human-timeout", str(options.human_timeout)]
+        if options.planners:
+            broker_args += ["--fallback-after", str(options.human_timeout)]
+    add("learner", "learner", "services.learner", "--run-dir", str(run_dir), *learner_args)
+    add("broker", "broker", "services.query_broker", "--run-dir", str(run_dir), *broker_args)
+    if options.people:  # a local process even under Ray: the person is at this machine
+        add(
+            "teach-0",
+            "demonstrator",
+            "services.oracle",
+            *("--kind", "human", "--worker-id", "human-0"),
+            *("--host", options.teach_host, "--port", str(options.teach_port)),
+            *("--steps-per-second", str(options.teach_rate)),
+        )
     if options.ray:
         return services
-    for i in range(options.oracle_workers):
+    for i in range(options.oracle_workers if options.planners else 0):
         add(
             f"oracle-{i}",
             "demonstrator",
@@ -116,7 +155,7 @@ def start_ray_services(
 
     pool = RayPool(options.ray_address)
     service_options = ServiceOptions(run=run, connect=[endpoint])
-    for i in range(options.oracle_workers):
+    for i in range(options.oracle_workers if options.planners else 0):
         pool.start("demonstrator", f"rrt-{i}", service_options, config)
     for i in range(options.actors):
         pool.start("actor", f"a{i}", service_options, config, seed=config.seed * 1000 + i)
@@ -211,6 +250,10 @@ def run_embedded(
     config.validate()
     if options.actors < 1:
         raise ValueError(f"an embedded run needs at least one actor, got {options.actors}")
+    if options.demonstrator not in DEMONSTRATORS:
+        raise ValueError(f"demonstrator must be one of {', '.join(DEMONSTRATORS)}")
+    if options.people and options.teach_port == 0:
+        options.teach_port = free_port(options.teach_host)  # chosen here, to print the URL
     run_dir = Path(run_dir)
     (run_dir / "logs").mkdir(parents=True, exist_ok=True)
     config_path = run_dir / "train_config.json"
@@ -242,6 +285,13 @@ def run_embedded(
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     threads = max(1, (os.cpu_count() or 1) // 2)
     env.setdefault("EARLY_TORCH_THREADS", str(threads))
+    if options.people:
+        # To the station by its environment, never its command line (visible to every user).
+        env.setdefault("EARLY_TEACHING_TOKEN", secrets.token_urlsafe(32))
+        from services.teaching.server import station_url
+
+        url = station_url(options.teach_host, options.teach_port, env["EARLY_TEACHING_TOKEN"])
+        print(f"teaching station: open {url}", file=sys.stderr, flush=True)
     pool: RayPool | None = None
     try:
         for service in services:

@@ -55,6 +55,7 @@ REASONS = (
     "bad_dtype",
     "bad_shape",
     "not_finite",
+    "bad_value",
 )
 
 
@@ -254,6 +255,75 @@ class DemoAck(Message):
     query_id: str
     stored: bool
     duplicate: bool
+    sent_at: float = field(default_factory=now)
+    version: int = SCHEMA_VERSION
+
+
+@message("demo_return")
+class DemoReturn(Message):
+    """A demonstrator gives a request back unanswered, e.g. a person closed the station's page.
+
+    The broker re-sends the same query id (``attempt + 1``) to a free demonstrator; a
+    return for a query no longer held by ``worker_id`` changes nothing, so a late or
+    repeated return can never send a query twice.
+    """
+
+    query_id: str
+    worker_id: str
+    attempt: int  # the attempt given back
+    reason: str  # a short label: "page_closed", "no_teacher", ..
+    sent_at: float = field(default_factory=now)
+    version: int = SCHEMA_VERSION
+
+
+TLX_SCALES = ("mental", "physical", "temporal", "performance", "effort", "frustration")
+
+
+@message("task_load")
+class TaskLoad(Message):
+    """A person's NASA-TLX ratings at the end of a teaching session, for ``task_load.csv``.
+
+    Sent like a demo, resent until the learner's :class:`DemoAck` of ``query_id`` (the
+    form's own id, e.g. ``"tlx-human-0-1"``) on ``keys.task_load_ack``; each scale is 0-20.
+    """
+
+    query_id: str
+    station_id: str
+    session_seconds: float
+    demos: int
+    mental: int
+    physical: int
+    temporal: int
+    performance: int
+    effort: int
+    frustration: int
+    sent_at: float = field(default_factory=now)
+    version: int = SCHEMA_VERSION
+
+    def check(self) -> None:
+        for scale in TLX_SCALES:
+            if not 0 <= getattr(self, scale) <= 20:
+                raise BadMessage("bad_value", f"{scale} = {getattr(self, scale)} is not in 0-20")
+        if self.session_seconds < 0 or self.demos < 0:
+            raise BadMessage("bad_value", "session_seconds and demos must not be negative")
+
+
+@message("broker_status")
+class BrokerStatus(Message):
+    """The broker's view, about once a second: the rule's history and the budget.
+
+    ``history`` holds the ``H`` starts of the shifting history, oldest first, with their
+    ``uncertainties``; ``threshold`` is -1 until the history is full. Teaching stations
+    draw it (where the agent is unsure); nobody depends on receiving every copy.
+    """
+
+    history: np.ndarray = array("H", 4)
+    uncertainties: np.ndarray = array("H")
+    threshold: float
+    answered: int
+    pending: int
+    budget: int
+    demonstrators: int
     sent_at: float = field(default_factory=now)
     version: int = SCHEMA_VERSION
 

@@ -236,8 +236,8 @@ def test_a_malformed_request_is_counted_and_the_worker_keeps_serving(worker: Wor
     assert metrics["early_oracle_failures_total"] == 0
 
 
-@pytest.mark.parametrize("kind", ["human"])  # any other kind takes the same path
-def test_a_kind_other_than_rrt_is_refused_with_a_clear_error(kind: str):
+@pytest.mark.parametrize("kind", ["llm"])  # any unknown kind takes the same path
+def test_an_unknown_kind_is_refused_with_a_clear_error(kind: str):
     args = ["--kind", kind, "--run", "r", "--connect", "tcp/127.0.0.1:9"]
     result = subprocess.run(
         [sys.executable, "-m", "services.oracle", *args],

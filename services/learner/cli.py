@@ -16,6 +16,7 @@ from typing import Annotated
 
 import typer
 
+from services.learner.flow import DEFAULT_PUBLISH_EVERY, DEFAULT_WINDOW
 from services.options import (
     ConfigOption,
     ConnectOption,
@@ -35,14 +36,23 @@ def learner_command(
     connect: ConnectOption,
     metrics_port: MetricsPortOption = 0,
     utd: Annotated[float, typer.Option(help="SAC updates per env step received.")] = 1.0,
-    publish_every: Annotated[int, typer.Option(help="Updates between two weights messages.")] = 100,
+    publish_every: Annotated[
+        int, typer.Option(help="Updates between two weights messages.")
+    ] = DEFAULT_PUBLISH_EVERY,
     window: Annotated[
-        int,
+        int | None,
         typer.Option(
             help="Env steps an actor may run ahead of what the learner has trained on "
-            "(at least one episode)."
+            "(at least one episode; default: one episode of the task)."
         ),
-    ] = 1000,
+    ] = DEFAULT_WINDOW,
+    task_load_wait: Annotated[
+        float,
+        typer.Option(
+            help="Once training is done, seconds to wait for open teaching sessions' "
+            "NASA-TLX forms."
+        ),
+    ] = 0.0,
 ) -> None:
     """Train SAC on the transitions and demos of one run; write its run directory."""
     from services.learner.service import check_learner_options, run_learner
@@ -56,7 +66,15 @@ def learner_command(
         raise typer.BadParameter(str(err)) from None
     setup_logging()
     options = ServiceOptions(run=run, connect=list(connect), metrics_port=metrics_port)
-    run_learner(options, train_config, run_dir, utd=utd, publish_every=publish_every, window=window)
+    run_learner(
+        options,
+        train_config,
+        run_dir,
+        utd=utd,
+        publish_every=publish_every,
+        window=window,
+        task_load_wait=task_load_wait,
+    )
 
 
 def main() -> None:

@@ -18,6 +18,13 @@ mark was passed; stop once ``config.steps`` env steps have arrived and been
 trained on. Between chunks of updates it serves the bus: credit (see
 :mod:`services.learner.flow`), weights every ``publish_every`` updates and
 status a few times a second.
+
+People. A demo from a teaching station carries the person's time in its meta, which
+:meth:`Learner.store_demo` also writes to ``human_demos.csv``; the station's NASA-TLX
+form arrives as a :class:`TaskLoad`, is written to ``task_load.csv`` and acked like a
+demo. A completed run waits up to ``task_load_wait`` seconds for the forms of stations
+whose session is still open (their ``alive/teacher/<id>`` tokens), so a person can
+rate the session once training is over.
 """
 
 from __future__ import annotations
@@ -41,14 +48,16 @@ from early.train import UPFRONT_METHODS, TrainConfig
 from early.trajectory import Trajectory
 from services.actor.episodes import batch_trajectory
 from services.bus import check_chunk, publisher, subscribe, watch_alive
-from services.learner.flow import FlowControl
+from services.learner.flow import DEFAULT_PUBLISH_EVERY, DEFAULT_WINDOW, FlowControl
 from services.learner.weights import sac_tensors
 from services.messages import (
+    TLX_SCALES,
     Credit,
     Demo,
     DemoAck,
     EpisodeSummary,
     LearnerStatus,
+    TaskLoad,
     TransitionBatch,
     Weights,
 )
@@ -119,8 +128,12 @@ class LearnerService:
         utd: float,
         publish_every: int,
         window: int,
+        task_load_wait: float = 0.0,
     ):
         self.runtime = runtime
+        self.task_load_wait = task_load_wait
+        self.teachers: set[str] = set()  # stations whose session is open (no form yet)
+        self.forms: set[str] = set()  # ids of the NASA-TLX forms stored
         self.learner = learner
         self.config = learner.config
         self.utd = utd
@@ -145,6 +158,7 @@ class LearnerService:
         self.weights_out = publisher(session, keys.weights, reliable=True)
         self.status_out = publisher(session, keys.status, reliable=True)
         self.acks_out = publisher(session, keys.demo_ack, reliable=True)
+        self.task_load_acks = publisher(session, keys.task_load_ack, reliable=True)
         self.credit_out: dict[str, Any] = {}
         rejected = runtime.rejected
         self.subscriptions = [
@@ -152,6 +166,11 @@ class LearnerService:
             subscribe(session, keys.episodes, EpisodeSummary, self._on_summary, rejected),
             subscribe(session, keys.demo_answer, Demo, self._on_demo, rejected),
             watch_alive(session, keys, self._on_alive, role="actor"),
+        ]
+        # Kept past finish(): a person rates the session once the run is over.
+        self.teaching = [
+            subscribe(session, keys.task_load, TaskLoad, self._on_task_load, rejected),
+            watch_alive(session, keys, self._on_teacher, role="teacher"),
         ]
 
     # ------------------------------------------------------------------ zenoh's threads
@@ -191,6 +210,47 @@ class LearnerService:
             self.events.put(("demo", trajectory))
         else:
             self.metrics.duplicates.inc()
+
+    def _on_teacher(self, role: str, ident: str, alive: bool) -> None:
+        with self._demo_lock:
+            if alive:
+                self.teachers.add(ident)
+            else:
+                self.teachers.discard(ident)
+
+    def _on_task_load(self, form: TaskLoad) -> None:
+        """Write the form once (by its id), then ack every copy."""
+        with self._demo_lock:
+            if form.query_id not in self.forms:
+                self.forms.add(form.query_id)
+                row = {"station_id": form.station_id, "session_seconds": form.session_seconds}
+                row["demos"] = form.demos
+                for scale in TLX_SCALES:
+                    row[scale] = getattr(form, scale)
+                self.learner.add_task_load(row)
+                log.info("NASA-TLX form %s from %s stored", form.query_id, form.station_id)
+            self.teachers.discard(form.station_id)
+        self.task_load_acks.send(DemoAck(query_id=form.query_id, stored=True, duplicate=False))
+
+    def wait_for_task_loads(self) -> None:
+        """Wait up to ``task_load_wait`` seconds while teaching sessions are still open."""
+        deadline = time.monotonic() + self.task_load_wait
+        logged = False
+        while time.monotonic() < deadline and not self.runtime.stopping.is_set():
+            with self._demo_lock:
+                open_sessions = sorted(self.teachers)
+            if not open_sessions:
+                return
+            if not logged:
+                log.info(
+                    "training done; waiting up to %.0f s for the NASA-TLX forms of %s",
+                    self.task_load_wait,
+                    ", ".join(open_sessions),
+                )
+                logged = True
+            if time.monotonic() >= self._next_status:
+                self.publish_status()  # stations show the form once the steps are done
+            time.sleep(0.1)
 
     # ------------------------------------------------------------------ the main loop
 
@@ -399,6 +459,10 @@ class LearnerService:
         for subscription in self.subscriptions:
             subscription.undeclare()
         summary = self.learner.finish(status)
+        if status == "completed" and self.task_load_wait > 0:
+            self.wait_for_task_loads()
+        for subscription in self.teaching:
+            subscription.undeclare()
         self.publish_weights()
         self.publish_status(done=True)
         log.info(
@@ -411,14 +475,21 @@ class LearnerService:
         return summary
 
 
-def check_learner_options(config: TrainConfig, utd: float, publish_every: int, window: int) -> None:
+def resolve_window(config: TrainConfig, window: int | None) -> int:
+    """The window in env steps: ``window``, or one episode of the task when ``None``."""
+    return load_task(config.task).max_steps if window is None else window
+
+
+def check_learner_options(
+    config: TrainConfig, utd: float, publish_every: int, window: int | None
+) -> None:
     """``ValueError`` unless the options can work for ``config``'s task."""
     if utd <= 0:
         raise ValueError(f"utd must be positive, got {utd}")
     if publish_every < 1:
         raise ValueError(f"publish_every must be at least 1, got {publish_every}")
     episode_steps = load_task(config.task).max_steps
-    if window < episode_steps:
+    if window is not None and window < episode_steps:
         # Batches are whole episodes: an actor stopped mid-episode for want of credit would
         # send nothing, and the learner would wait for it for ever.
         raise ValueError(f"window must be at least one episode ({episode_steps} steps)")
@@ -430,18 +501,21 @@ def run_learner(
     run_dir: Path,
     *,
     utd: float = 1.0,
-    publish_every: int = 100,
-    window: int = 1000,
+    publish_every: int = DEFAULT_PUBLISH_EVERY,
+    window: int | None = DEFAULT_WINDOW,
+    task_load_wait: float = 0.0,
 ) -> dict[str, Any]:
     """Serve one run's learner until ``config.steps`` env steps are learned from; the summary.
 
     ``utd`` is updates per env step; ``publish_every`` is updates between weights;
-    ``window`` is how many env steps an actor may run ahead of what was trained on.
+    ``window`` is how many env steps an actor may run ahead of what was trained on
+    (``None``: one episode).
     """
     check_learner_options(config, utd, publish_every, window)
+    window = resolve_window(config, window)
     with ServiceRuntime(options, role="learner", ident="0") as runtime:
         learner = Learner(config, RunDirectory(run_dir), mode="distributed")
-        service = LearnerService(runtime, learner, utd, publish_every, window)
+        service = LearnerService(runtime, learner, utd, publish_every, window, task_load_wait)
         log.info(
             "learner of run %s: %d steps, utd %g, window %d, metrics at %s",
             options.run,

@@ -1,19 +1,23 @@
-"""``python -m services.oracle``: one demonstrator worker of a run, as a command.
+"""``python -m services.oracle``: one demonstrator of a run, as a command.
 
 Usage::
 
     python -m services.oracle --kind rrt --run run-42 --config runs/run-42/config.json \\
         --worker-id rrt-0 --connect tcp/127.0.0.1:7447
+    python -m services.oracle --kind human --run run-42 --config runs/run-42/config.json \\
+        --connect tcp/127.0.0.1:7447 --port 0      # prints the page's URL with its token
 
-``--kind rrt`` is the RRT* planner, the only kind so far; the human teaching station
-will come in as ``--kind human`` behind the same requests and demos.
+``--kind rrt`` is the RRT* planner; ``--kind human`` a teaching station, a web page where a
+person drives the demos (:mod:`services.teaching`). Both take the same requests and send
+the same demos; a station's worker id starts with ``human`` (the broker gives people
+longer to answer, and prefers them in mixed runs).
 """
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import Annotated
 
 import typer
 
@@ -25,46 +29,95 @@ from services.options import (
     read_train_config,
 )
 
-if TYPE_CHECKING:
-    pass
-
-KINDS = ("rrt",)
+KINDS = ("rrt", "human")
+MODES = ("auto", "guided", "unguided")
 
 
 def oracle_command(
     run: RunOption,
     connect: ConnectOption,
-    kind: Annotated[str, typer.Option(help="What answers requests: rrt (the RRT* planner).")] = (
-        "rrt"
-    ),
+    kind: Annotated[
+        str, typer.Option(help="What answers requests: rrt (the RRT* planner) or human.")
+    ] = "rrt",
     config: Annotated[
         Path | None,
         typer.Option(help="TrainConfig JSON (or a run's config.json): task, seed, oracle."),
     ] = None,
     worker_id: Annotated[
-        str | None, typer.Option(help="This worker's id on the bus; default rrt-<pid>.")
+        str | None,
+        typer.Option(help="This worker's id on the bus; default <kind>-<pid>."),
     ] = None,
     metrics_port: MetricsPortOption = 0,
     min_seconds: Annotated[
-        float, typer.Option(help="Hold each answer at least this long (a slow teacher).")
+        float, typer.Option(help="rrt: hold each answer at least this long (a slow teacher).")
     ] = 0.0,
+    port: Annotated[
+        int, typer.Option(help="human: the station's web port; 0 picks a free one.")
+    ] = 0,
+    host: Annotated[
+        str,
+        typer.Option(help="human: the address to serve on (0.0.0.0 for other machines)."),
+    ] = "127.0.0.1",
+    mode: Annotated[
+        str,
+        typer.Option(
+            help="human: guided (drive from the queried start), unguided (click a start), "
+            "or auto (unguided for demo-then-train methods such as sac-lfd)."
+        ),
+    ] = "auto",
+    steps_per_second: Annotated[
+        float, typer.Option(help="human: env steps per second while driving.")
+    ] = 10.0,
+    grace: Annotated[
+        float,
+        typer.Option(help="human: seconds the station stays available after its page closes."),
+    ] = 5.0,
 ) -> None:
-    """Run a demonstrator worker: answer demo requests until SIGTERM."""
+    """Run a demonstrator: answer demo requests until SIGTERM."""
     if kind not in KINDS:  # checked first: no reason to load torch and OMPL to say no
         raise typer.BadParameter(
-            f"{kind!r} is not a demonstrator kind this version has; choose {', '.join(KINDS)}"
-            + (" (the human teaching station is not built yet)" if kind == "human" else ""),
-            param_hint="--kind",
+            f"{kind!r} is not a demonstrator kind; choose {', '.join(KINDS)}", param_hint="--kind"
         )
     ident = worker_id or f"{kind}-{os.getpid()}"
     check_names(run=run, worker_id=ident)
     if min_seconds < 0:
         raise typer.BadParameter("must not be negative", param_hint="--min-seconds")
+    if kind == "human":
+        if not ident.startswith("human"):
+            raise typer.BadParameter(
+                "a teaching station's id starts with 'human' (the broker routes by it)",
+                param_hint="--worker-id",
+            )
+        if mode not in MODES:
+            raise typer.BadParameter(f"choose {', '.join(MODES)}", param_hint="--mode")
+        if steps_per_second <= 0:
+            raise typer.BadParameter("must be positive", param_hint="--steps-per-second")
+        if grace < 0:
+            raise typer.BadParameter("must not be negative", param_hint="--grace")
+        if not 0 <= port <= 65535:
+            raise typer.BadParameter("not a port", param_hint="--port")
     train_config = read_train_config(config)
 
-    from services.oracle.rrt_worker import run_rrt_worker
     from services.service import ServiceOptions, setup_logging
 
     setup_logging()
     options = ServiceOptions(run=run, connect=list(connect), metrics_port=metrics_port)
+    if kind == "human":
+        from services.teaching.server import run_station
+
+        guided = None if mode == "auto" else mode == "guided"
+        run_station(
+            options,
+            train_config,
+            ident,
+            host=host,
+            port=port,
+            guided=guided,
+            rate=steps_per_second,
+            grace=grace,
+        )
+        return
+
+    from services.oracle.rrt_worker import run_rrt_worker
+
     run_rrt_worker(options, train_config, ident, min_seconds)

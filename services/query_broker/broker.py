@@ -12,7 +12,10 @@ the table need no locks::
 Bus: summaries on ``keys.episodes``; requests out on ``keys.demo_request(worker)``; the
 demos themselves on ``keys.demo_answer`` (only to learn their length and maker for
 ``queries.csv``) and the learner's acks on ``keys.demo_ack``; demonstrators from their
-``alive/demonstrator/<id>`` tokens; the learner's env step from ``keys.status``.
+``alive/demonstrator/<id>`` tokens; the learner's env step from ``keys.status``; requests
+given back unanswered on ``keys.demo_return`` (re-sent at once). It publishes the rule's
+history and the budget as a :class:`BrokerStatus` on ``keys.broker_status`` about once a
+second, for teaching stations to draw.
 
 Files, in the run directory: ``queries.csv`` (a row per answered query) and
 ``broker_state.json`` (the rule's history, pending and answered ids). The snapshot is
@@ -39,7 +42,15 @@ from early.query import EarlyQuery
 from early.run_dir import RunDirectory
 from early.train import UPFRONT_METHODS, TrainConfig, make_query_rule, upfront_demo_starts
 from services.bus import Publisher, publisher, subscribe, watch_alive
-from services.messages import Demo, DemoAck, DemoRequest, EpisodeSummary, LearnerStatus
+from services.messages import (
+    BrokerStatus,
+    Demo,
+    DemoAck,
+    DemoRequest,
+    DemoReturn,
+    EpisodeSummary,
+    LearnerStatus,
+)
 from services.query_broker.dispatcher import Answered, Dispatcher, Send
 from services.service import ServiceOptions, ServiceRuntime
 
@@ -47,6 +58,7 @@ log = logging.getLogger(__name__)
 
 DEMONSTRATOR = "demonstrator"  # the liveliness role every demonstrator declares
 STATE_FILE = "broker_state.json"
+STATUS_EVERY = 1.0  # seconds between BrokerStatus messages
 LATENCY_BUCKETS = (0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120, 300, 600, 1800)
 
 
@@ -100,7 +112,13 @@ class BrokerMetrics:
             "The query rule's current uncertainty threshold",
             registry=registry,
         )
-        for reason in ("timeout", "worker_lost", "restart"):  # show zeros before the first
+        self.returns = Counter(
+            "early_broker_returns",
+            "Requests given back unanswered by a demonstrator, by whether it held them",
+            ["outcome"],
+            registry=registry,
+        )
+        for reason in ("timeout", "worker_lost", "restart", "returned"):  # zeros before the first
             self.resends.labels(reason)
 
 
@@ -115,6 +133,8 @@ class Broker:
         request_timeout: float,
         record_grace: float = 5.0,
         clock: Callable[[], float] = time.monotonic,
+        human_timeout: float | None = None,
+        fallback_after: float | None = None,
     ):
         config.validate()
         self.runtime = runtime
@@ -124,7 +144,9 @@ class Broker:
         self.rule: EarlyQuery | None = make_query_rule(config, self.task)
         asks = self.rule is not None or config.method in UPFRONT_METHODS
         budget = config.demo_budget if asks else 0
-        self.dispatcher = Dispatcher(budget, request_timeout, record_grace)
+        self.dispatcher = Dispatcher(
+            budget, request_timeout, record_grace, human_timeout, fallback_after
+        )
         self.run = RunDirectory(run_dir)
         self.metrics = BrokerMetrics(runtime.registry)
         self.events: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
@@ -134,6 +156,8 @@ class Broker:
         self._subscriptions: list[Any] = []
         self._dirty = False
         self._saved_at = -1e9
+        self._status_at = -1e9
+        self._status_out: Publisher | None = None
         self.restored = self._restore()
 
     # ----------------------------------------------------------------- wiring
@@ -151,6 +175,7 @@ class Broker:
             subscribe(session, keys.demo_answer, Demo, enqueue("demo"), rejected),
             subscribe(session, keys.demo_ack, DemoAck, enqueue("ack"), rejected),
             subscribe(session, keys.status, LearnerStatus, enqueue("status"), rejected),
+            subscribe(session, keys.demo_return, DemoReturn, enqueue("return"), rejected),
             watch_alive(
                 session,
                 keys,
@@ -158,6 +183,7 @@ class Broker:
                 role=DEMONSTRATOR,
             ),
         ]
+        self._status_out = publisher(session, keys.broker_status, reliable=True)
 
     def serve(self, tick: float = 0.1) -> None:
         """Apply events in order until the runtime stops; check timeouts every ``tick``."""
@@ -181,6 +207,7 @@ class Broker:
             for record in self.dispatcher.pop_records(now):
                 self._write_row(record)
             self._update_gauges()
+            self._publish_status(now)
             self._save()
         for record in self.dispatcher.pop_records(math.inf):  # answered, demo not seen yet
             self._write_row(record)
@@ -191,6 +218,8 @@ class Broker:
             sub.undeclare()
         for pub in self._requests.values():
             pub.close()
+        if self._status_out is not None:
+            self._status_out.close()
         self.run.close()
 
     # ----------------------------------------------------------------- events
@@ -224,6 +253,8 @@ class Broker:
             self._publish(sends)
         elif kind == "status":
             self.learner_step = payload.env_step
+        elif kind == "return":
+            self._on_return(payload, now)
         else:
             raise ValueError(f"unknown event {kind!r}")
 
@@ -284,7 +315,43 @@ class Broker:
             log.warning("the learner refused a demo for %s; the timeout will resend", ack.query_id)
         self._publish(result.sends)
 
+    def _on_return(self, msg: DemoReturn, now: float) -> None:
+        entry = self.dispatcher.pending.get(msg.query_id)
+        if entry is None or entry.worker != msg.worker_id:
+            self.metrics.returns.labels("stale").inc()
+            log.info("%s gave back %s, which it no longer held", msg.worker_id, msg.query_id)
+            return
+        self.metrics.returns.labels("resent").inc()
+        log.info("%s gave back %s (%s)", msg.worker_id, msg.query_id, msg.reason)
+        sends = self.dispatcher.on_return(msg.query_id, msg.worker_id, now)
+        self._save(force=True)
+        self._publish(sends)
+
     # ----------------------------------------------------------------- outputs
+
+    def _publish_status(self, now: float) -> None:
+        if self._status_out is None or now - self._status_at < STATUS_EVERY:
+            return
+        self._status_at = now
+        rule = self.rule
+        features = list(rule.features) if rule is not None else []
+        uncertainties = list(rule.uncertainties) if rule is not None else []
+        threshold = rule.threshold if rule is not None else None
+        d = self.dispatcher
+        try:
+            self._status_out.send(
+                BrokerStatus(
+                    history=np.asarray(features, np.float32).reshape(-1, 4),
+                    uncertainties=np.asarray(uncertainties, np.float32),
+                    threshold=-1.0 if threshold is None else float(threshold),
+                    answered=len(d.answered),
+                    pending=len(d.pending),
+                    budget=d.budget,
+                    demonstrators=len(d.workers),
+                )
+            )
+        except Exception:  # a status is a nicety: never let it stop the broker
+            log.exception("could not publish the broker status")
 
     def _publish(self, sends: list[Send]) -> None:
         for send in sends:
@@ -416,10 +483,25 @@ def run_broker(
     *,
     tick: float = 0.1,
     record_grace: float = 5.0,
+    human_timeout: float | None = None,
+    fallback_after: float | None = None,
 ) -> None:
-    """Run the query broker of ``options.run`` until SIGTERM or SIGINT."""
+    """Run the query broker of ``options.run`` until SIGTERM or SIGINT.
+
+    ``human_timeout`` is the seconds a teaching station (a person) has before a request is
+    re-sent; ``fallback_after`` (mixed runs) lets planners take a query only once it has
+    waited that long for a person.
+    """
     with ServiceRuntime(options, role="broker", ident="0") as runtime:
-        broker = Broker(runtime, config, run_dir, request_timeout, record_grace)
+        broker = Broker(
+            runtime,
+            config,
+            run_dir,
+            request_timeout,
+            record_grace,
+            human_timeout=human_timeout,
+            fallback_after=fallback_after,
+        )
         broker.start()
         try:
             broker.serve(tick)

@@ -40,6 +40,16 @@ def broker_command(
     request_timeout: Annotated[
         float, typer.Option(help="Seconds a demonstrator has before a request is resent.")
     ] = 30.0,
+    human_timeout: Annotated[
+        float,
+        typer.Option(help="Seconds a person (a human-* teaching station) has per request."),
+    ] = 600.0,
+    fallback_after: Annotated[
+        float | None,
+        typer.Option(
+            help="Mixed runs: people first; a planner takes a query pending this many seconds."
+        ),
+    ] = None,
 ) -> None:
     """Run the query broker: the EARLY rule, the demo budget, requests and their retries."""
     from services.query_broker.broker import run_broker
@@ -48,7 +58,18 @@ def broker_command(
     check_names(run=run)
     if request_timeout <= 0:
         raise typer.BadParameter("must be positive", param_hint="--request-timeout")
+    if human_timeout <= 0:
+        raise typer.BadParameter("must be positive", param_hint="--human-timeout")
+    if fallback_after is not None and fallback_after <= 0:
+        raise typer.BadParameter("must be positive", param_hint="--fallback-after")
     train_config = read_train_config(config)
     setup_logging()
     options = ServiceOptions(run=run, connect=list(connect), metrics_port=metrics_port)
-    run_broker(options, train_config, run_dir, request_timeout)
+    run_broker(
+        options,
+        train_config,
+        run_dir,
+        request_timeout,
+        human_timeout=human_timeout,
+        fallback_after=fallback_after,
+    )

@@ -26,6 +26,14 @@ The policy:
   crossed a resend) and acks for ids we never issued change nothing. ``stored=False`` is
   the learner refusing that copy: the query stays in flight and the timeout resends it.
 - ``len(pending) + len(answered) <= budget`` always; :meth:`on_query` refuses to break it.
+- A demonstrator may give a request back (:meth:`on_return`, a person closed the teaching
+  page): it is re-sent at once, same id, ``attempt + 1``; a return from anyone but the
+  worker holding the query changes nothing.
+- People are slow: requests to human teaching stations (worker ids ``human-*``) time out
+  after ``human_timeout``. With ``fallback_after`` set (a mixed run) people come first and
+  any other demonstrator may take a query only once it has been pending that long::
+
+    d = Dispatcher(budget=5, request_timeout=30.0, human_timeout=600.0, fallback_after=120.0)
 """
 
 from __future__ import annotations
@@ -36,7 +44,15 @@ from typing import Any, Literal
 
 import numpy as np
 
-SendReason = Literal["new", "timeout", "worker_lost", "restart"]
+SendReason = Literal["new", "timeout", "worker_lost", "restart", "returned"]
+HUMAN_PREFIX = "human"  # the worker ids of teaching stations: human-0, human-<pid>, ...
+
+
+def is_human(worker_id: str) -> bool:
+    """Whether ``worker_id`` names a teaching station (a person) rather than a planner."""
+    return worker_id.startswith(HUMAN_PREFIX)
+
+
 AckOutcome = Literal["answered", "duplicate", "unknown", "refused"]
 
 
@@ -118,13 +134,27 @@ class _Worker:
 class Dispatcher:
     """The pending table and the assignment and retry policy of the query broker."""
 
-    def __init__(self, budget: int, request_timeout: float, record_grace: float = 5.0):
+    def __init__(
+        self,
+        budget: int,
+        request_timeout: float,
+        record_grace: float = 5.0,
+        human_timeout: float | None = None,
+        fallback_after: float | None = None,
+    ):
         if budget < 0:
             raise ValueError(f"budget must not be negative, got {budget}")
-        if request_timeout <= 0:
-            raise ValueError(f"request_timeout must be positive, got {request_timeout}")
+        for name, value in (
+            ("request_timeout", request_timeout),
+            ("human_timeout", human_timeout),
+            ("fallback_after", fallback_after),
+        ):
+            if value is not None and value <= 0:
+                raise ValueError(f"{name} must be positive, got {value}")
         self.budget = budget
         self.request_timeout = request_timeout
+        self.human_timeout = request_timeout if human_timeout is None else human_timeout
+        self.fallback_after = fallback_after
         # The broker hears the demo itself (its length goes into queries.csv) and the ack on
         # separate subscriptions; the ack usually comes last, but a record waits this long.
         self.record_grace = record_grace
@@ -213,6 +243,15 @@ class Dispatcher:
         )
         return AckResult("answered", self._assign(now))
 
+    def on_return(self, query_id: str, worker_id: str, now: float) -> list[Send]:
+        """``worker_id`` gave ``query_id`` back unanswered: send it again, same id, at once."""
+        entry = self.pending.get(query_id)
+        if entry is None or entry.worker != worker_id:
+            return []  # answered, timed out or re-sent already: the return is stale
+        self._free(worker_id, now)
+        self._requeue(entry, "returned")
+        return self._assign(now)
+
     def on_demo(
         self, query_id: str, worker_id: str, length: int, meta: dict[str, Any] | None = None
     ) -> None:
@@ -231,7 +270,8 @@ class Dispatcher:
             assert entry.worker is not None
             self._free(entry.worker, now)
             self._requeue(entry, "timeout")  # oldest ends up first in the queue
-        return self._assign(now) if expired else []
+        # In a mixed run a query may have waited long enough for a planner to take it.
+        return self._assign(now) if expired or self.fallback_after is not None else []
 
     def pop_records(self, now: float) -> list[Answered]:
         """Answered queries ready for ``queries.csv``: their demo seen, or waited for enough."""
@@ -255,21 +295,40 @@ class Dispatcher:
         if worker is not None:
             worker.busy, worker.idle_since = None, now
 
+    def _eligible(self, entry: Pending, worker_id: str, now: float) -> bool:
+        if self.fallback_after is None or is_human(worker_id):
+            return True
+        return now - entry.issued >= self.fallback_after
+
     def _assign(self, now: float) -> list[Send]:
         sends = []
-        while self.queue:
+        for query_id in list(self.queue):  # oldest first; resends are at the front
             free = [w for w, s in self.workers.items() if s.busy is None]
             if not free:
                 break
-            entry = self.pending[self.queue.popleft()]
-            # Someone new first (a worker that timed out may be stuck), then the longest idle.
-            worker_id = min(free, key=lambda w: (w in entry.tried, self.workers[w].idle_since, w))
+            entry = self.pending[query_id]
+            free = [w for w in free if self._eligible(entry, w, now)]
+            if not free:
+                continue  # a mixed run's planner waits; a younger query may suit a person
+            self.queue.remove(query_id)
+            # A person first in a mixed run, then someone new (a worker that timed out may be
+            # stuck), then the longest idle.
+            worker_id = min(
+                free,
+                key=lambda w: (
+                    self.fallback_after is not None and not is_human(w),
+                    w in entry.tried,
+                    self.workers[w].idle_since,
+                    w,
+                ),
+            )
             sends.append(self._send(entry, worker_id, now))
         return sends
 
     def _send(self, entry: Pending, worker_id: str, now: float) -> Send:
         entry.attempts += 1
-        entry.worker, entry.deadline = worker_id, now + self.request_timeout
+        timeout = self.human_timeout if is_human(worker_id) else self.request_timeout
+        entry.worker, entry.deadline = worker_id, now + timeout
         if worker_id not in entry.tried:
             entry.tried.append(worker_id)
         self.workers[worker_id].busy = entry.query_id
@@ -280,7 +339,7 @@ class Dispatcher:
             entry.feature.copy(),
             entry.attempts,
             reason,
-            self.request_timeout,
+            timeout,
             dict(entry.info),
         )
 
