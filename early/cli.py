@@ -92,7 +92,13 @@ def train(
     task: Annotated[
         str, typer.Option(help="Built-in task (nav-1, nav-2, nav-3) or a task TOML file.")
     ] = "nav-1",
-    method: Annotated[str, typer.Option(help="Learning method: early, sac or sac-lfd.")] = "early",
+    method: Annotated[
+        str,
+        typer.Option(
+            help="Learning method: early, sac, sac-lfd, ddpg-lfd, i-arld, gail, bc,"
+            " early-bernoulli or early-current (docs/methods.md)."
+        ),
+    ] = "early",
     steps: Annotated[int, typer.Option(help="Environment steps to train for.")] = 100_000,
     seed: Annotated[int, typer.Option(help="Seed of the run (policy, env and demonstrator).")] = 0,
     run_dir: Annotated[
@@ -141,10 +147,30 @@ def train(
     reward_scale: Annotated[
         float, typer.Option(help="Multiply rewards by this for learning.")
     ] = SAC_DEFAULTS.reward_scale,
+    demonstrator: Annotated[
+        str,
+        typer.Option(
+            help="Who answers queries (distributed runs): rrt (the oracle), human (a teaching "
+            "station; prints its URL) or mixed (people first, the oracle as fallback)."
+        ),
+    ] = "rrt",
+    teach_port: Annotated[
+        int, typer.Option(help="The teaching station's web port (human, mixed); 0 picks one.")
+    ] = 0,
+    human_timeout: Annotated[
+        float,
+        typer.Option(
+            help="Seconds a person has per request; in mixed runs also how long a query waits "
+            "for a person before the oracle takes it."
+        ),
+    ] = 600.0,
+    teach_rate: Annotated[
+        float, typer.Option(help="Env steps per second while a person drives (human, mixed).")
+    ] = 10.0,
 ) -> None:
     """Train an agent and write its run directory."""
     from early.envs import TaskError, load_task
-    from early.train import METHODS, TrainConfig
+    from early.train import DISTRIBUTED_METHODS, METHODS, TrainConfig
     from early.train import train as run_training
 
     try:
@@ -182,6 +208,25 @@ def train(
     run_dir = run_dir or default_run_dir(task, method, seed)
     console.print(f"run directory: [bold]{run_dir}[/bold]")
     distributed = not inline and DISTRIBUTED_RUNNER is not None
+    if not inline and DISTRIBUTED_RUNNER is None:
+        console.print("note: the distributed services are not installed here; running inline")
+    if distributed and method not in DISTRIBUTED_METHODS:
+        console.print(
+            f"note: the distributed services run {', '.join(DISTRIBUTED_METHODS)} only;"
+            f" running {method} inline"
+        )
+        distributed = False
+    if demonstrator not in ("rrt", "human", "mixed"):
+        _fail(f"unknown demonstrator '{demonstrator}'; choose rrt, human or mixed")
+    if demonstrator != "rrt" and not distributed:
+        _fail(
+            f"--demonstrator {demonstrator} needs the distributed services (no --inline), "
+            f"which run {', '.join(DISTRIBUTED_METHODS)}"
+        )
+    if human_timeout <= 0:
+        _fail(f"--human-timeout must be positive, got {human_timeout}")
+    if teach_rate <= 0:
+        _fail(f"--teach-rate must be positive, got {teach_rate}")
     with TrainProgress() as progress:
         if distributed:
             options = {
@@ -189,6 +234,10 @@ def train(
                 "oracle_workers": oracle_workers,
                 "ray": ray or ray_address is not None,
                 "ray_address": ray_address,
+                "demonstrator": demonstrator,
+                "teach_port": teach_port,
+                "human_timeout": human_timeout,
+                "teach_rate": teach_rate,
             }
             summary = DISTRIBUTED_RUNNER(config, run_dir, options, progress)
         else:
@@ -204,10 +253,10 @@ def evaluate(
     """Re-evaluate a saved policy on the task's fixed test starts."""
     import torch
 
-    from early.envs import NavEnv, parse_task
+    from early.envs import parse_task
     from early.evaluate import Evaluator
     from early.run_dir import RunDirectory
-    from early.sac import SAC, SACConfig
+    from early.train import load_policy
 
     run = RunDirectory(run_dir) if run_dir.is_dir() else None
     if run is None or not run.checkpoint_path.is_file():
@@ -216,9 +265,11 @@ def evaluate(
     task = parse_task(checkpoint["task"], where=str(run.checkpoint_path))
     config = run.read_json("config.json")["config"] if (run.path / "config.json").is_file() else {}
     episodes = episodes or int(config.get("eval_episodes", 1000))
-    sac = SAC(4, 2, NavEnv(task).observation_space.high, SACConfig(**checkpoint["sac_config"]))
-    sac.load_state_dict(checkpoint["sac"])
-    result = Evaluator(task, episodes=episodes).evaluate(lambda o: sac.act(o, deterministic=True))
+    try:
+        policy = load_policy(checkpoint, task)
+    except ValueError as error:
+        _fail(f"{run.checkpoint_path}: {error}")
+    result = Evaluator(task, episodes=episodes).evaluate(policy)
     record = {
         "task": task.name,
         "episodes": episodes,
@@ -229,6 +280,177 @@ def evaluate(
     }
     run.write_json("eval.json", record)
     console.print_json(json.dumps(record))
+
+
+# --- experiments and reports (`early experiment`, `early report`) -----------------------
+
+
+class ExperimentProgress:
+    """The grid's progress bar, plus one bar per run in flight (its last evaluation)."""
+
+    def __init__(self) -> None:
+        self.bar = Progress(
+            TextColumn("[bold]{task.description:<28}"),
+            BarColumn(),
+            TaskProgressColumn(),
+            TextColumn("{task.fields[detail]}"),
+            TimeRemainingColumn(),
+            console=console,
+        )
+        self.grid = self.bar.add_task("grid", total=1, detail="")
+        self.rows: dict[str, Any] = {}
+
+    def __enter__(self) -> ExperimentProgress:
+        self.bar.__enter__()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.bar.__exit__(*exc)
+
+    def __call__(self, status: Any) -> None:
+        failed = f", [red]{status.failed} failed[/red]" if status.failed else ""
+        # Runs in flight count by their share of steps, so the grid's time left moves too.
+        partial = sum((step or 0) / status.steps for step in status.running.values())
+        self.bar.update(
+            self.grid,
+            total=status.total,
+            completed=status.done + partial,
+            detail=f"{status.done}/{status.total} runs{failed}",
+        )
+        for name in [n for n in self.rows if n not in status.running]:
+            self.bar.remove_task(self.rows.pop(name))
+        for name, step in status.running.items():
+            if name not in self.rows:
+                self.rows[name] = self.bar.add_task(name, total=status.steps, detail="starting")
+            detail = "starting" if step is None else f"{step}/{status.steps} steps"
+            self.bar.update(self.rows[name], completed=step or 0, detail=detail)
+
+
+def _split(text: str) -> list[str]:
+    return [part.strip() for part in text.split(",") if part.strip()]
+
+
+@app.command()
+def experiment(
+    out: Annotated[Path, typer.Option(help="The experiment's folder (runs/, report.md, ...).")],
+    tasks: Annotated[str, typer.Option(help="Tasks, comma-separated.")] = "nav-1,nav-2,nav-3",
+    methods: Annotated[
+        str, typer.Option(help="Methods, comma-separated (any of `early train --method`).")
+    ] = "early,sac-lfd,ddpg-lfd,i-arld,gail,bc",
+    seeds: Annotated[str, typer.Option(help="Seeds, comma-separated.")] = "0,1,2,3,4",
+    steps: Annotated[int, typer.Option(help="Environment steps per run.")] = 100_000,
+    jobs: Annotated[int, typer.Option(help="Runs at once (processes, or Ray tasks).")] = 1,
+    ray_address: Annotated[
+        str | None,
+        typer.Option(help="Run each run as a Ray task on this cluster (HOST:PORT, or 'local')."),
+    ] = None,
+    eval_every: Annotated[int, typer.Option(help="Evaluate every this many env steps.")] = 1000,
+    eval_episodes: Annotated[int, typer.Option(help="Test episodes per evaluation.")] = 1000,
+    demo_budget: Annotated[int, typer.Option(help="Most demos a run may use.")] = 60,
+    torch_threads: Annotated[
+        int | None,
+        typer.Option(help="Torch threads per run; default: the machine's split between jobs."),
+    ] = None,
+    train_args: Annotated[
+        str, typer.Option(help="More `early train` options for every run, e.g. '--alpha 0.1'.")
+    ] = "",
+) -> None:
+    """Train every (task, method, seed) of a grid, resuming what is done, then report it."""
+    import shlex
+    import sys
+
+    from early.experiment import (
+        ExperimentConfig,
+        ExperimentError,
+        ExperimentInterrupted,
+        run_experiment,
+    )
+
+    try:
+        seed_list = [int(s) for s in _split(seeds)]
+    except ValueError:
+        _fail(f"--seeds must be integers separated by commas, got {seeds!r}")
+    config = ExperimentConfig(
+        tasks=_split(tasks),
+        methods=_split(methods),
+        seeds=seed_list,
+        steps=steps,
+        out=out,
+        jobs=jobs,
+        ray_address=ray_address,
+        eval_every=eval_every,
+        eval_episodes=eval_episodes,
+        demo_budget=demo_budget,
+        train_args=shlex.split(train_args),
+        torch_threads=torch_threads,
+    )
+    try:
+        config.validate()
+    except ExperimentError as error:
+        _fail(str(error))
+    command = "early " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    count = len(config.grid())
+    console.print(f"experiment: [bold]{out}[/bold], {count} run{'' if count == 1 else 's'}")
+    try:
+        with ExperimentProgress() as progress:
+            result = run_experiment(config, on_status=progress, command=command)
+    except ExperimentError as error:
+        _fail(str(error))
+    except ExperimentInterrupted as stopped:
+        console.print(f"[yellow]interrupted:[/yellow] {stopped}; run the same command to resume")
+        raise typer.Exit(code=130) from None
+    console.print(
+        f"{len(result.completed)} trained, {len(result.skipped)} already complete, "
+        f"{len(result.failed)} failed"
+    )
+    for run in result.failed:
+        console.print(f"[red]failed:[/red] {out / 'runs' / run.name / 'train.log'}")
+    if result.report is not None:
+        console.print(f"report: [bold]{result.report.report}[/bold]")
+    if result.failed:
+        raise typer.Exit(code=1)
+
+
+@app.command()
+def report(
+    run_dirs: Annotated[
+        list[Path],
+        typer.Argument(help="Run directories, or folders holding run directories (runs/)."),
+    ],
+    out: Annotated[Path, typer.Option(help="Where report.md, summary.csv, figures/ go.")] = Path(
+        "report"
+    ),
+    title: Annotated[str, typer.Option(help="The report's heading.")] = "EARLY: results",
+    methods: Annotated[
+        str, typer.Option(help="Order of methods in tables and figures, comma-separated.")
+    ] = "",
+) -> None:
+    """Tables and figures (the paper's Figures 3 and 5, steps-to-converge) for any runs."""
+    import shlex
+    import sys
+
+    from early.report import ReportConfig, write_report
+
+    paths: list[Path] = []
+    for path in run_dirs:
+        if not path.is_dir():
+            _fail(f"{path} is not a directory")
+        if (path / "config.json").is_file():
+            paths.append(path)
+        else:  # a folder of runs, such as an experiment's runs/
+            paths.extend(sorted(p for p in path.iterdir() if (p / "config.json").is_file()))
+    command = "early " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    config = ReportConfig(out=out, title=title, methods=_split(methods), command=command)
+    try:
+        files = write_report(paths, config)
+    except ValueError as error:
+        _fail(str(error))
+    for warning in files.warnings:
+        console.print(f"[yellow]skipped:[/yellow] {warning}", soft_wrap=True)
+    console.print(f"report: [bold]{files.report}[/bold], {len(files.figures)} figures")
+
+
+# --- end of experiments and reports ------------------------------------------------------
 
 
 def main() -> None:

@@ -1,7 +1,10 @@
-"""The learner: SAC on the merged agent and demo buffers, with its evaluation and run directory.
+"""The learner: an agent (SAC by default) with the run's demo store, evaluation and run directory.
 
 One class serves both the inline trainer and the learner service, so both learn,
-evaluate, store demos and write the run directory in exactly the same way::
+evaluate, store demos and write the run directory in exactly the same way. The
+learning itself is the :class:`early.agent.Agent`'s: SAC on the dual replay for
+EARLY and its SAC baselines, another agent for the other baselines
+(``Learner(config, run, mode, make_agent=BCAgent.build)``)::
 
     learner = Learner(config, run, mode="inline")
     learner.add_transitions(obs, actions, rewards, next_obs, terminated)
@@ -25,11 +28,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from early.agent import Agent, SACAgent
 from early.demo_store import DemoStore
-from early.envs import NavEnv, load_task
+from early.envs import Task, load_task
 from early.evaluate import EvalResult, Evaluator, expert_success_rate, steps_to_converge
 from early.oracle import RRTStarOracle
-from early.replay import DualReplay
 from early.run_dir import RunDirectory
 from early.sac import SAC, Losses
 from early.torch_setup import configure_torch
@@ -54,6 +57,7 @@ class Progress:
 
 
 ProgressCallback = Callable[[Progress], None]
+AgentFactory = Callable[["TrainConfig", Task], Agent]
 
 
 def expert_level(
@@ -73,7 +77,11 @@ def expert_level(
 
 
 class Learner:
-    """SAC, the dual replay, the demo store, the evaluator and the run directory's writers."""
+    """The agent, the demo store, the evaluator and the run directory's writers.
+
+    ``make_agent`` builds the agent once the seeds are set; the default is SAC on the
+    dual replay (:meth:`early.agent.SACAgent.build`).
+    """
 
     def __init__(
         self,
@@ -81,6 +89,7 @@ class Learner:
         run: RunDirectory,
         mode: str,
         progress: ProgressCallback | None = None,
+        make_agent: AgentFactory | None = None,
     ):
         config.validate()
         configure_torch()
@@ -102,13 +111,14 @@ class Learner:
         self.sample_generator = torch.Generator().manual_seed(config.seed)
         self.evaluator = Evaluator(self.task, episodes=config.eval_episodes)
         self.expert = expert_level(config, self.evaluator, progress)
-        self.sac = SAC(4, 2, NavEnv(self.task).observation_space.high, config.sac)
-        self.replay = DualReplay(4, 2, config.buffer_capacity)
+        self.agent: Agent = (make_agent or SACAgent.build)(config, self.task)
         self.store = DemoStore(run.demos_path)
         run.create_logs()  # queries.csv exists, header only, even if no demo is ever asked for
+        self.demos_used = 0  # demos learned from (for I-ARLD: takeovers)
+        self.demo_steps = 0  # their transitions
         # A restarted learner gets every stored demo back before it learns again.
         for stored in self.store.load():
-            self.replay.add_demo(stored.trajectory)
+            self.learn_demo(stored.trajectory)
         self.env_steps = 0
         self.episodes = 0
         self.losses: Losses | None = None
@@ -118,8 +128,14 @@ class Learner:
         self.started = time.perf_counter()
 
     @property
-    def demos_used(self) -> int:
-        return self.replay.demo_episodes
+    def sac(self) -> SAC:
+        """The SAC of a SAC-based agent (EARLY, its ablations, sac, sac-lfd, gail, i-arld)."""
+        return self.agent.sac  # type: ignore[attr-defined]
+
+    @property
+    def replay(self) -> Any:
+        """The agent's replay (a :class:`early.replay.DualReplay` for SAC-based agents)."""
+        return self.agent.replay  # type: ignore[attr-defined]
 
     def add_transitions(
         self,
@@ -128,10 +144,21 @@ class Learner:
         rewards: np.ndarray,
         next_observations: np.ndarray,
         terminated: np.ndarray,
+        ended: np.ndarray | None = None,
     ) -> None:
-        """Roll-out steps into the agent buffer; they count as environment steps."""
-        self.replay.add_agent(observations, actions, rewards, next_observations, terminated)
+        """Roll-out steps into the agent's replay; they count as environment steps.
+
+        ``ended`` marks each episode's last step (terminated or truncated); agents that
+        chain steps into n-step returns need it, the others ignore it.
+        """
+        self.agent.add_transitions(
+            observations, actions, rewards, next_observations, terminated, ended
+        )
         self.env_steps += len(rewards)
+
+    def count_teacher_steps(self, steps: int) -> None:
+        """Environment steps a teacher took (an I-ARLD takeover): counted, learned as a demo."""
+        self.env_steps += steps
 
     def end_episode(self, success: bool) -> None:
         self.episodes += 1
@@ -154,19 +181,37 @@ class Learner:
         It touches only the demo store, so a service may call it from the thread that
         receives demos (to ack them at once) while another thread trains.
         """
-        return self.store.add(query_id, demo, env_step=self.env_steps, source=source, meta=meta)
+        fresh = self.store.add(query_id, demo, env_step=self.env_steps, source=source, meta=meta)
+        if fresh and meta and "human_seconds" in meta:  # a person's demo: their time counts
+            self.run.human_demos.append(
+                {
+                    "query_id": query_id,
+                    "station_id": source,
+                    "seconds": float(meta["human_seconds"]),
+                    "retries": int(meta.get("human_retries", 0)),
+                }
+            )
+        return fresh
+
+    def add_task_load(self, row: dict[str, Any]) -> None:
+        """One teaching session's NASA-TLX form into ``task_load.csv``.
+
+        ``row`` has the columns of :data:`early.run_dir.TASK_LOAD_FIELDS`.
+        """
+        self.run.task_load.append(row)
 
     def learn_demo(self, demo: Trajectory) -> None:
-        """The learning half of :meth:`add_demo`: the demo joins the demo buffer."""
-        self.replay.add_demo(demo)
+        """The learning half of :meth:`add_demo`: the demo joins the agent's demo buffer."""
+        self.agent.add_demo(demo)
+        self.demos_used += 1
+        self.demo_steps += demo.length
 
     def update(self) -> Losses | None:
-        """One SAC gradient step on a half-agent, half-demo batch, once a batch is there."""
-        if not self.replay.ready(self.config.sac.batch_size):
-            return None
-        batch = self.replay.sample(self.config.sac.batch_size, self.sample_generator)
-        self.losses = self.sac.update(batch)
-        return self.losses
+        """One gradient step of the agent (for SAC: on a half-agent, half-demo batch)."""
+        losses = self.agent.update(self.sample_generator)
+        if losses is not None:
+            self.losses = losses
+        return losses
 
     def uncertainty(self, rollout: Trajectory) -> float:
         """The roll-out's trajectory TD uncertainty under the current critics."""
@@ -184,7 +229,7 @@ class Learner:
         return self.evaluate()
 
     def evaluate(self) -> EvalResult:
-        result = self.evaluator.evaluate(lambda o: self.sac.act(o, deterministic=True))
+        result = self.evaluator.evaluate(lambda o: self.agent.act(o, deterministic=True))
         self.history.append((self.env_steps, result.success_rate))
         elapsed = time.perf_counter() - self.started
         losses = self.losses
@@ -199,7 +244,7 @@ class Learner:
                 "train_success_rate": (
                     float(np.mean(self.recent_success)) if self.recent_success else None
                 ),
-                "updates": self.sac.updates,
+                "updates": self.agent.updates,
                 "critic_loss": None if losses is None else losses.critic,
                 "actor_loss": None if losses is None else losses.actor,
                 "alpha": None if losses is None else losses.alpha,
@@ -226,8 +271,8 @@ class Learner:
     def checkpoint(self) -> None:
         torch.save(
             {
-                "sac": self.sac.state_dict(),
-                "sac_config": dataclasses.asdict(self.config.sac),
+                **self.agent.checkpoint(),
+                "method": self.config.method,
                 "task": self.task.to_dict(),
                 "env_step": self.env_steps,
             },
@@ -248,8 +293,9 @@ class Learner:
             "status": status,
             "env_steps": self.env_steps,
             "episodes": self.episodes,
-            "updates": self.sac.updates,
+            "updates": self.agent.updates,
             "demos_used": self.demos_used,
+            "demo_steps": self.demo_steps,
             "demo_budget": self.config.demo_budget,
             "expert_success_rate": self.expert,
             "final_success_rate": rates[-1] if rates else None,

@@ -9,6 +9,11 @@ uncertainty; the rule answers with the feature to ask a demonstrator for, or
         feature = rule.observe(episode.initial_state, uncertainty)
         if feature is not None:
             demo = demonstrator.demonstrate(feature)
+
+Two ablations of the paper reuse the rule and change one half of it each:
+:class:`BernoulliQuery` (*when*: a coin with probability ``ratio`` instead of the
+threshold) and :class:`CurrentQuery` (*what*: the roll-out's own feature instead of
+the history's most uncertain one).
 """
 
 from __future__ import annotations
@@ -82,14 +87,58 @@ class EarlyQuery:
         self.threshold = ordered[self.threshold_index]
         decision = QueryDecision(None, self.threshold)
         leaving = 0  # the oldest entry
-        if uncertainty > self.threshold and self.used < self.budget:
-            most = int(np.argmax(self.uncertainties))
+        if self.triggered(uncertainty, self.threshold) and self.used < self.budget:
+            chosen = self.choose()
             decision = QueryDecision(
-                self.features[most].copy(), self.threshold, self.uncertainties[most]
+                self.features[chosen].copy(), self.threshold, self.uncertainties[chosen]
             )
             self.used += 1
             if self.distinct:
-                leaving = most
+                leaving = chosen
         del self.features[leaving]
         del self.uncertainties[leaving]
         return decision
+
+    def triggered(self, uncertainty: float, threshold: float) -> bool:
+        """*When*: the roll-out is more uncertain than the history's threshold."""
+        return uncertainty > threshold
+
+    def choose(self) -> int:
+        """*What*: the index in the history of the feature to ask for (the most uncertain)."""
+        return int(np.argmax(self.uncertainties))
+
+
+class BernoulliQuery(EarlyQuery):
+    """Ablation ``early-bernoulli``: ask with probability ``ratio`` after each roll-out.
+
+    Everything else is EARLY's: the rule waits for a full history, asks for its most
+    uncertain feature and spends at most ``budget``. Only the trigger ignores the
+    uncertainty, so the comparison isolates EARLY's *when*::
+
+        rule = BernoulliQuery(history=20, ratio=0.35, budget=60, rng=np.random.default_rng(0))
+    """
+
+    def __init__(
+        self,
+        history: int = 20,
+        ratio: float = 0.35,
+        budget: int = 60,
+        rng: np.random.Generator | None = None,
+    ):
+        super().__init__(history, ratio, budget)
+        self.rng = rng if rng is not None else np.random.default_rng()
+
+    def triggered(self, uncertainty: float, threshold: float) -> bool:
+        return bool(self.rng.random() < self.ratio)
+
+
+class CurrentQuery(EarlyQuery):
+    """Ablation ``early-current``: when to ask as EARLY, but ask for the roll-out's own start.
+
+    Isolates EARLY's *what*: the history's most uncertain feature is not used::
+
+        rule = CurrentQuery(history=20, ratio=0.35, budget=60)
+    """
+
+    def choose(self) -> int:
+        return len(self.uncertainties) - 1  # the entry just appended

@@ -1,9 +1,11 @@
-"""The inline trainer: the whole EARLY loop in one process, top to bottom.
+"""The inline trainer: the whole loop of every method in one process, top to bottom.
 
-Each environment step feeds the agent buffer and triggers one SAC update; each
-finished roll-out is scored for uncertainty and shown to the query rule, which
-may ask the demonstrator for a whole episode; every ``eval_every`` steps the
-deterministic policy is evaluated on the fixed test starts::
+Each environment step feeds the agent's buffer and triggers one update; each
+finished roll-out is scored for uncertainty and shown to the method's query rule
+(EARLY and its ablations), which may ask the demonstrator for a whole episode;
+every ``eval_every`` steps the deterministic policy is evaluated on the fixed test
+starts. :data:`METHODS` says, per method, which agent learns and where its demos
+come from (none, up front, episode queries or I-ARLD's takeovers)::
 
     summary = train(TrainConfig(task="nav-1", method="early", steps=100_000, seed=0),
                     run_dir=Path("runs/nav-1-early-0"))
@@ -12,24 +14,27 @@ deterministic policy is evaluated on the fixed test starts::
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from early.agent import SACAgent
+from early.baselines.bc import BCAgent, BCConfig
+from early.baselines.ddpg_lfd import DDPGLfD, DDPGLfDConfig
+from early.baselines.gail import GAILAgent, GAILConfig
+from early.baselines.i_arld import IARLDConfig, IARLDTeacher, Takeover
 from early.envs import NavEnv, Task
-from early.learner import Learner, Progress, ProgressCallback
+from early.learner import AgentFactory, Learner, Progress, ProgressCallback
 from early.oracle import OracleConfig, RRTStarOracle
-from early.query import EarlyQuery
+from early.query import BernoulliQuery, CurrentQuery, EarlyQuery
 from early.run_dir import RunDirectory
-from early.sac import SACConfig
+from early.sac import SAC, SACConfig
 from early.trajectory import Trajectory
 
-__all__ = ["METHODS", "Progress", "TrainConfig", "train"]
-
-METHODS = ("early", "sac", "sac-lfd")
-UPFRONT_METHODS = ("sac-lfd",)  # demo-then-train: the whole budget before the first step
+__all__ = ["METHODS", "Method", "Progress", "TrainConfig", "train"]
 
 
 @dataclass
@@ -50,6 +55,11 @@ class TrainConfig:
     random_steps: int = 0  # uniform random actions before the policy takes over
     sac: SACConfig = field(default_factory=SACConfig)
     oracle: OracleConfig = field(default_factory=OracleConfig)
+    # The baselines' own settings (each used by its method only).
+    ddpg_lfd: DDPGLfDConfig = field(default_factory=DDPGLfDConfig)
+    i_arld: IARLDConfig = field(default_factory=IARLDConfig)
+    gail: GAILConfig = field(default_factory=GAILConfig)
+    bc: BCConfig = field(default_factory=BCConfig)
 
     def validate(self) -> None:
         if self.method not in METHODS:
@@ -67,11 +77,21 @@ class TrainConfig:
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
         """The inverse of :meth:`to_dict` (as read back from ``config.json``)."""
         data = dict(data)
-        sac = SACConfig(**data.pop("sac", {}))
-        oracle_fields = dict(data.pop("oracle", {}))
-        if "margins" in oracle_fields:
-            oracle_fields["margins"] = tuple(oracle_fields["margins"])
-        return cls(**data, sac=sac, oracle=OracleConfig(**oracle_fields))
+        sections = {
+            "sac": SACConfig,
+            "oracle": OracleConfig,
+            "ddpg_lfd": DDPGLfDConfig,
+            "i_arld": IARLDConfig,
+            "gail": GAILConfig,
+            "bc": BCConfig,
+        }
+        nested = {}
+        for name, section in sections.items():
+            fields = dict(data.pop(name, {}))  # older config.json files lack new sections
+            if name == "oracle" and "margins" in fields:
+                fields["margins"] = tuple(fields["margins"])
+            nested[name] = section(**fields)
+        return cls(**data, **nested)
 
 
 class EpisodeRecorder:
@@ -97,17 +117,90 @@ class EpisodeRecorder:
         )
 
 
-def make_query_rule(config: TrainConfig, task: Task) -> EarlyQuery | None:
-    """The method's query rule; ``None`` for methods that never ask."""
-    if config.method not in ("early",):
-        return None
-    ratio = task.r_query if config.r_query is None else config.r_query
+def _ratio(config: TrainConfig, task: Task) -> float:
+    return task.r_query if config.r_query is None else config.r_query
+
+
+def _early_rule(config: TrainConfig, task: Task) -> EarlyQuery:
     return EarlyQuery(
         history=config.history,
-        ratio=ratio,
+        ratio=_ratio(config, task),
         budget=config.demo_budget,
         distinct=config.distinct_queries,
     )
+
+
+def _bernoulli_rule(config: TrainConfig, task: Task) -> EarlyQuery:
+    rng = np.random.default_rng([config.seed, 0xB3])
+    return BernoulliQuery(config.history, _ratio(config, task), config.demo_budget, rng)
+
+
+def _current_rule(config: TrainConfig, task: Task) -> EarlyQuery:
+    return CurrentQuery(config.history, _ratio(config, task), config.demo_budget)
+
+
+@dataclass(frozen=True)
+class Method:
+    """How a method trains: which agent learns, and where its demos come from.
+
+    ``upfront``: the whole budget as demos from uniform starts before the first step;
+    ``rule``: an episode query rule shown every roll-out (EARLY and its ablations);
+    ``takeover``: I-ARLD's per-state oracle takeovers. ``distributed``: the services
+    (``early train`` without ``--inline``) can run it.
+    """
+
+    summary: str
+    agent: AgentFactory = SACAgent.build
+    upfront: bool = False
+    rule: Callable[[TrainConfig, Task], EarlyQuery] | None = None
+    takeover: bool = False
+    distributed: bool = False
+
+
+METHODS: dict[str, Method] = {
+    "early": Method(
+        "EARLY: SAC, episode queries by TD uncertainty", rule=_early_rule, distributed=True
+    ),
+    "sac": Method("SAC without demos", distributed=True),
+    "sac-lfd": Method("SAC on 60 up-front uniform demos", upfront=True, distributed=True),
+    "ddpg-lfd": Method("DDPGfD on 60 up-front uniform demos", agent=DDPGLfD.build, upfront=True),
+    "i-arld": Method("SAC with short oracle takeovers at uncertain states", takeover=True),
+    "gail": Method(
+        "GAIL from 60 uniform demos, no env reward", agent=GAILAgent.build, upfront=True
+    ),
+    "bc": Method("behaviour cloning on 60 uniform demos", agent=BCAgent.build, upfront=True),
+    "early-bernoulli": Method("ablation: ask with probability r_query", rule=_bernoulli_rule),
+    "early-current": Method("ablation: ask for the roll-out's own start", rule=_current_rule),
+}
+# Demo-then-train methods: the whole budget before the first step (the broker's business).
+UPFRONT_METHODS = tuple(name for name, method in METHODS.items() if method.upfront)
+DISTRIBUTED_METHODS = tuple(name for name, method in METHODS.items() if method.distributed)
+
+
+def make_query_rule(config: TrainConfig, task: Task) -> EarlyQuery | None:
+    """The method's episode query rule; ``None`` for methods that never ask per episode."""
+    make = METHODS[config.method].rule
+    return None if make is None else make(config, task)
+
+
+def load_policy(checkpoint: dict[str, Any], task: Task) -> Callable[[np.ndarray], np.ndarray]:
+    """The deterministic policy of a ``policy.pt``, whichever method wrote it.
+
+    SAC-based methods (GAIL too) store SAC's state; BC and DDPG-LfD their own::
+
+        policy = load_policy(torch.load(run / "policy.pt", weights_only=False), task)
+        Evaluator(task).evaluate(policy)
+    """
+    if "sac" in checkpoint:
+        sac = SAC(4, 2, NavEnv(task).observation_space.high, SACConfig(**checkpoint["sac_config"]))
+        sac.load_state_dict(checkpoint["sac"])
+        return lambda obs: sac.act(obs, deterministic=True)
+    restorers = {"bc": BCAgent.restore, "ddpg_lfd": DDPGLfD.restore}
+    for key, restore in restorers.items():
+        if key in checkpoint:
+            agent = restore(checkpoint, task)
+            return lambda obs: agent.act(obs, deterministic=True)
+    raise ValueError(f"no policy in this checkpoint (method {checkpoint.get('method')})")
 
 
 def upfront_demo_starts(config: TrainConfig, task: Task) -> np.ndarray:
@@ -124,12 +217,17 @@ def train(
     config: TrainConfig, run_dir: Path, progress: ProgressCallback | None = None
 ) -> dict[str, Any]:
     """Run one training job inline and return its summary (also written to the run dir)."""
-    learner = Learner(config, RunDirectory(run_dir), mode="inline", progress=progress)
-    task, run = learner.task, learner.run
+    config.validate()
+    method = METHODS[config.method]
+    learner = Learner(
+        config, RunDirectory(run_dir), mode="inline", progress=progress, make_agent=method.agent
+    )
+    task, run, agent = learner.task, learner.run, learner.agent
     action_rng = np.random.default_rng(config.seed)
     env = NavEnv(task)
     oracle = RRTStarOracle(task, dataclasses.replace(config.oracle, seed=config.seed))
     rule = make_query_rule(config, task)
+    teacher = IARLDTeacher(config.i_arld, oracle, learner.sac.actor) if method.takeover else None
 
     def take_demo(query_id: str, feature: np.ndarray) -> Trajectory:
         """Ask the oracle; the learner stores the demo durably, then learns from it."""
@@ -137,32 +235,70 @@ def train(
         learner.add_demo(query_id, demo, source="rrt")
         return demo
 
-    if config.method in UPFRONT_METHODS:
+    def record_query(query_id: str, demo: Trajectory, **why: float | None) -> None:
+        """A row of queries.csv: where the demo started (and, if a rule asked, why)."""
+        x, y, xg, yg = (float(v) for v in demo.initial_state)
+        run.queries.append(
+            {"env_step": learner.env_steps, "query_id": query_id, "x": x, "y": y}
+            | {"x_goal": xg, "y_goal": yg, **why, "demo_length": demo.length}
+        )
+
+    if method.upfront:
         for i, feature in enumerate(upfront_demo_starts(config, task)):
-            take_demo(f"u{i:04d}", feature)
+            record_query(f"u{i:04d}", take_demo(f"u{i:04d}", feature))
 
     status = "completed"
     obs, _ = env.reset(seed=config.seed)
     recorder = EpisodeRecorder(obs)
+    takeover: Takeover | None = None  # I-ARLD: the oracle is driving
+    shown = EpisodeRecorder(obs)  # ...and the steps it has shown so far
     try:
         while learner.env_steps < config.steps:
-            if learner.env_steps < config.random_steps:
+            if teacher is not None and takeover is None:
+                takeover = teacher.consider(obs)
+                shown = EpisodeRecorder(obs)
+            if takeover is not None:
+                action = takeover.actions[len(shown.actions)]
+            elif learner.env_steps < config.random_steps:
                 action = action_rng.uniform(-1.0, 1.0, size=2).astype(np.float32)
             else:
-                action = learner.sac.act(obs)
+                action = agent.act(obs)
             next_obs, reward, terminated, truncated, _ = env.step(action)
-            learner.add_transitions(
-                obs[None],
-                action[None],
-                np.array([reward]),
-                next_obs[None],
-                np.array([float(terminated)]),
-            )
+            ended = terminated or truncated
+            if takeover is None:
+                learner.add_transitions(
+                    obs[None],
+                    action[None],
+                    np.array([reward]),
+                    next_obs[None],
+                    np.array([float(terminated)]),
+                    ended=np.array([ended]),
+                )
+            else:
+                # The oracle's steps are environment steps, learned as one short demo.
+                learner.count_teacher_steps(1)
+                shown.record(action, reward, next_obs)
+                over = ended or len(shown.actions) == len(takeover.actions)
+                if over or learner.env_steps >= config.steps:
+                    assert teacher is not None
+                    segment = shown.finish(terminated, truncated)
+                    query_id = f"t{teacher.takeovers:04d}"
+                    learner.add_demo(query_id, segment, source="rrt-takeover")
+                    teacher.finish(takeover, segment.length)
+                    u, threshold = takeover.uncertainty, takeover.threshold
+                    record_query(
+                        query_id,
+                        segment,
+                        uncertainty=u,
+                        threshold=threshold,
+                        trigger_uncertainty=u,
+                    )
+                    takeover = None
             recorder.record(action, reward, next_obs)
             learner.update()
             obs = next_obs
 
-            if terminated or truncated:
+            if ended:
                 rollout = recorder.finish(terminated, truncated)
                 learner.end_episode(rollout.success)
                 if rule is not None:
@@ -171,20 +307,12 @@ def train(
                     if decision.feature is not None:
                         query_id = f"q{rule.used:04d}"
                         demo = take_demo(query_id, decision.feature)
-                        x, y, xg, yg = (float(v) for v in decision.feature)
-                        run.queries.append(
-                            {
-                                "env_step": learner.env_steps,
-                                "query_id": query_id,
-                                "x": x,
-                                "y": y,
-                                "x_goal": xg,
-                                "y_goal": yg,
-                                "uncertainty": decision.feature_uncertainty,
-                                "threshold": decision.threshold,
-                                "trigger_uncertainty": u,
-                                "demo_length": demo.length,
-                            }
+                        record_query(
+                            query_id,
+                            demo,
+                            uncertainty=decision.feature_uncertainty,
+                            threshold=decision.threshold,
+                            trigger_uncertainty=u,
                         )
                 obs, _ = env.reset()
                 recorder = EpisodeRecorder(obs)
