@@ -20,15 +20,28 @@ from early.trajectory import Trajectory
 
 
 class TransitionBuffer:
-    """Preallocated float32 tensors, sampled by index; overwrites the oldest when full."""
+    """Preallocated float32 rows, sampled by index; overwrites the oldest when full.
+
+    One row holds a whole transition, ``[obs | action | reward | next_obs | terminated]``,
+    so drawing a batch is one index of one tensor (the fields are column views), and
+    appending one roll-out step is one row copy::
+
+        buf = TransitionBuffer(obs_dim=4, action_dim=2, capacity=1000)
+        buf.add(obs, actions, rewards, next_obs, terminated)
+        batch = buf.gather(torch.randint(len(buf), (128,)))
+    """
 
     def __init__(self, obs_dim: int, action_dim: int, capacity: int):
         self.capacity = capacity
-        self.observations = torch.zeros(capacity, obs_dim)
-        self.actions = torch.zeros(capacity, action_dim)
-        self.rewards = torch.zeros(capacity)
-        self.next_observations = torch.zeros(capacity, obs_dim)
-        self.terminated = torch.zeros(capacity)
+        self._widths = (obs_dim, action_dim, 1, obs_dim, 1)
+        self.rows = torch.zeros(capacity, sum(self._widths))
+        (
+            self.observations,
+            self.actions,
+            self.rewards,
+            self.next_observations,
+            self.terminated,
+        ) = _fields(self.rows, self._widths)
         self.size = 0
         self._next = 0
 
@@ -47,23 +60,35 @@ class TransitionBuffer:
         n = len(rewards)
         if n > self.capacity:
             raise ValueError(f"cannot add {n} transitions to a buffer of capacity {self.capacity}")
-        index = (self._next + torch.arange(n)) % self.capacity
-        self.observations[index] = torch.as_tensor(observations, dtype=torch.float32)
-        self.actions[index] = torch.as_tensor(actions, dtype=torch.float32)
-        self.rewards[index] = torch.as_tensor(rewards, dtype=torch.float32)
-        self.next_observations[index] = torch.as_tensor(next_observations, dtype=torch.float32)
-        self.terminated[index] = torch.as_tensor(terminated, dtype=torch.float32)
+        columns = (observations, actions, rewards, next_observations, terminated)
+        rows = np.empty((n, self.rows.shape[1]), dtype=np.float32)
+        offset = 0
+        for column, width in zip(columns, self._widths, strict=True):
+            rows[:, offset : offset + width] = np.asarray(column, dtype=np.float32).reshape(
+                n, width
+            )
+            offset += width
+        rows_t = torch.from_numpy(rows)
+        # At most two contiguous slices: up to the end of the ring, then from its start.
+        first = min(n, self.capacity - self._next)
+        self.rows[self._next : self._next + first] = rows_t[:first]
+        self.rows[: n - first] = rows_t[first:]
         self._next = (self._next + n) % self.capacity
         self.size = min(self.size + n, self.capacity)
 
     def gather(self, index: torch.Tensor) -> Batch:
-        return Batch(
-            self.observations[index],
-            self.actions[index],
-            self.rewards[index],
-            self.next_observations[index],
-            self.terminated[index],
-        )
+        return Batch(*_fields(self.rows[index], self._widths))
+
+
+def _fields(rows: torch.Tensor, widths: tuple[int, ...]) -> list[torch.Tensor]:
+    """The column views of packed transition rows, in :class:`Batch` order."""
+    obs_w, act_w, _, next_w, _ = widths
+    o = 0
+    a = o + obs_w
+    r = a + act_w
+    n = r + 1
+    t = n + next_w
+    return [rows[:, o:a], rows[:, a:r], rows[:, r], rows[:, n:t], rows[:, t]]
 
 
 def trajectory_transitions(
@@ -108,8 +133,8 @@ class DualReplay:
         while capacity < needed:
             capacity *= 2
         grown = TransitionBuffer(self._obs_dim, self._action_dim, capacity)
-        if len(self.demo):
-            grown.add(*(t.numpy() for t in self.demo.gather(torch.arange(len(self.demo)))))
+        grown.rows[: len(self.demo)] = self.demo.rows[: len(self.demo)]
+        grown.size = grown._next = len(self.demo)
         self.demo = grown
 
     def ready(self, batch_size: int) -> bool:
@@ -123,8 +148,7 @@ class DualReplay:
                 torch.randint(len(self.agent), (batch_size,), generator=generator)
             )
         from_demo = batch_size // 2
-        agent = self.agent.gather(
-            torch.randint(len(self.agent), (batch_size - from_demo,), generator=generator)
-        )
-        demo = self.demo.gather(torch.randint(len(self.demo), (from_demo,), generator=generator))
-        return Batch(*(torch.cat(pair) for pair in zip(agent, demo, strict=True)))
+        agent = torch.randint(len(self.agent), (batch_size - from_demo,), generator=generator)
+        demo = torch.randint(len(self.demo), (from_demo,), generator=generator)
+        rows = torch.cat([self.agent.rows[agent], self.demo.rows[demo]])
+        return Batch(*_fields(rows, self.agent._widths))

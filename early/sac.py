@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -19,6 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
+from torch.optim.adam import adam as functional_adam
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -172,6 +174,51 @@ def build_networks(
     return actor, critic
 
 
+def _init_adam_state(optimizer: torch.optim.Adam) -> None:
+    """Create Adam's per-parameter state now, as its first ``step()`` would.
+
+    :func:`_adam_step` uses it in place, and ``state_dict()`` has the usual layout.
+    """
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            optimizer.state[p] = {
+                "step": torch.tensor(0.0),
+                "exp_avg": torch.zeros_like(p, memory_format=torch.preserve_format),
+                "exp_avg_sq": torch.zeros_like(p, memory_format=torch.preserve_format),
+            }
+
+
+def _adam_step(optimizer: torch.optim.Adam, grads: Sequence[torch.Tensor]) -> None:
+    """``optimizer.step()`` with these gradients, as one fused kernel.
+
+    The maths of ``torch.optim.Adam`` through its functional form: the optimiser's
+    own hyper-parameters and state, without ``step()``'s per-call bookkeeping, which
+    on small networks costs more than the arithmetic.
+    """
+    (group,) = optimizer.param_groups
+    params = group["params"]
+    if not all(optimizer.state[p] for p in params):
+        # A state dict saved before the first step (e.g. by an older version) has none.
+        _init_adam_state(optimizer)
+    states = [optimizer.state[p] for p in params]
+    functional_adam(
+        params,
+        list(grads),
+        [s["exp_avg"] for s in states],
+        [s["exp_avg_sq"] for s in states],
+        [],
+        [s["step"] for s in states],
+        fused=True,
+        amsgrad=False,
+        beta1=group["betas"][0],
+        beta2=group["betas"][1],
+        lr=group["lr"],
+        weight_decay=group["weight_decay"],
+        eps=group["eps"],
+        maximize=False,
+    )
+
+
 class SAC:
     """The SAC agent: actor, twin critics, their target and the temperature."""
 
@@ -181,13 +228,20 @@ class SAC:
         _, self.critic_target = build_networks(obs_dim, action_dim, obs_high, config)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.learning_rate)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.learning_rate)
         self.target_entropy = (
             -float(action_dim) if config.target_entropy is None else config.target_entropy
         )
         self.log_alpha = torch.tensor(math.log(config.alpha), requires_grad=config.autotune_entropy)
-        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=config.learning_rate)
+        lr = config.learning_rate
+        # fused=True: one kernel per step for all of an optimiser's tensors (CPU fused Adam).
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=lr, fused=True)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=lr, fused=True)
+        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=lr, fused=True)
+        for optimizer in (self.actor_optimizer, self.critic_optimizer, self.alpha_optimizer):
+            _init_adam_state(optimizer)
+        self._critic_params = list(self.critic.parameters())
+        self._target_params = list(self.critic_target.parameters())
+        self._actor_params = list(self.actor.parameters())
         self.updates = 0
 
     @property
@@ -195,7 +249,13 @@ class SAC:
         return self.log_alpha.detach().exp()
 
     def update(self, batch: Batch) -> Losses:
-        """One gradient step on the critics, the actor and (if tuned) the temperature."""
+        """One gradient step on the critics, the actor and (if tuned) the temperature.
+
+        The maths is textbook SAC (tests/test_fast_path.py checks it against a plain
+        version with ``loss.backward()`` and ``optimizer.step()``); the speed comes from
+        taking gradients with ``torch.autograd.grad`` (only the ones needed, no
+        ``.grad`` to zero) and stepping Adam with one fused kernel per network.
+        """
         gamma, alpha = self.config.gamma, self.alpha
 
         # Critic: regress both Qs on the soft Bellman target of the slow target critics.
@@ -206,41 +266,33 @@ class SAC:
             rewards = self.config.reward_scale * batch.rewards
             target = rewards + gamma * (1.0 - batch.terminated) * soft_next_value
         q = self.critic(batch.observations, batch.actions)
-        critic_loss = F.mse_loss(q, target.expand_as(q), reduction="none").mean(dim=1).sum()
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_optimizer.step()
+        # The mean squared error of each critic, summed over the two.
+        critic_loss = (q - target).square().mean(dim=1).sum()
+        critic_grads = torch.autograd.grad(critic_loss, self._critic_params)
+        _adam_step(self.critic_optimizer, critic_grads)
 
-        # Actor: maximise min-Q minus alpha * log-prob; the critics are held fixed here.
-        self.critic.requires_grad_(False)
+        # Actor: maximise min-Q minus alpha * log-prob. Only the actor's gradients are
+        # asked for, so the critics' weights get none and need no freezing.
         action, log_prob = self.actor.sample(batch.observations)
         actor_loss = (alpha * log_prob - self.critic.min_q(batch.observations, action)).mean()
-        self.actor_optimizer.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self.actor_optimizer.step()
-        self.critic.requires_grad_(True)
+        actor_grads = torch.autograd.grad(actor_loss, self._actor_params)
+        _adam_step(self.actor_optimizer, actor_grads)
 
-        # Temperature: move the policy's entropy towards the target entropy.
+        # Temperature: move the policy's entropy towards the target entropy. The loss
+        # -mean(log_alpha * (log_prob + H)) has the gradient -mean(log_prob + H).
         if self.config.autotune_entropy:
-            alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
-            self.alpha_optimizer.zero_grad(set_to_none=True)
-            alpha_loss.backward()
-            self.alpha_optimizer.step()
+            alpha_grad = (log_prob.detach() + self.target_entropy).mean().neg()
+            _adam_step(self.alpha_optimizer, (alpha_grad,))
 
         # Targets trail the critics slowly: theta_target <- tau theta + (1 - tau) theta_target.
         with torch.no_grad():
-            online, target_params = (
-                list(self.critic.parameters()),
-                list(self.critic_target.parameters()),
-            )
-            torch._foreach_lerp_(target_params, online, self.config.tau)
+            torch._foreach_lerp_(self._target_params, self._critic_params, self.config.tau)
         self.updates += 1
-        return Losses(
-            critic=critic_loss.item(),
-            actor=actor_loss.item(),
-            alpha=alpha.item(),
-            mean_q=q.detach().mean().item(),
-        )
+        # One read of the four scalars instead of four.
+        critic, actor, alpha_value, mean_q = torch.stack(
+            [critic_loss.detach(), actor_loss.detach(), alpha, q.detach().mean()]
+        ).tolist()
+        return Losses(critic=critic, actor=actor, alpha=alpha_value, mean_q=mean_q)
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:

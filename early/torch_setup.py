@@ -15,9 +15,18 @@ def configure_torch(threads: int | None = None) -> int:
 
     Returns the thread count in use. Inter-op threads are kept at one: SAC's ops
     are a serial chain, so a second pool only competes for the same two cores.
+
+    Give a process fewer threads when other busy processes share the cores (the
+    embedded system's services, parallel runs): torch's OpenMP threads meet at a
+    barrier after every op, and a thread waiting for a core stalls the others. On
+    this 2-core machine, loaded with other runs, 2 threads made SAC updates 10-25x
+    slower than 1 (docs/performance.md)::
+
+        configure_torch()      # every core this process may use
+        configure_torch(1)     # one of several busy processes
     """
     global _configured
-    wanted = threads or int(os.environ.get("EARLY_TORCH_THREADS", "0")) or os.cpu_count() or 1
+    wanted = threads or int(os.environ.get("EARLY_TORCH_THREADS", "0")) or _usable_cores()
     torch.set_num_threads(wanted)
     if not _configured:
         # Raises if already set, or once work has run in this process: keep what is there.
@@ -25,3 +34,11 @@ def configure_torch(threads: int | None = None) -> int:
             torch.set_num_interop_threads(1)
         _configured = True
     return torch.get_num_threads()
+
+
+def _usable_cores() -> int:
+    """The cores this process may run on (a taskset or container may allow fewer than exist)."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1

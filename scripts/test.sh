@@ -16,5 +16,7 @@ if [ "${#missing[@]}" -gt 0 ]; then
   fi
 fi
 python3 -m pip install -q uv
-python3 -m uv sync --locked
+# Compiled once at install: where the environment forbids writing bytecode at import
+# time, every service would otherwise recompile torch (tens of seconds per start).
+python3 -m uv sync --locked --compile-bytecode
 exec .venv/bin/python -m pytest "$@"

@@ -264,7 +264,7 @@ def running(cluster: Cluster) -> LearnerStatus:
     """The learner's first status: it is up and training (and not done yet)."""
     learner = cluster.services["learner"]
     try:
-        status = cluster.statuses.wait(lambda s: True, 60.0)
+        status = cluster.statuses.wait(lambda s: True, RUN_TIMEOUT)
     except AssertionError:
         pytest.fail(f"the learner sent no status; its log:\n{learner.tail()}")
     assert not any(s.done for s in cluster.statuses.items), "the run ended too soon to test"

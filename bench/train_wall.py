@@ -1,0 +1,192 @@
+"""Wall time of a nav-1 training run: EARLY distributed and inline, against a plain SB3 loop.
+
+Three commands, one after another in this one call (``--repeats`` alternates them
+again), each timed whole (start-up included) and by the run's own clock:
+
+- ``early train --actors 1``: the embedded distributed system (learner, broker,
+  one RRT* worker, one actor as processes on loopback zenoh);
+- ``early train --inline``: the same pieces in one process;
+- the same loop written plainly on stable-baselines3's SAC (this file's
+  :func:`sb3_loop`): a ``gymnasium`` nav-1 env stepped one step at a time with the
+  stochastic policy, each step into SB3's replay buffer and followed by one
+  ``SAC.train`` gradient step (batch 128, 256x256 networks, Adam 3e-4, tau 0.01,
+  autotuned temperature, 1e6 buffer), and the same 1000-episode evaluation every
+  1000 steps. No demos and no uncertainty: SB3 has neither, so this loop does
+  less work than EARLY's.
+
+Every run makes one SAC update per env step once a batch is there, so all three
+do the same number of updates::
+
+    python bench/train_wall.py                  # 1e5 steps each (hours on 2 cores)
+    python bench/train_wall.py --steps 5000 --threads 1
+
+The last line is ``sb3/inline R.RRx, distributed/inline R.RRx ...``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+BATCH = 128
+
+
+def sb3_loop(steps: int, seed: int, eval_every: int, eval_episodes: int) -> dict:
+    """The plain SB3 loop; returns its own wall time and update count."""
+    import gymnasium as gym
+    import torch
+    from stable_baselines3 import SAC as SB3SAC
+    from stable_baselines3.common.logger import configure
+
+    import early  # noqa: F401  (registers early/Nav1-v0)
+    from early.envs import load_task
+    from early.evaluate import Evaluator
+    from early.torch_setup import configure_torch
+
+    configure_torch()
+    started = time.perf_counter()
+    torch.manual_seed(seed)
+    env = gym.make("early/Nav1-v0")
+    model = SB3SAC(
+        "MlpPolicy",
+        env,
+        learning_rate=3e-4,
+        buffer_size=1_000_000,
+        learning_starts=0,
+        batch_size=BATCH,
+        tau=0.01,
+        gamma=0.99,
+        ent_coef="auto",
+        policy_kwargs={"net_arch": [256, 256]},
+        device="cpu",
+        seed=seed,
+    )
+    model.set_logger(configure(None, [""]))
+    evaluator = Evaluator(load_task("nav-1"), episodes=eval_episodes)
+    buffer = model.replay_buffer
+    updates, success = 0, []
+    obs, _ = env.reset(seed=seed)
+    for step in range(1, steps + 1):
+        action, _ = model.predict(obs, deterministic=False)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        buffer.add(obs[None], next_obs[None], action[None], np.array([reward]),
+                   np.array([terminated]), [info])  # fmt: skip
+        if buffer.size() >= BATCH:
+            model.train(gradient_steps=1, batch_size=BATCH)
+            updates += 1
+        obs = next_obs
+        if terminated or truncated:
+            obs, _ = env.reset()
+        if step % eval_every == 0:
+            result = evaluator.evaluate(lambda o: model.predict(o, deterministic=True)[0])
+            success.append(result.success_rate)
+    return {
+        "wall_seconds": time.perf_counter() - started,
+        "updates": updates,
+        "success": success,
+    }
+
+
+def child_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def run(command: list[str], env: dict[str, str], log: Path) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of the command and the processes it waited for).
+
+    The CPU figure is what the run cost the machine, whatever else shared it.
+    """
+    started, cpu = time.perf_counter(), child_cpu()
+    with log.open("w") as out:
+        subprocess.run(command, check=True, stdout=out, stderr=subprocess.STDOUT, env=env)
+    return time.perf_counter() - started, child_cpu() - cpu
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--steps", type=int, default=100_000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--eval-every", type=int, default=1000)
+    parser.add_argument("--eval-episodes", type=int, default=1000)
+    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument(
+        "--threads", type=int, default=0, help="EARLY_TORCH_THREADS for all (0: each its default)"
+    )
+    parser.add_argument("--out", type=Path, default=None, help="where the runs go (default: tmp)")
+    parser.add_argument("--role", default="bench", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.role == "sb3":
+        result = sb3_loop(args.steps, args.seed, args.eval_every, args.eval_episodes)
+        print(json.dumps(result))
+        return
+
+    out = args.out or Path(tempfile.mkdtemp(prefix="train-wall-"))
+    out.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    if args.threads:
+        env["EARLY_TORCH_THREADS"] = str(args.threads)
+    common = ["--task", "nav-1", "--method", "early", "--steps", str(args.steps)]
+    common += ["--seed", str(args.seed), "--eval-every", str(args.eval_every)]
+    common += ["--eval-episodes", str(args.eval_episodes)]
+    early_cmd = [sys.executable, "-m", "early", "train", *common]
+    sb3_cmd = [sys.executable, __file__, "--role", "sb3", "--steps", str(args.steps)]
+    sb3_cmd += ["--seed", str(args.seed), "--eval-every", str(args.eval_every)]
+    sb3_cmd += ["--eval-episodes", str(args.eval_episodes)]
+
+    whole: dict[str, list[float]] = {"sb3": [], "inline": [], "distributed": []}
+    own: dict[str, list[float]] = {name: [] for name in whole}
+    cpu: dict[str, list[float]] = {name: [] for name in whole}
+    updates: dict[str, int] = {}
+    for r in range(args.repeats):
+        log = out / f"sb3-{r}.log"
+        wall, seconds = run(sb3_cmd, env, log)
+        whole["sb3"].append(wall)
+        cpu["sb3"].append(seconds)
+        result = json.loads(log.read_text().strip().splitlines()[-1])
+        own["sb3"].append(result["wall_seconds"])
+        updates["sb3"] = result["updates"]
+        for name, extra in (("inline", ["--inline"]), ("distributed", ["--actors", "1"])):
+            run_dir = out / f"{name}-{r}"
+            command = [*early_cmd, *extra, "--run-dir", str(run_dir)]
+            wall, seconds = run(command, env, out / f"{name}-{r}.log")
+            whole[name].append(wall)
+            cpu[name].append(seconds)
+            summary = json.loads((run_dir / "summary.json").read_text())
+            own[name].append(summary["wall_seconds"])
+            updates[name] = summary["updates"]
+        print(f"round {r}: " + ", ".join(f"{k} {v[-1]:.0f} s" for k, v in whole.items()))
+
+    med = {name: statistics.median(v) for name, v in whole.items()}
+    med_own = {name: statistics.median(v) for name, v in own.items()}
+    med_cpu = {name: statistics.median(v) for name, v in cpu.items()}
+    for name in whole:
+        print(
+            f"{name}: {med[name]:.1f} s whole command, {med_own[name]:.1f} s by the run's "
+            f"clock, {med_cpu[name]:.1f} CPU s, {updates[name]} updates "
+            f"({updates[name] / med_own[name]:.0f} updates/s)"
+        )
+    print(f"runs in {out}")
+    print(
+        f"sb3/inline {med['sb3'] / med['inline']:.2f}x, "
+        f"distributed/inline {med['distributed'] / med['inline']:.2f}x "
+        f"(whole commands, {args.steps} steps; by the runs' clocks "
+        f"{med_own['sb3'] / med_own['inline']:.2f}x and "
+        f"{med_own['distributed'] / med_own['inline']:.2f}x; CPU seconds "
+        f"{med_cpu['sb3'] / med_cpu['inline']:.2f}x and "
+        f"{med_cpu['distributed'] / med_cpu['inline']:.2f}x)"
+    )
+
+
+if __name__ == "__main__":
+    main()

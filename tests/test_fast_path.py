@@ -1,0 +1,191 @@
+"""The fast SAC update and replay sampling against a plain reference written here.
+
+The reference is SAC as a textbook writes it: ``loss.backward()``, ``optimizer.step()``
+with a default ``torch.optim.Adam``, the critics frozen by ``requires_grad_`` for the
+actor step, the temperature through its own loss, and batches gathered field by field.
+Starting from the same networks, seed and batches, several consecutive updates must
+give the same losses and the same parameters within float tolerance; a reference
+that differs in one detail must be told apart.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch.nn import functional as F
+
+from early.replay import DualReplay
+from early.sac import SAC, Batch, SACConfig
+from early.trajectory import Trajectory
+
+UPDATES = 6
+TOLERANCE = {"rtol": 1e-4, "atol": 1e-5}
+
+
+class ReferenceSAC:
+    """Plain SAC on copies of a fast SAC's networks (same initial weights)."""
+
+    def __init__(self, fast: SAC, config: SACConfig):
+        self.config = config
+        self.actor = copy.deepcopy(fast.actor)
+        self.critic = copy.deepcopy(fast.critic)
+        self.critic_target = copy.deepcopy(fast.critic_target)
+        self.log_alpha = fast.log_alpha.detach().clone().requires_grad_(True)
+        lr = config.learning_rate
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=lr, foreach=False)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=lr, foreach=False)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=lr, foreach=False)
+        self.target_entropy = -2.0
+
+    def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.actor(obs)
+        std = log_std.exp()
+        pre_tanh = mean + std * torch.randn_like(mean)
+        log_prob = torch.distributions.Normal(mean, std).log_prob(pre_tanh).sum(-1)
+        log_prob = log_prob - (2 * (math.log(2) - pre_tanh - F.softplus(-2 * pre_tanh))).sum(-1)
+        return torch.tanh(pre_tanh), log_prob
+
+    def update(self, b: Batch) -> tuple[float, float, float, float]:
+        c = self.config
+        alpha = self.log_alpha.exp().item()
+        with torch.no_grad():
+            next_action, next_log_prob = self.sample(b.next_observations)
+            q1_next, q2_next = self.critic_target(b.next_observations, next_action)
+            next_value = torch.min(q1_next, q2_next) - alpha * next_log_prob
+            target = c.reward_scale * b.rewards + c.gamma * (1 - b.terminated) * next_value
+        q1, q2 = self.critic(b.observations, b.actions)
+        critic_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
+        self.critic_opt.zero_grad()
+        critic_loss.backward()
+        self.critic_opt.step()
+
+        for p in self.critic.parameters():
+            p.requires_grad = False
+        action, log_prob = self.sample(b.observations)
+        q1_pi, q2_pi = self.critic(b.observations, action)
+        actor_loss = (alpha * log_prob - torch.min(q1_pi, q2_pi)).mean()
+        self.actor_opt.zero_grad()
+        actor_loss.backward()
+        self.actor_opt.step()
+        for p in self.critic.parameters():
+            p.requires_grad = True
+
+        alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
+        self.alpha_opt.zero_grad()
+        alpha_loss.backward()
+        self.alpha_opt.step()
+
+        with torch.no_grad():
+            for p, p_target in zip(
+                self.critic.parameters(), self.critic_target.parameters(), strict=True
+            ):
+                p_target.copy_(c.tau * p + (1 - c.tau) * p_target)
+        return critic_loss.item(), actor_loss.item(), alpha, torch.stack([q1, q2]).mean().item()
+
+
+def reference_sample(replay: DualReplay, batch_size: int, generator: torch.Generator) -> Batch:
+    """Half agent, half demo, gathered one field at a time from plain per-field copies."""
+
+    def fields(buffer, index):
+        n = len(buffer)
+        return [
+            buffer.observations[:n].clone()[index],
+            buffer.actions[:n].clone()[index],
+            buffer.rewards[:n].clone()[index],
+            buffer.next_observations[:n].clone()[index],
+            buffer.terminated[:n].clone()[index],
+        ]
+
+    from_demo = batch_size // 2
+    agent_index = torch.randint(len(replay.agent), (batch_size - from_demo,), generator=generator)
+    demo_index = torch.randint(len(replay.demo), (from_demo,), generator=generator)
+    agent, demo = fields(replay.agent, agent_index), fields(replay.demo, demo_index)
+    return Batch(*(torch.cat([a, d]) for a, d in zip(agent, demo, strict=True)))
+
+
+def filled_replay(seed: int = 0) -> DualReplay:
+    rng = np.random.default_rng(seed)
+    replay = DualReplay(4, 2, capacity=500)
+    for _ in range(3):  # wraps the ring: 3 x 300 into 500
+        n = 300
+        obs = rng.uniform(0, 20, (n, 4)).astype(np.float32)
+        done = rng.random(n) < 0.05
+        replay.add_agent(
+            obs, rng.uniform(-1, 1, (n, 2)), np.where(done, 1000.0, -1.0), obs + 0.3, done
+        )
+    for length in (40, 70):
+        obs = rng.uniform(0, 20, (length + 1, 4)).astype(np.float32)
+        rewards = np.r_[np.full(length - 1, -1.0), 1000.0].astype(np.float32)
+        actions = rng.uniform(-1, 1, (length, 2)).astype(np.float32)
+        replay.add_demo(Trajectory(obs, actions, rewards, True, False))
+    return replay
+
+
+def run_both(config: SACConfig, reference_config: SACConfig | None = None, batch_size: int = 64):
+    """Losses and final parameters of the fast and the reference path, update by update."""
+    torch.manual_seed(0)
+    fast = SAC(4, 2, np.full(4, 20.0), config)
+    reference = ReferenceSAC(fast, reference_config or config)
+    replay = filled_replay()
+    fast_gen, ref_gen = torch.Generator().manual_seed(1), torch.Generator().manual_seed(1)
+    fast_losses, ref_losses = [], []
+    for step in range(UPDATES):
+        batch = replay.sample(batch_size, fast_gen)
+        ref_batch = reference_sample(replay, batch_size, ref_gen)
+        for got, want in zip(batch, ref_batch, strict=True):
+            torch.testing.assert_close(got, want, rtol=0, atol=0)
+        torch.manual_seed(100 + step)
+        fast_losses.append(tuple(fast.update(batch)))
+        torch.manual_seed(100 + step)
+        ref_losses.append(reference.update(ref_batch))
+    fast_params = [
+        *fast.actor.parameters(),
+        *fast.critic.parameters(),
+        *fast.critic_target.parameters(),
+        fast.log_alpha,
+    ]
+    ref_params = [
+        *reference.actor.parameters(),
+        *reference.critic.parameters(),
+        *reference.critic_target.parameters(),
+        reference.log_alpha,
+    ]
+    return fast_losses, ref_losses, fast_params, ref_params
+
+
+def assert_same(fast_losses, ref_losses, fast_params, ref_params) -> None:
+    torch.testing.assert_close(
+        torch.tensor(fast_losses, dtype=torch.float64),
+        torch.tensor(ref_losses, dtype=torch.float64),
+        **TOLERANCE,
+    )
+    for got, want in zip(fast_params, ref_params, strict=True):
+        torch.testing.assert_close(got.detach(), want.detach(), **TOLERANCE)
+
+
+@pytest.mark.parametrize(
+    "config",
+    [SACConfig(), SACConfig(critic_layer_norm=False), SACConfig(reward_scale=0.01, tau=0.05)],
+    ids=["default", "no-layer-norm", "scaled-rewards"],
+)
+def test_fast_update_matches_plain_reference(config: SACConfig):
+    fast_losses, ref_losses, fast_params, ref_params = run_both(config)
+    assert_same(fast_losses, ref_losses, fast_params, ref_params)
+    # The updates moved the parameters: equality is not of two untouched networks.
+    initial = SAC(4, 2, np.full(4, 20.0), config)
+    assert not torch.allclose(fast_params[0], initial.actor.body[0].weight)
+
+
+@pytest.mark.parametrize(
+    "changed",
+    [SACConfig(gamma=0.98), SACConfig(tau=0.02), SACConfig(learning_rate=3.3e-4)],
+    ids=["gamma", "tau", "learning-rate"],
+)
+def test_comparison_catches_a_different_update(changed: SACConfig):
+    """The check is sharp enough to fail: a reference off in one setting is told apart."""
+    with pytest.raises(AssertionError):
+        assert_same(*run_both(SACConfig(), reference_config=changed))
