@@ -42,7 +42,7 @@ def read_train_config(path: Path | None) -> TrainConfig:
 
     A file that cannot be used is a usage error naming ``--config``.
     """
-    from early.train import TrainConfig
+    from early.train import DISTRIBUTED_METHODS, TrainConfig
 
     if path is None:
         return TrainConfig()
@@ -54,6 +54,13 @@ def read_train_config(path: Path | None) -> TrainConfig:
         config.validate()
     except (OSError, ValueError, TypeError, AttributeError) as err:
         raise typer.BadParameter(f"{path}: {err}", param_hint="--config") from None
+    if config.method not in DISTRIBUTED_METHODS:
+        # Otherwise a learner would quietly train SAC for, say, bc.
+        raise typer.BadParameter(
+            f"{path}: the services run {', '.join(DISTRIBUTED_METHODS)}; "
+            f"train {config.method} with `early train --inline`",
+            param_hint="--config",
+        )
     return config
 
 

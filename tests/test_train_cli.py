@@ -149,3 +149,25 @@ def test_bad_input_gets_a_clear_error(args: list[str], message: str, tmp_path: P
 def test_eval_without_checkpoint_fails_clearly(tmp_path: Path):
     result = run_cli(["eval", "--run-dir", str(tmp_path)], tmp_path)
     assert result.returncode == 2 and "no policy.pt" in result.stderr
+
+
+def test_a_service_refuses_a_method_the_services_do_not_run(tmp_path: Path):
+    config = tmp_path / "bc.json"
+    config.write_text(json.dumps({"method": "bc"}))
+    result = run_cli(
+        [
+            "learner",
+            "--run",
+            "r",
+            "--config",
+            str(config),
+            "--run-dir",
+            str(tmp_path / "r"),
+            "--connect",
+            "tcp/127.0.0.1:1",
+        ],
+        tmp_path,
+    )
+    assert result.returncode == 2
+    assert "early train --inline" in result.stderr
+    assert not (tmp_path / "r").exists()
