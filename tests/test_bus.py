@@ -431,7 +431,9 @@ def test_a_demo_sent_twice_is_stored_once_and_acked_as_a_duplicate(
 ):
     oracle, session = pair
     Learner(session, store, rejected)
-    sender = ReliableSender(oracle, keys.demo_answer, keys.demo_ack, rejected, ack_timeout=1.0)
+    # A long ack timeout: this is about the duplicate, not about resends (a loaded
+    # machine can take over a second to commit the first copy).
+    sender = ReliableSender(oracle, keys.demo_answer, keys.demo_ack, rejected, ack_timeout=10.0)
     first, second = sender.send(demo("q0002")), sender.send(demo("q0002"))
     assert (first.ack.duplicate, second.ack.duplicate) == (False, True)
     assert first.attempts == second.attempts == 1 and len(store) == 1

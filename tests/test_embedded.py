@@ -192,7 +192,7 @@ def test_ctrl_c_stops_every_service(tmp_path: Path):
     wait_for(lambda: learner_env_steps(run_dir) >= 100, 120, "the run to start")
     pids = [s["pid"] for s in services(run_dir)]
     process.send_signal(signal.SIGINT)
-    process.communicate(timeout=60)
+    process.communicate(timeout=150)  # every service saves and exits; slow on a loaded machine
     for pid in pids:
         wait_for(lambda pid=pid: not alive(pid), 20, f"service {pid} to exit")
     summary = json.loads((run_dir / "summary.json").read_text())

@@ -27,9 +27,9 @@ GRID = [
     "--seeds",
     "0",
     "--steps",
-    "300",
+    "1500",  # long enough that the second run is still training when the signal lands
     "--eval-every",
-    "100",
+    "500",
     "--eval-episodes",
     "5",
     "--jobs",
@@ -123,7 +123,7 @@ def test_resume_keeps_the_finished_run_and_completes_the_other(interrupted_then_
     assert completed(r["second"])
     metrics = list(csv.DictReader((r["second"] / "metrics.csv").open()))
     # Redone from nothing: one row per evaluation of one run, not the half run's plus these.
-    assert [int(m["env_step"]) for m in metrics] == [100, 200, 300]
+    assert [int(m["env_step"]) for m in metrics] == [500, 1000, 1500]
 
 
 def test_resume_writes_summary_and_report(interrupted_then_resumed):
@@ -145,8 +145,8 @@ def grid_config(out: Path, eval_episodes: int = 5) -> ExperimentConfig:
         tasks=["nav-1"],
         methods=["early", "sac"],
         seeds=[0],
-        steps=300,
-        eval_every=100,
+        steps=1500,
+        eval_every=500,
         eval_episodes=eval_episodes,
         out=out,
     )
