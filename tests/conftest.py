@@ -1,0 +1,13 @@
+"""Suite-wide setup.
+
+Several tests press Ctrl-C on a real ``early`` process (SIGINT) and check that it
+stops cleanly. A shell starts background jobs with SIGINT ignored, and ignored
+signals pass on to children, so a suite launched with ``&`` or ``nohup`` would
+start every CLI deaf to Ctrl-C. Give this process Python's own handler back:
+children then start with the default disposition, as from a terminal.
+"""
+
+import signal
+
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
