@@ -415,6 +415,13 @@ def publisher(
 # --------------------------------------------------------------------------- liveliness
 
 
+# The liveliness roles more than one service relies on: every demonstrator (RRT*
+# worker or teaching station) declares DEMONSTRATOR and the broker routes to them;
+# an open teaching session declares TEACHER, which a finished learner waits for.
+DEMONSTRATOR = "demonstrator"
+TEACHER = "teacher"
+
+
 def declare_alive(
     session: zenoh.Session, keys: Keys, role: str, ident: str
 ) -> zenoh.LivelinessToken:

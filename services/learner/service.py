@@ -47,7 +47,7 @@ from early.run_dir import RunDirectory
 from early.train import UPFRONT_METHODS, TrainConfig
 from early.trajectory import Trajectory
 from services.actor.episodes import batch_trajectory
-from services.bus import check_chunk, publisher, subscribe, watch_alive
+from services.bus import TEACHER, check_chunk, publisher, subscribe, watch_alive
 from services.learner.flow import DEFAULT_PUBLISH_EVERY, DEFAULT_WINDOW, FlowControl
 from services.learner.weights import sac_tensors
 from services.messages import (
@@ -170,7 +170,7 @@ class LearnerService:
         # Kept past finish(): a person rates the session once the run is over.
         self.teaching = [
             subscribe(session, keys.task_load, TaskLoad, self._on_task_load, rejected),
-            watch_alive(session, keys, self._on_teacher, role="teacher"),
+            watch_alive(session, keys, self._on_teacher, role=TEACHER),
         ]
 
     # ------------------------------------------------------------------ zenoh's threads

@@ -32,13 +32,12 @@ from prometheus_client import CollectorRegistry, Counter, Histogram
 from early.envs import load_task
 from early.oracle import OracleError, RRTStarOracle
 from early.train import TrainConfig
-from services.bus import DeliveryFailed, ReliableSender, declare_alive, subscribe
+from services.bus import DEMONSTRATOR, DeliveryFailed, ReliableSender, declare_alive, subscribe
 from services.messages import Demo, DemoRequest
 from services.service import ServiceOptions, ServiceRuntime
 
 log = logging.getLogger(__name__)
 
-DEMONSTRATOR = "demonstrator"  # the liveliness role the broker watches
 PLANNING_BUCKETS = (0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30)
 
 

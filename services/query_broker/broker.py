@@ -41,7 +41,7 @@ from early.envs.dynamics import invalid_start_reason
 from early.query import EarlyQuery
 from early.run_dir import RunDirectory
 from early.train import UPFRONT_METHODS, TrainConfig, make_query_rule, upfront_demo_starts
-from services.bus import Publisher, publisher, subscribe, watch_alive
+from services.bus import DEMONSTRATOR, Publisher, publisher, subscribe, watch_alive
 from services.messages import (
     BrokerStatus,
     Demo,
@@ -56,7 +56,6 @@ from services.service import ServiceOptions, ServiceRuntime
 
 log = logging.getLogger(__name__)
 
-DEMONSTRATOR = "demonstrator"  # the liveliness role every demonstrator declares
 STATE_FILE = "broker_state.json"
 STATUS_EVERY = 1.0  # seconds between BrokerStatus messages
 LATENCY_BUCKETS = (0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120, 300, 600, 1800)

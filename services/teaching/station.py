@@ -41,7 +41,15 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from early.envs import load_task
 from early.train import UPFRONT_METHODS, TrainConfig
-from services.bus import DeliveryFailed, ReliableSender, declare_alive, publisher, subscribe
+from services.bus import (
+    DEMONSTRATOR,
+    TEACHER,
+    DeliveryFailed,
+    ReliableSender,
+    declare_alive,
+    publisher,
+    subscribe,
+)
 from services.messages import (
     TLX_SCALES,
     BrokerStatus,
@@ -58,8 +66,6 @@ from services.teaching.session import Phase, TeachingSession
 
 log = logging.getLogger(__name__)
 
-DEMONSTRATOR = "demonstrator"  # the liveliness role the broker routes to
-TEACHER = "teacher"  # the role of an open session, which a finished learner waits for
 SECONDS_BUCKETS = (2, 5, 10, 20, 30, 45, 60, 90, 120, 180, 300, 600, 1200)
 
 
