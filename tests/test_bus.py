@@ -282,9 +282,13 @@ def test_every_message_round_trips_over_pub_sub(
     out = publisher(sender, key, reliable=reliable)
     assert out.wait_matching(WAIT)
     out.send(msg)
-    # Best-effort puts may be dropped by design (a loaded machine does): send again.
+    # Send again until the first one arrives. Best-effort puts may be dropped by
+    # design, and even a reliable put right after matching was once lost in CI:
+    # matching is the publisher's view, and the route on the subscriber's side can
+    # still be settling. Delivery itself is ReliableSender's job and is tested below;
+    # this test is about each type surviving the wire.
     deadline = time.monotonic() + WAIT
-    while not reliable and not inbox.wait(1, timeout=0.5) and time.monotonic() < deadline:
+    while not inbox.wait(1, timeout=0.5) and time.monotonic() < deadline:
         out.send(msg)
     assert inbox.wait(1)
     assert_same(inbox.items[0], msg)
@@ -417,7 +421,9 @@ def test_a_lost_demo_or_ack_is_resent_with_the_same_query_id(
 ):
     oracle, session = pair
     learner = Learner(session, store, rejected, lose=lose)
-    sender = ReliableSender(oracle, keys.demo_answer, keys.demo_ack, rejected, ack_timeout=0.3)
+    # The first copy or its ack is dropped, so one timeout always passes; it is long
+    # enough that the second copy's ack beats it on a loaded machine (0.3 s did not).
+    sender = ReliableSender(oracle, keys.demo_answer, keys.demo_ack, rejected, ack_timeout=2.0)
     delivery = sender.send(demo("q0001"))
     assert delivery.attempts == 2 and learner.copies == ["q0001", "q0001"]
     assert delivery.ack.query_id == "q0001" and delivery.ack.stored
