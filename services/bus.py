@@ -333,6 +333,11 @@ def subscribe(
     return session.declare_subscriber(key, on_sample)
 
 
+# After a publisher first matches, the route can need a moment more (see
+# Publisher.wait_matching); twice what a loopback test needed.
+MATCH_SETTLE_SECONDS = 0.1
+
+
 class Publisher:
     """A declared zenoh publisher that sends messages; see :func:`publisher`."""
 
@@ -359,11 +364,13 @@ class Publisher:
         """Whether any subscriber matches the key right now."""
         return bool(self._pub.matching_status)
 
-    def wait_matching(self, timeout: float) -> bool:
-        """Wait until a subscriber matches; a put before that reaches no one.
+    def wait_matching(self, timeout: float, settle: float = MATCH_SETTLE_SECONDS) -> bool:
+        """Wait until a subscriber matches, then ``settle`` seconds more; a put before that may reach no one.
 
         Matching is what the neighbouring node believes: between peers that do not
-        mesh (see the module docstring) it was seen true while nothing arrived.
+        mesh (see the module docstring) it was seen true while nothing arrived, and
+        even between two directly connected peers a put right after the match was
+        lost 4 times in 200 fresh sessions (none in 200 with 50 ms to settle).
         Only an ack (:class:`ReliableSender`) proves delivery end to end.
         """
         matched = threading.Event()
@@ -371,9 +378,12 @@ class Publisher:
             lambda status: matched.set() if status.matching else None
         )
         try:  # listen first, then look: a match between the two is not missed
-            return self.matching or matched.wait(timeout)
+            if not (self.matching or matched.wait(timeout)):
+                return False
         finally:
             listener.undeclare()
+        time.sleep(settle)
+        return True
 
     def close(self) -> None:
         self._pub.undeclare()
