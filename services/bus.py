@@ -365,7 +365,7 @@ class Publisher:
         return bool(self._pub.matching_status)
 
     def wait_matching(self, timeout: float, settle: float = MATCH_SETTLE_SECONDS) -> bool:
-        """Wait until a subscriber matches, then ``settle`` seconds more; a put before that may reach no one.
+        """Wait until a subscriber matches and the route settles; a put before may reach no one.
 
         Matching is what the neighbouring node believes: between peers that do not
         mesh (see the module docstring) it was seen true while nothing arrived, and
