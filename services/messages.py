@@ -128,8 +128,11 @@ MetaValue = float | int | str | bool
 
 @message("transitions")
 class TransitionBatch(Message):
-    """``N`` roll-out steps of one actor, numbered by ``seq`` so the learner can count losses.
+    """``N`` consecutive roll-out steps of one actor, numbered by ``seq`` so the learner can
+    count losses; ``episode_end`` when they end an episode.
 
+    An actor cuts its episodes into batches of a few steps (and sends what it has
+    before it waits for credit), so the learner trains while the episode goes on.
     Sent best-effort (see :func:`services.bus.publisher`): a lost batch is lost
     off-policy data, and the gap in ``seq`` makes the loss visible.
     """
@@ -145,6 +148,7 @@ class TransitionBatch(Message):
     # The actor's total env steps after this batch, lost batches included: what credit
     # counts in (0: unknown, the learner then counts what it received).
     env_steps: int = 0
+    episode_end: bool = True  # the last step is the episode's last (terminated or truncated)
     sent_at: float = field(default_factory=now)
     version: int = SCHEMA_VERSION
 
@@ -162,6 +166,7 @@ class EpisodeSummary(Message):
     length: int
     success: bool
     env_steps: int  # the actor's total env steps when the episode ended
+    last_batch: int = -1  # the seq of the episode's last TransitionBatch (-1: not said)
     sent_at: float = field(default_factory=now)
     version: int = SCHEMA_VERSION
 

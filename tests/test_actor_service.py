@@ -35,7 +35,12 @@ from early.envs import NavEnv, load_task
 from early.sac import SAC
 from early.train import TrainConfig
 from early.uncertainty import trajectory_uncertainty
-from services.actor.episodes import batch_trajectory, uncertainty_seed
+from services.actor.episodes import (
+    DEFAULT_BATCH_STEPS,
+    BatchCutter,
+    join_batches,
+    uncertainty_seed,
+)
 from services.bus import (
     BusConfig,
     Keys,
@@ -167,6 +172,37 @@ def fresh_sac(seed: int) -> SAC:
     return SAC(4, 2, NavEnv(load_task("nav-1")).observation_space.high, TrainConfig().sac)
 
 
+def test_episodes_cut_into_batches_join_back_into_the_same_episodes():
+    env = NavEnv(load_task("nav-1"))
+    rng = np.random.default_rng(0)
+    cutter = BatchCutter("a0", batch_steps=5)
+    played, batches = [], []
+    for episode in range(3):
+        obs, _ = env.reset(seed=episode)
+        cutter.start(obs)
+        observations, actions, rewards = [obs], [], []
+        while True:
+            action = rng.uniform(-1, 1, 2).astype(np.float32)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            cutter.record(action, reward, obs)
+            observations.append(obs), actions.append(action), rewards.append(reward)
+            if terminated or truncated:
+                batches.append(cutter.cut(0, 0, terminated, episode_end=True))
+                break
+            if cutter.full:
+                batches.append(cutter.cut(0, 0))
+        played.append((np.array(observations), np.array(actions), terminated))
+    assert [b.seq for b in batches] == list(range(len(batches)))
+    assert all(1 <= len(b.rewards) <= 5 for b in batches)
+    assert sum(b.terminated.sum() for b in batches) == sum(t for *_, t in played)
+    for trajectory, (observations, actions, terminated) in zip(
+        join_batches(batches), played, strict=True
+    ):
+        np.testing.assert_array_equal(trajectory.observations, observations)
+        np.testing.assert_array_equal(trajectory.actions, actions)
+        assert trajectory.terminated == terminated and trajectory.truncated == (not terminated)
+
+
 def test_the_actor_stays_within_credit_and_reports_what_it_did(
     setup: tuple[PlayedLearner, subprocess.Popen, Path],
 ):
@@ -206,17 +242,25 @@ def test_the_actor_stays_within_credit_and_reports_what_it_did(
     time.sleep(0.5)  # let the last batch and summary land
     assert all(steps <= grant for steps, grant in played.readings), played.readings
 
-    batches, summaries = played.batches.snapshot(), played.summaries.snapshot()
+    received, summaries = played.batches.snapshot(), played.summaries.snapshot()
+    # While it waited for credit it resent its last batch (in case that was lost).
+    batches = list({b.seq: b for b in received}.values())
+    assert len(received) > len(batches)
     assert [b.seq for b in batches] == list(range(len(batches)))
+    assert max(len(b.rewards) for b in batches) <= DEFAULT_BATCH_STEPS
     versions = [b.policy_version for b in batches]
     assert versions == sorted(versions) and set(versions) == {3, 4}
     # env_steps counts every step up to the end of the batch, and never passes the credit.
     assert [b.env_steps for b in batches] == np.cumsum([len(b.rewards) for b in batches]).tolist()
     assert batches[-1].env_steps <= 1200
-    assert [s.episode for s in summaries] == [b.seq for b in batches]
+    # Out of credit at 50 steps, it sent the steps it had before waiting.
+    assert 50 in [b.env_steps for b in batches]
 
-    for batch, summary in zip(batches, summaries, strict=True):
-        trajectory = batch_trajectory(batch)
+    ends = [b for b in batches if b.episode_end]
+    episodes = join_batches(batches)
+    assert [s.episode for s in summaries] == list(range(len(ends))) and len(episodes) == len(ends)
+    assert [s.last_batch for s in summaries] == [b.seq for b in ends]
+    for trajectory, batch, summary in zip(episodes, ends, summaries, strict=True):
         np.testing.assert_array_equal(summary.phi, trajectory.initial_state)
         assert summary.policy_version == batch.policy_version
         assert (summary.length, summary.env_steps) == (trajectory.length, batch.env_steps)

@@ -60,11 +60,12 @@ RUN_TIMEOUT = 150.0  # seconds for the whole run on a loaded two-core machine
 
 
 def test_an_actor_never_gets_more_than_the_window_past_what_was_trained_on():
-    flow = FlowControl(total_steps=100_000, window=300, episode_steps=200)
+    flow = FlowControl(total_steps=100_000, window=300)
     flow.join("a")
     assert flow.grants(backlog=0) == {"a": 300}
     count = flow.arrived("a", seq=0, env_steps=120, steps=120)
     assert flow.grants(backlog=120) == {"a": 300}  # arrived, not trained on: no more
+    assert count is not None
     flow.consumed("a", count)
     assert flow.grants(backlog=0) == {"a": 420}
     flow.arrived("a", seq=1, env_steps=420, steps=300)
@@ -72,42 +73,51 @@ def test_an_actor_never_gets_more_than_the_window_past_what_was_trained_on():
 
 
 def test_lost_batches_are_counted_and_do_not_shrink_the_window():
-    flow = FlowControl(total_steps=100_000, window=300, episode_steps=200)
+    flow = FlowControl(total_steps=100_000, window=300)
     flow.join("a")
     flow.grants(backlog=0)
-    flow.consumed("a", flow.arrived("a", seq=0, env_steps=100, steps=100))
+    flow.consumed("a", flow.arrived("a", seq=0, env_steps=100, steps=100) or 0)
     # seq 1 (100 steps) is lost; seq 2 says the actor is at 250
-    flow.consumed("a", flow.arrived("a", seq=2, env_steps=250, steps=50))
+    flow.consumed("a", flow.arrived("a", seq=2, env_steps=250, steps=50) or 0)
     assert flow.lost_batches == 1
     assert flow.grants(backlog=0) == {"a": 550}
 
 
+def test_a_resent_batch_is_dropped_as_a_copy():
+    flow = FlowControl(total_steps=100_000, window=32)
+    flow.join("a")
+    assert flow.arrived("a", seq=0, env_steps=16, steps=16) == 16
+    assert flow.arrived("a", seq=0, env_steps=16, steps=16) is None  # the actor resent it
+    assert (flow.received, flow.duplicates, flow.lost_batches) == (16, 1, 0)
+
+
 def test_a_lost_last_batch_is_written_off_from_its_summary():
-    flow = FlowControl(total_steps=100_000, window=300, episode_steps=200, loss_timeout=1.0)
+    flow = FlowControl(total_steps=100_000, window=300, loss_timeout=1.0)
     flow.join("a")
     flow.grants(backlog=0)
-    flow.reported("a", episode=0, env_steps=200, now=10.0)  # its batch never comes
+    flow.reported("a", last_batch=0, env_steps=200, now=10.0)  # its batch never comes
     assert flow.grants(backlog=0, now=10.5) == {"a": 300}
     assert flow.grants(backlog=0, now=11.0) == {"a": 500}
     assert flow.lost_batches == 1
 
 
-def test_the_budget_is_shared_and_an_actor_may_always_finish_its_episode():
-    flow = FlowControl(total_steps=500, window=400, episode_steps=200)
+def test_the_budget_is_shared_and_never_overspent():
+    flow = FlowControl(total_steps=500, window=400)
     for actor in "ab":
         flow.join(actor)
-    # a takes 400 of the 500, b the other 100, then an episode's worth to finish one
-    assert flow.grants(backlog=0) == {"a": 400, "b": 200}
-    flow.consumed("a", flow.arrived("a", seq=0, env_steps=380, steps=380))
-    # budget overspent: a gets no more than the one episode it may be in
-    assert flow.grants(backlog=0) == {"a": 580, "b": 200}
+    # a takes 400 of the 500, b the other 100
+    assert flow.grants(backlog=0) == {"a": 400, "b": 100}
+    flow.consumed("a", flow.arrived("a", seq=0, env_steps=380, steps=380) or 0)
+    # 380 arrived, 20 more granted to a and 100 to b: nothing left to grant
+    assert flow.grants(backlog=0) == {"a": 400, "b": 100}
     flow.leave("b")  # b's credit goes back to the pool
-    assert flow.outstanding == 200
+    assert flow.outstanding == 20
+    assert flow.grants(backlog=0) == {"a": 500}
 
 
-def test_a_window_shorter_than_an_episode_is_refused():
-    with pytest.raises(ValueError, match="episode"):
-        FlowControl(total_steps=1000, window=100, episode_steps=200)
+def test_a_window_under_one_step_is_refused():
+    with pytest.raises(ValueError, match="at least one env step"):
+        FlowControl(total_steps=1000, window=0)
 
 
 # --------------------------------------------------------------------------- the service

@@ -1,51 +1,105 @@
-"""One finished roll-out on the bus: a :class:`TransitionBatch` and its :class:`EpisodeSummary`.
+"""One roll-out on the bus: its :class:`TransitionBatch` es and its :class:`EpisodeSummary`.
 
-An actor sends each episode as one batch, numbered by ``seq`` (the episode
-index, so the learner sees lost batches as gaps); the learner and tests turn a
-batch back into the :class:`~early.trajectory.Trajectory` it came from::
+An actor cuts the episode it plays into batches of at most ``batch_steps`` steps,
+numbered by ``seq`` across its episodes (so the learner sees lost batches as
+gaps); the learner and tests join batches back into the episodes they came from::
 
-    batch = episode_batch("a1", seq=3, policy_version=7, trajectory=rollout, env_steps=412)
-    assert batch_trajectory(batch).length == rollout.length
+    cutter = BatchCutter("a1", batch_steps=16)
+    cutter.start(obs)
+    cutter.record(action, reward, next_obs)      # after every step
+    if cutter.full:
+        batch = cutter.cut(policy_version=7, env_steps=412)
+    ...
+    last = cutter.cut(policy_version=7, env_steps=430, terminated=True, episode_end=True)
+    episodes = join_batches(batches)             # back to whole Trajectory objects
     u = episode_uncertainty(rollout, actor, critic, config.sac, seed=seed, episode=3)
 """
 
 from __future__ import annotations
 
 import zlib
+from collections.abc import Iterable
 
 import numpy as np
 import torch
 
-from early.replay import trajectory_transitions
 from early.sac import Actor, SACConfig, TwinQ
 from early.trajectory import Trajectory
 from early.uncertainty import trajectory_uncertainty
 from services.messages import EpisodeSummary, TransitionBatch
 
+# Steps per transition batch. Small, so the learner trains on an episode while it is
+# still being played (inline, each step is trained on before the next is taken); a
+# batch of 16 nav steps is about 1 KiB on the wire.
+DEFAULT_BATCH_STEPS = 16
 
-def episode_batch(
-    actor_id: str, seq: int, policy_version: int, trajectory: Trajectory, env_steps: int
-) -> TransitionBatch:
-    """The whole episode as transitions; only the last one can be terminal."""
-    obs, actions, rewards, next_obs, terminated = trajectory_transitions(trajectory)
-    return TransitionBatch(
-        actor_id=actor_id,
-        seq=seq,
-        policy_version=policy_version,
-        obs=obs,
-        actions=actions,
-        rewards=rewards,
-        next_obs=next_obs,
-        terminated=terminated,
-        env_steps=env_steps,
-    )
+
+class BatchCutter:
+    """The episode an actor is playing, cut into transition batches as it goes."""
+
+    def __init__(self, actor_id: str, batch_steps: int = DEFAULT_BATCH_STEPS):
+        if batch_steps < 1:
+            raise ValueError(f"batch_steps must be at least 1, got {batch_steps}")
+        self.actor_id = actor_id
+        self.batch_steps = batch_steps
+        self.seq = 0  # the next batch's number, counted over all episodes
+        self._obs: list[np.ndarray] = []
+        self._actions: list[np.ndarray] = []
+        self._rewards: list[float] = []
+
+    def start(self, observation: np.ndarray) -> None:
+        """A new episode from ``observation`` (whatever of the last one was not cut is dropped)."""
+        self._obs, self._actions, self._rewards = [observation], [], []
+
+    def record(self, action: np.ndarray, reward: float, next_observation: np.ndarray) -> None:
+        self._actions.append(action)
+        self._rewards.append(reward)
+        self._obs.append(next_observation)
+
+    @property
+    def pending(self) -> int:
+        """Steps recorded and not yet cut into a batch."""
+        return len(self._actions)
+
+    @property
+    def full(self) -> bool:
+        return self.pending >= self.batch_steps
+
+    def cut(
+        self,
+        policy_version: int,
+        env_steps: int,
+        terminated: bool = False,
+        episode_end: bool = False,
+    ) -> TransitionBatch:
+        """The pending steps as the next batch; only an episode's last step can be terminal."""
+        if not self._actions:
+            raise ValueError("no steps to cut")
+        obs = np.asarray(self._obs, dtype=np.float32)
+        done = np.zeros(len(self._actions), dtype=np.float32)
+        done[-1] = float(terminated)
+        batch = TransitionBatch(
+            actor_id=self.actor_id,
+            seq=self.seq,
+            policy_version=policy_version,
+            obs=obs[:-1],
+            actions=np.asarray(self._actions, dtype=np.float32),
+            rewards=np.asarray(self._rewards, dtype=np.float32),
+            next_obs=obs[1:],
+            terminated=done,
+            env_steps=env_steps,
+            episode_end=episode_end,
+        )
+        self.seq += 1
+        self._obs, self._actions, self._rewards = [self._obs[-1]], [], []
+        return batch
 
 
 def batch_trajectory(batch: TransitionBatch) -> Trajectory:
-    """The episode of a batch sent by :func:`episode_batch`.
+    """The steps of one batch as a :class:`Trajectory` (a whole episode if it was sent whole).
 
-    A batch does not say whether an episode that did not terminate was truncated:
-    every batch is a whole episode, so one that did not terminate was.
+    A batch does not say whether an episode that ended without terminating was
+    truncated: one that ends an episode and did not terminate was.
     """
     terminated = bool(batch.terminated[-1] > 0.5)
     return Trajectory(
@@ -53,8 +107,30 @@ def batch_trajectory(batch: TransitionBatch) -> Trajectory:
         actions=batch.actions,
         rewards=batch.rewards,
         terminated=terminated,
-        truncated=not terminated,
+        truncated=batch.episode_end and not terminated,
     )
+
+
+def join_batches(batches: Iterable[TransitionBatch]) -> list[Trajectory]:
+    """The whole episodes in one actor's batches, in order (an unfinished last one is left out)."""
+    episodes: list[Trajectory] = []
+    part: list[TransitionBatch] = []
+    for batch in batches:
+        part.append(batch)
+        if batch.episode_end:
+            terminated = bool(batch.terminated[-1] > 0.5)
+            observations = np.concatenate([*(b.obs for b in part), batch.next_obs[-1:]])
+            episodes.append(
+                Trajectory(
+                    observations=observations.astype(np.float32),
+                    actions=np.concatenate([b.actions for b in part]),
+                    rewards=np.concatenate([b.rewards for b in part]),
+                    terminated=terminated,
+                    truncated=not terminated,
+                )
+            )
+            part = []
+    return episodes
 
 
 def uncertainty_seed(seed: int, episode: int) -> int:
@@ -88,8 +164,13 @@ def episode_summary(
     trajectory: Trajectory,
     uncertainty: float,
     env_steps: int,
+    last_batch: int = -1,
 ) -> EpisodeSummary:
-    """What the query broker needs: ``phi = s0``, the uncertainty and how the episode went."""
+    """What the query broker needs: ``phi = s0``, the uncertainty and how the episode went.
+
+    ``last_batch`` is the seq of the episode's last transition batch (for the learner's
+    bookkeeping of lost batches).
+    """
     return EpisodeSummary(
         actor_id=actor_id,
         episode=episode,
@@ -100,4 +181,5 @@ def episode_summary(
         length=trajectory.length,
         success=trajectory.success,
         env_steps=env_steps,
+        last_batch=last_batch,
     )

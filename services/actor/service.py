@@ -5,12 +5,14 @@
 
 It waits for the first weights, then steps ``NavEnv`` one action at a time,
 uniformly random while the learner's env step is below ``config.random_steps``
-and from the stochastic policy after, never past its ``Credit.grant``. Each
-finished episode is scored with the actor's copy of the critics and sent as a
-:class:`TransitionBatch` (best effort) and an :class:`EpisodeSummary`
-(reliable), both tagged with the newest policy version that acted: newer
-weights are swapped in at any step, as inline. It stops on
-SIGTERM or when the learner says the run is done.
+and from the stochastic policy after, never past its ``Credit.grant``. Its steps
+go out as :class:`TransitionBatch` es (best effort) of at most ``batch_steps``,
+and before it waits for credit it sends what it has, so the learner can train on
+them and grant more. Each finished episode is scored with the actor's copy of
+the critics and sent as an :class:`EpisodeSummary` (reliable). Batches and
+summaries are tagged with the newest policy version that acted: newer weights
+are swapped in at any step, as inline. It stops on SIGTERM or when the learner
+says the run is done.
 """
 
 from __future__ import annotations
@@ -29,15 +31,23 @@ from early.sac import build_networks
 from early.torch_setup import configure_torch
 from early.train import EpisodeRecorder, TrainConfig
 from early.trajectory import Trajectory
-from services.actor.episodes import episode_batch, episode_summary, episode_uncertainty
+from services.actor.episodes import (
+    DEFAULT_BATCH_STEPS,
+    BatchCutter,
+    episode_summary,
+    episode_uncertainty,
+)
 from services.bus import publisher, subscribe
 from services.learner.weights import load_tensors
-from services.messages import Credit, LearnerStatus, Weights
+from services.messages import Credit, LearnerStatus, TransitionBatch, Weights
 from services.service import ServiceOptions, ServiceRuntime
 
 log = logging.getLogger(__name__)
 
 POLL = 0.1  # seconds between looks at the stop flag while waiting (signals do not notify)
+# Seconds between resends of the last batch while waiting for credit: if it was lost,
+# nothing else would tell the learner the steps were taken (the learner drops copies).
+RESEND_EVERY = 1.0
 
 
 class ActorMetrics:
@@ -131,7 +141,14 @@ class LearnerFeed:
 class RolloutWorker:
     """One actor's environment, policy copy and episode counter."""
 
-    def __init__(self, runtime: ServiceRuntime, config: TrainConfig, actor_id: str, seed: int):
+    def __init__(
+        self,
+        runtime: ServiceRuntime,
+        config: TrainConfig,
+        actor_id: str,
+        seed: int,
+        batch_steps: int = DEFAULT_BATCH_STEPS,
+    ):
         self.runtime = runtime
         self.config = config
         self.actor_id = actor_id
@@ -142,6 +159,8 @@ class RolloutWorker:
         self.version = -1
         self.steps = 0
         self.episode = 0
+        self.cutter = BatchCutter(actor_id, batch_steps)
+        self.last_batch: TransitionBatch | None = None
         self.metrics = ActorMetrics(runtime.registry)
         self.feed = LearnerFeed(runtime.stopping)
         session, keys, rejected = runtime.session, runtime.keys, runtime.rejected
@@ -183,7 +202,10 @@ class RolloutWorker:
     def roll_out(self, obs: np.ndarray) -> Trajectory | None:
         """One episode from ``obs``, a step at a time within credit; ``None`` if stopped."""
         recorder = EpisodeRecorder(obs)
+        self.cutter.start(obs)
         while True:
+            if self.steps >= self.feed.grant and self.cutter.pending:
+                self.send_batch()  # the learner needs these steps to grant more
             if not self.wait_for_credit():
                 return None
             # Newer weights take over mid-episode, as the inline trainer's policy changes
@@ -193,14 +215,24 @@ class RolloutWorker:
             action = self.act(obs)
             obs, reward, terminated, truncated, _ = self.env.step(action)
             recorder.record(action, reward, obs)
+            self.cutter.record(action, reward, obs)
             self.steps += 1
             self.metrics.env_steps.inc()
             if terminated or truncated:
+                self.send_batch(terminated=terminated, episode_end=True)
                 return recorder.finish(terminated, truncated)
+            if self.cutter.full:
+                self.send_batch()
+
+    def send_batch(self, terminated: bool = False, episode_end: bool = False) -> None:
+        batch = self.cutter.cut(self.version, self.steps, terminated, episode_end)
+        self.batches_out.send(batch)
+        self.last_batch = batch
 
     def wait_for_credit(self) -> bool:
         if self.steps < self.feed.grant:
             return not self.feed.over
+        next_resend = time.monotonic() + RESEND_EVERY
         while True:  # in slices, so the waiting-time metric grows while it waits
             start = time.perf_counter()
             ready = self.feed.wait_until(lambda: self.steps < self.feed.grant, timeout=POLL)
@@ -208,6 +240,9 @@ class RolloutWorker:
             if ready is not None:
                 self.metrics.grant.set(self.feed.grant)
                 return ready
+            if self.last_batch is not None and time.monotonic() >= next_resend:
+                next_resend = time.monotonic() + RESEND_EVERY
+                self.batches_out.send(self.last_batch)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         if self.feed.learner_step < self.config.random_steps:
@@ -215,15 +250,16 @@ class RolloutWorker:
         return self.policy.act(obs)
 
     def send(self, rollout: Trajectory) -> None:
+        """The finished episode's summary (its steps went out as batches)."""
         policy = self.policy
         u = episode_uncertainty(
             rollout, policy.actor, policy.critic, self.config.sac, self.seed, self.episode
         )
-        self.batches_out.send(
-            episode_batch(self.actor_id, self.episode, self.version, rollout, self.steps)
-        )
+        last_batch = self.cutter.seq - 1
         self.summaries_out.send(
-            episode_summary(self.actor_id, self.episode, self.version, rollout, u, self.steps)
+            episode_summary(
+                self.actor_id, self.episode, self.version, rollout, u, self.steps, last_batch
+            )
         )
         self.metrics.episodes.inc()
         self.metrics.uncertainty.set(u)

@@ -40,10 +40,10 @@ def learner_command(
         int, typer.Option(help="Updates between two weights messages.")
     ] = DEFAULT_PUBLISH_EVERY,
     window: Annotated[
-        int | None,
+        int,
         typer.Option(
-            help="Env steps an actor may run ahead of what the learner has trained on "
-            "(at least one episode; default: one episode of the task)."
+            help="Env steps an actor may run ahead of what the learner has trained on: "
+            "how stale the data an update sees can be."
         ),
     ] = DEFAULT_WINDOW,
     task_load_wait: Annotated[

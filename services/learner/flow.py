@@ -4,12 +4,12 @@ The learner gives each actor a cumulative allowance of env steps,
 ``Credit.grant``, counted as the actor counts its own steps. The learner's side
 of it is this bookkeeping, with no bus and no clock of its own::
 
-    flow = FlowControl(total_steps=100_000, window=1000, episode_steps=200)
+    flow = FlowControl(total_steps=100_000, window=32)
     flow.join("a1")
-    flow.grants(backlog=0)                           # {"a1": 1000}
-    count = flow.arrived("a1", seq=0, env_steps=57, steps=57)   # a batch came in
+    flow.grants(backlog=0)                           # {"a1": 32}
+    count = flow.arrived("a1", seq=0, env_steps=16, steps=16)   # a batch came in
     flow.consumed("a1", count)                       # ... and was trained on
-    flow.grants(backlog=0)                           # {"a1": 1057}
+    flow.grants(backlog=0)                           # {"a1": 48}
 
 Three rules bound a grant:
 
@@ -18,17 +18,20 @@ Three rules bound a grant:
 2. backpressure: no credit at all while the learner's backlog (steps received,
    not yet trained on) exceeds ``window``;
 3. budget: the credit outstanding over all live actors never exceeds the steps
-   the run still needs, except that an actor may always finish the episode it is
-   in: batches are whole episodes, so an episode cut short by the budget would
-   never arrive and the run would wait for it for ever. The run so collects at
-   most about one episode per actor beyond its budget.
+   the run still needs.
+
+An actor sends what it has played before it waits for credit (see
+:mod:`services.actor.service`), so no step is ever stranded in an actor waiting
+for credit that only its own steps would bring: any window of one step or more
+is free of deadlock, and batches need not be whole episodes.
 
 Counting in the actor's own steps makes lost batches harmless: the next batch's
 ``env_steps`` covers them. A batch lost while its actor waits for credit would
-leave nothing to cover it, so the actor's (reliable) episode summaries stand in
-for a batch that has not come ``loss_timeout`` seconds after its summary. An
-actor that leaves (its liveliness token goes) takes its outstanding credit off
-the books.
+leave nothing to cover it; the actor resends its last batch while it waits
+(:meth:`arrived` drops the copies), and its (reliable) episode summaries stand
+in for an episode's last batch that has not come ``loss_timeout`` seconds after
+its summary. An actor that leaves (its liveliness token goes) takes its
+outstanding credit off the books.
 """
 
 from __future__ import annotations
@@ -37,11 +40,11 @@ from dataclasses import dataclass
 
 # How far an actor's policy may lag the learner's. Inline, the policy acting is the one
 # just trained; here an actor acts on weights up to ``publish_every`` updates old and
-# may run ``window`` steps past what the learner trained on. Early nav episodes are
-# short (10-30 steps), so a 1000-step window would let an actor play dozens of
-# episodes on a policy hundreds of updates old before the learner caught up.
-DEFAULT_PUBLISH_EVERY = 25
-DEFAULT_WINDOW = None  # None: one episode of the task, the least that cannot deadlock
+# may run ``window`` steps past what the learner trained on. The policy lag of a
+# whole-episode window (200 steps on nav-1, plus 25 updates between weights) made
+# distributed runs stand still where inline runs learned (docs/results.md, issue 3).
+DEFAULT_PUBLISH_EVERY = 4
+DEFAULT_WINDOW = 32
 
 
 @dataclass
@@ -65,21 +68,17 @@ class Account:
 class FlowControl:
     """Per-actor credit from what the learner has received and consumed; see the module doc."""
 
-    def __init__(
-        self, total_steps: int, window: int, episode_steps: int, loss_timeout: float = 5.0
-    ):
-        if window < episode_steps:
-            # An actor granted less than an episode past what it sent may stop mid-episode
-            # with nothing sent, and the learner waits for it: a deadlock.
-            raise ValueError(f"window ({window}) must be at least an episode ({episode_steps})")
+    def __init__(self, total_steps: int, window: int, loss_timeout: float = 5.0):
+        if window < 1:
+            raise ValueError(f"window must be at least one env step, got {window}")
         self.total_steps = total_steps
         self.window = window
-        self.episode_steps = episode_steps
         self.loss_timeout = loss_timeout
         self.accounts: dict[str, Account] = {}
         self.gone: set[str] = set()
         self.received = 0  # steps arrived, from every actor, live or not
         self.lost_batches = 0
+        self.duplicates = 0
 
     # ------------------------------------------------------------------ what happens
 
@@ -96,17 +95,25 @@ class FlowControl:
         self.accounts.pop(actor_id, None)
         self.gone.add(actor_id)
 
-    def arrived(self, actor_id: str, seq: int, env_steps: int, steps: int) -> int:
-        """A batch of ``steps`` came in; the actor's count at it (for :meth:`consumed`)."""
-        self.received += steps
-        if actor_id not in self.accounts and actor_id not in self.gone:
-            self.join(actor_id)  # discovered by its first batch
+    def arrived(self, actor_id: str, seq: int, env_steps: int, steps: int) -> int | None:
+        """A batch of ``steps`` came in; the actor's count at it (for :meth:`consumed`).
+
+        ``None`` for a copy of a batch already here (an actor resends its last batch
+        while it waits for credit): drop it.
+        """
         account = self.accounts.get(actor_id)
+        if account is not None and seq <= account.last_seq:
+            self.duplicates += 1
+            return None
+        self.received += steps
+        if account is None and actor_id not in self.gone:
+            self.join(actor_id)  # discovered by its first batch
+            account = self.accounts[actor_id]
         if account is None:  # a straggler from an actor that has left
             return env_steps
         if seq > account.last_seq + 1 and account.last_seq >= 0:
             self.lost_batches += seq - account.last_seq - 1
-        account.last_seq = max(account.last_seq, seq)
+        account.last_seq = seq
         # env_steps 0: a sender that does not count; then count what arrived.
         count = env_steps if env_steps > 0 else account.known + steps
         account.known = max(account.known, count)
@@ -120,11 +127,16 @@ class FlowControl:
             account.consumed = max(account.consumed, count)
             account.pending = max(0, account.pending - 1)
 
-    def reported(self, actor_id: str, episode: int, env_steps: int, now: float) -> None:
-        """An episode summary: the actor had taken ``env_steps`` when episode ``episode`` ended."""
+    def reported(self, actor_id: str, last_batch: int, env_steps: int, now: float) -> None:
+        """An episode summary: the actor had taken ``env_steps`` when the episode whose last
+        batch is ``last_batch`` ended."""
         account = self.accounts.get(actor_id)
         if account is not None and env_steps > account.reported:
-            account.reported, account.reported_seq, account.reported_at = env_steps, episode, now
+            account.reported, account.reported_seq, account.reported_at = (
+                env_steps,
+                last_batch,
+                now,
+            )
 
     # ------------------------------------------------------------------ the rules
 
@@ -140,9 +152,7 @@ class FlowControl:
             # The actor with the least credit in hand is served first.
             for account in sorted(self.accounts.values(), key=lambda a: a.outstanding):
                 lag_limit = account.consumed + self.window
-                within_budget = account.grant + max(0, min(lag_limit - account.grant, free))
-                finish_episode = min(lag_limit, account.known + self.episode_steps)
-                grant = max(account.grant, within_budget, finish_episode)
+                grant = account.grant + max(0, min(lag_limit - account.grant, free))
                 free -= grant - account.grant
                 account.grant = grant
         return {actor_id: account.grant for actor_id, account in self.accounts.items()}

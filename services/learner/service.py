@@ -41,7 +41,6 @@ from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
-from early.envs import load_task
 from early.learner import Learner
 from early.run_dir import RunDirectory
 from early.train import UPFRONT_METHODS, TrainConfig
@@ -140,7 +139,7 @@ class LearnerService:
         self.publish_every = publish_every
         self.metrics = LearnerMetrics(runtime.registry)
         self.metrics.demos.inc(learner.demos_used)  # reloaded from the demo store
-        self.flow = FlowControl(self.config.steps, window, learner.task.max_steps)
+        self.flow = FlowControl(self.config.steps, window)
         self.events: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
         self.arrived: deque[Arrival] = deque()
         self.current: Arrival | None = None  # the batch being trained on
@@ -298,11 +297,14 @@ class LearnerService:
                 batch.actor_id, batch.seq, batch.env_steps, len(batch.rewards)
             )
             self.metrics.lost.inc(self.flow.lost_batches - lost)
-            self.arrived.append(Arrival(batch, count))
+            if count is not None:  # None: a copy resent by a waiting actor
+                self.arrived.append(Arrival(batch, count))
         elif kind == "summary":
             summary, at = item
             lost = self.flow.lost_batches
-            self.flow.reported(summary.actor_id, summary.episode, summary.env_steps, at)
+            # Senders that do not say which batch ended the episode sent it as one.
+            last = summary.last_batch if summary.last_batch >= 0 else summary.episode
+            self.flow.reported(summary.actor_id, last, summary.env_steps, at)
             self.metrics.lost.inc(self.flow.lost_batches - lost)
         elif kind == "demo":
             trajectory: Trajectory = item
@@ -328,7 +330,8 @@ class LearnerService:
         self.learner.add_transitions(
             batch.obs, batch.actions, batch.rewards, batch.next_obs, batch.terminated
         )
-        self.learner.end_episode(batch_trajectory(batch).success)
+        if batch.episode_end:
+            self.learner.end_episode(batch_trajectory(batch).success)
         self.metrics.env_steps.inc(len(batch.rewards))
         self.current = arrival
 
@@ -475,24 +478,14 @@ class LearnerService:
         return summary
 
 
-def resolve_window(config: TrainConfig, window: int | None) -> int:
-    """The window in env steps: ``window``, or one episode of the task when ``None``."""
-    return load_task(config.task).max_steps if window is None else window
-
-
-def check_learner_options(
-    config: TrainConfig, utd: float, publish_every: int, window: int | None
-) -> None:
-    """``ValueError`` unless the options can work for ``config``'s task."""
+def check_learner_options(config: TrainConfig, utd: float, publish_every: int, window: int) -> None:
+    """``ValueError`` unless the options can work for ``config``."""
     if utd <= 0:
         raise ValueError(f"utd must be positive, got {utd}")
     if publish_every < 1:
         raise ValueError(f"publish_every must be at least 1, got {publish_every}")
-    episode_steps = load_task(config.task).max_steps
-    if window is not None and window < episode_steps:
-        # Batches are whole episodes: an actor stopped mid-episode for want of credit would
-        # send nothing, and the learner would wait for it for ever.
-        raise ValueError(f"window must be at least one episode ({episode_steps} steps)")
+    if window < 1:
+        raise ValueError(f"window must be at least one env step, got {window}")
 
 
 def run_learner(
@@ -502,17 +495,15 @@ def run_learner(
     *,
     utd: float = 1.0,
     publish_every: int = DEFAULT_PUBLISH_EVERY,
-    window: int | None = DEFAULT_WINDOW,
+    window: int = DEFAULT_WINDOW,
     task_load_wait: float = 0.0,
 ) -> dict[str, Any]:
     """Serve one run's learner until ``config.steps`` env steps are learned from; the summary.
 
     ``utd`` is updates per env step; ``publish_every`` is updates between weights;
-    ``window`` is how many env steps an actor may run ahead of what was trained on
-    (``None``: one episode).
+    ``window`` is how many env steps an actor may run ahead of what was trained on.
     """
     check_learner_options(config, utd, publish_every, window)
-    window = resolve_window(config, window)
     with ServiceRuntime(options, role="learner", ident="0") as runtime:
         learner = Learner(config, RunDirectory(run_dir), mode="distributed")
         service = LearnerService(runtime, learner, utd, publish_every, window, task_load_wait)
