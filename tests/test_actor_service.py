@@ -12,24 +12,19 @@ deadlines: the machine is shared.
 from __future__ import annotations
 
 import json
-import math
 import os
 import signal
 import subprocess
 import sys
-import threading
 import time
-import urllib.request
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
 import torch
 import zenoh
 from prometheus_client import CollectorRegistry
-from prometheus_client.parser import text_string_to_metric_families
 
 from early.envs import NavEnv, load_task
 from early.sac import SAC
@@ -53,45 +48,11 @@ from services.bus import (
 )
 from services.learner.weights import sac_tensors
 from services.messages import Credit, EpisodeSummary, LearnerStatus, TransitionBatch, Weights
+from support import Inbox, metric, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 ACTOR, SEED = "a-test", 7
 START_TIMEOUT = 60.0  # seconds for a python process with torch to come up on a loaded machine
-
-
-class Inbox:
-    """Collects messages from a subscriber thread."""
-
-    def __init__(self) -> None:
-        self.items: list[Any] = []
-        self._lock = threading.Lock()
-
-    def __call__(self, item: Any) -> None:
-        with self._lock:
-            self.items.append(item)
-
-    def snapshot(self) -> list[Any]:
-        with self._lock:
-            return list(self.items)
-
-
-def scrape(port: int) -> dict[str, float]:
-    """The unlabelled samples of a /metrics page (all an actor has of its own)."""
-    with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as page:
-        text = page.read().decode()
-    return {
-        s.name: s.value
-        for family in text_string_to_metric_families(text)
-        for s in family.samples
-        if not s.labels
-    }
-
-
-def poll(check: Callable[[], bool], timeout: float, what: str, every: float = 0.1) -> None:
-    deadline = time.monotonic() + timeout
-    while not check():
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(every)
 
 
 class PlayedLearner:
@@ -117,12 +78,12 @@ class PlayedLearner:
 
     def actor_steps(self) -> float:
         """The actor's env steps now; every reading is checked against the credit given."""
-        steps = scrape(self.actor_port).get("early_actor_env_steps_total", math.nan)
+        steps = metric(self.actor_port, "early_actor_env_steps_total")
         self.readings.append((steps, self.grant))
         return steps
 
     def wait_steps(self, steps: int, timeout: float = 30.0) -> None:
-        poll(lambda: self.actor_steps() == steps, timeout, f"{steps} actor steps")
+        wait_for(f"{steps} actor steps", lambda: self.actor_steps() == steps, timeout)
 
     def close(self) -> None:
         for subscription in self.subscriptions:
@@ -215,29 +176,29 @@ def test_the_actor_stays_within_credit_and_reports_what_it_did(
         played.weights_out.send(weights[3])
         played.give(50)
         try:
-            return scrape(played.actor_port).get("early_actor_policy_version") == 3
+            return metric(played.actor_port, "early_actor_policy_version") == 3
         except OSError:  # its metrics server is not up yet
             return False
 
     try:
-        poll(started, START_TIMEOUT, "the actor to take weights v3", every=0.3)
+        wait_for("the actor to take weights v3", started, START_TIMEOUT, every=0.3)
     except AssertionError:
         pytest.fail(f"the actor did not start; its log:\n{log.read_text()[-3000:]}")
 
     played.wait_steps(50)
     time.sleep(1.0)  # out of credit, it must stay put
     assert played.actor_steps() == 50
-    assert scrape(played.actor_port)["early_actor_waiting_for_credit_seconds_total"] > 0.5
+    assert metric(played.actor_port, "early_actor_waiting_for_credit_seconds_total") > 0.5
 
     played.give(600)  # more credit: it resumes, and stops again at the new grant
     played.wait_steps(600)
     played.weights_out.send(weights[4])  # swapped in at its next step
     played.give(1200)
     played.wait_steps(1200)
-    poll(
+    wait_for(
+        "a batch acted with weights v4",
         lambda: any(b.policy_version == 4 for b in played.batches.snapshot()),
         10.0,
-        "a batch acted with weights v4",
     )
     time.sleep(0.5)  # let the last batch and summary land
     assert all(steps <= grant for steps, grant in played.readings), played.readings

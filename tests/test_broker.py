@@ -17,8 +17,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
-import urllib.request
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -27,7 +25,6 @@ import numpy as np
 import pytest
 import zenoh
 from prometheus_client import CollectorRegistry
-from prometheus_client.parser import text_string_to_metric_families
 
 from early.demo_store import DemoStore
 from early.envs import load_task
@@ -47,6 +44,7 @@ from services.messages import Demo, DemoAck, DemoRequest, EpisodeSummary
 from services.query_broker import BudgetExceeded, Dispatcher, Send
 from services.query_broker.broker import Broker
 from services.service import ServiceOptions, ServiceRuntime
+from support import metric, sample, scrape, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 FEATURE = np.array([5.0, 4.0, 10.0, 16.0], np.float32)
@@ -307,6 +305,14 @@ class Processes:
     def logs_text(self) -> str:
         return "\n".join(f"--- {name}\n{self.log(name)[-3000:]}" for name in self.procs)
 
+    def wait_for(self, what: str, check: Callable[[], Any], timeout: float = 60.0) -> Any:
+        """``check()``'s first truthy value; a broker that exits fails it at once.
+
+        Only brokers: a test kills a worker on purpose. Either failure shows every log.
+        """
+        brokers = {name: p for name, p in self.procs.items() if name.startswith("broker")}
+        return wait_for(what, check, timeout, every=0.05, alive=brokers, log=self.logs_text)
+
     def stop_all(self) -> None:
         for proc in self.procs.values():
             if proc.poll() is None:
@@ -377,19 +383,6 @@ class Spy:
             self.learner.events.append((f"request:{worker}", msg.query_id))
 
 
-def wait_for(what: str, check: Callable[[], Any], procs: Processes, timeout: float = 60.0) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = check()
-        if value:
-            return value
-        for name, proc in procs.procs.items():
-            if proc.poll() is not None and name.startswith("broker"):
-                pytest.fail(f"{name} exited with {proc.returncode}\n{procs.logs_text()}")
-        time.sleep(0.05)
-    pytest.fail(f"timed out waiting for {what}\n{procs.logs_text()}")
-
-
 def broker_state(run_dir: Path) -> dict[str, Any]:
     try:
         return json.loads((run_dir / "broker_state.json").read_text())
@@ -399,17 +392,6 @@ def broker_state(run_dir: Path) -> dict[str, Any]:
 
 def workers_seen(run_dir: Path, expected: set[str]) -> Callable[[], bool]:
     return lambda: set(broker_state(run_dir).get("workers", {})) == expected
-
-
-def scrape(port: int) -> dict[str, float]:
-    """The broker's /metrics as ``{'name{label="v"}': value}``."""
-    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
-    values = {}
-    for family in text_string_to_metric_families(text):
-        for s in family.samples:
-            labels = ",".join(f'{k}="{v}"' for k, v in sorted(s.labels.items()))
-            values[f"{s.name}{{{labels}}}" if labels else s.name] = s.value
-    return values
 
 
 def summary(i: int, phi: np.ndarray, uncertainty: float) -> EpisodeSummary:
@@ -508,15 +490,14 @@ def test_uncertain_episodes_become_stored_demos_within_the_budget(
     processes.start("broker", *run.broker_args(request_timeout=60))
     processes.start("rrt-a", *run.worker_args("rrt-a"))
     processes.start("rrt-b", *run.worker_args("rrt-b"))
-    wait_for("both workers", workers_seen(run.dir, {"rrt-a", "rrt-b"}), processes)
+    processes.wait_for("both workers", workers_seen(run.dir, {"rrt-a", "rrt-b"}))
 
     run.feed(Run.HISTORY + 5)  # 3 queries, then the budget is spent
-    wait_for("3 rows", lambda: len(run.rows()) == 3, processes)
+    processes.wait_for("3 rows", lambda: len(run.rows()) == 3)
     run.feed(3)  # more than uncertain enough: no budget left
-    wait_for(
+    processes.wait_for(
         "every episode",
-        lambda: scrape(run.metrics_port)["early_broker_episodes_total"] == 12,
-        processes,
+        lambda: metric(run.metrics_port, "early_broker_episodes_total") == 12,
     )
 
     demos = {d.query_id: d for d in run.store.load()}
@@ -551,12 +532,14 @@ def test_uncertain_episodes_become_stored_demos_within_the_budget(
     assert sorted(a["query_id"] for a in state["answered"]) == ["q0001", "q0002", "q0003"]
     assert state["pending"] == [] and state["rule"]["used"] == 3
     metrics = scrape(run.metrics_port)
-    assert metrics["early_queries_issued_total"] == metrics["early_queries_answered_total"] == 3
-    assert metrics["early_demo_budget_remaining"] == 0 and metrics["early_queries_pending"] == 0
-    assert metrics["early_demonstrators_alive"] == 2
-    assert metrics["early_demo_latency_seconds_count"] == 3
-    assert metrics['early_query_resends_total{reason="timeout"}'] == 0
-    assert metrics["early_uncertainty_threshold"] > 0
+    assert sample(metrics, "early_queries_issued_total") == 3
+    assert sample(metrics, "early_queries_answered_total") == 3
+    assert sample(metrics, "early_demo_budget_remaining") == 0
+    assert sample(metrics, "early_queries_pending") == 0
+    assert sample(metrics, "early_demonstrators_alive") == 2
+    assert sample(metrics, "early_demo_latency_seconds_count") == 3
+    assert sample(metrics, "early_query_resends_total", reason="timeout") == 0
+    assert sample(metrics, "early_uncertainty_threshold") > 0
 
 
 def test_a_worker_killed_mid_request_is_replaced_and_its_demo_is_stored_once(
@@ -566,7 +549,7 @@ def test_a_worker_killed_mid_request_is_replaced_and_its_demo_is_stored_once(
     processes.start("broker", *run.broker_args(request_timeout=300))  # only the kill resends
     slow = processes.start("rrt-a", *run.worker_args("rrt-a", min_seconds=600))
     processes.start("rrt-b", *run.worker_args("rrt-b"))
-    wait_for("both workers", workers_seen(run.dir, {"rrt-a", "rrt-b"}), processes)
+    processes.wait_for("both workers", workers_seen(run.dir, {"rrt-a", "rrt-b"}))
 
     # The longest idle worker gets the next query, so a gets one of the first two
     # (b answers at once; a holds its answer for ten minutes).
@@ -574,19 +557,19 @@ def test_a_worker_killed_mid_request_is_replaced_and_its_demo_is_stored_once(
     for k in (1, 2):
         run.feed(1)
         held = f"q{k:04d}"
-        to = wait_for(f"{held} sent", lambda q=held: sent_to(run, q), processes)
+        to = processes.wait_for(f"{held} sent", lambda q=held: sent_to(run, q))
         if to == "rrt-a":
             break
-        wait_for(f"{held} answered", lambda n=k: len(run.rows()) == n, processes)
+        processes.wait_for(f"{held} answered", lambda n=k: len(run.rows()) == n)
     assert to == "rrt-a" and not [c for c in run.learner.copies if c.query_id == held]
 
     slow.send_signal(signal.SIGKILL)
     slow.wait(timeout=10)
-    wait_for("the resend to b", lambda: ("rrt-b", held, 2) in run.spy.requests, processes)
-    wait_for(f"{held} answered", lambda: len(run.rows()) == k, processes)
+    processes.wait_for("the resend to b", lambda: ("rrt-b", held, 2) in run.spy.requests)
+    processes.wait_for(f"{held} answered", lambda: len(run.rows()) == k)
     for n in range(k + 1, 4):  # b is the only one left
         run.feed(1)
-        wait_for(f"q{n:04d} answered", lambda n=n: len(run.rows()) == n, processes)
+        processes.wait_for(f"q{n:04d} answered", lambda n=n: len(run.rows()) == n)
     run.feed(2)  # the budget is spent
 
     demos = {d.query_id: d for d in run.store.load()}
@@ -605,10 +588,11 @@ def test_a_worker_killed_mid_request_is_replaced_and_its_demo_is_stored_once(
     assert len(state["answered"]) == len(demos) == run.config.demo_budget
     assert state["pending"] == [] and set(state["workers"]) == {"rrt-b"}
     metrics = scrape(run.metrics_port)
-    assert metrics['early_query_resends_total{reason="worker_lost"}'] == 1
-    assert metrics['early_query_resends_total{reason="timeout"}'] == 0
-    assert metrics["early_queries_answered_total"] == metrics["early_queries_issued_total"] == 3
-    assert metrics["early_demonstrators_alive"] == 1
+    assert sample(metrics, "early_query_resends_total", reason="worker_lost") == 1
+    assert sample(metrics, "early_query_resends_total", reason="timeout") == 0
+    assert sample(metrics, "early_queries_answered_total") == 3
+    assert sample(metrics, "early_queries_issued_total") == 3
+    assert sample(metrics, "early_demonstrators_alive") == 1
 
 
 def sent_to(run: Run, query_id: str) -> str | None:

@@ -48,6 +48,7 @@ from services.messages import (
     decode,
     encode,
 )
+from support import Inbox
 
 WAIT = 5.0  # seconds: the bound on any one wait; loopback needs milliseconds
 rng = np.random.default_rng(0)
@@ -128,23 +129,6 @@ def assert_same(a: Message, b: Message) -> None:
                 np.testing.assert_array_equal(y[name], x[name], err_msg=name)
         else:
             assert x == y and type(x) is type(y), f.name
-
-
-class Inbox:
-    """Collects messages from a subscriber thread; ``wait(n)`` for the first ``n``."""
-
-    def __init__(self) -> None:
-        self.items: list[Any] = []
-        self._cond = threading.Condition()
-
-    def __call__(self, item: Any) -> None:
-        with self._cond:
-            self.items.append(item)
-            self._cond.notify_all()
-
-    def wait(self, n: int, timeout: float = WAIT) -> bool:
-        with self._cond:
-            return self._cond.wait_for(lambda: len(self.items) >= n, timeout)
 
 
 @pytest.fixture
@@ -290,7 +274,7 @@ def test_every_message_round_trips_over_pub_sub(
     deadline = time.monotonic() + WAIT
     while not inbox.wait(1, timeout=0.5) and time.monotonic() < deadline:
         out.send(msg)
-    assert inbox.wait(1)
+    assert inbox.wait(1, WAIT)
     assert_same(inbox.items[0], msg)
 
 
@@ -319,7 +303,7 @@ def test_bad_payloads_are_counted_and_dropped_and_the_subscriber_keeps_working(
         out.put(b"\x00" * (EpisodeSummary.MAX_BYTES + 1))
         out.send(dataclasses.replace(SUMMARY, episode=13))  # valid, but the handler raises
         out.send(dataclasses.replace(SUMMARY, episode=14))
-        assert inbox.wait(1)  # same publisher, reliable: every earlier put was handled first
+        assert inbox.wait(1, WAIT)  # same publisher, reliable: every earlier put was handled first
     assert [m.episode for m in inbox.items] == [14]
     reasons = [reason for *_, reason in bad]
     for reason in set(reasons):
@@ -329,7 +313,7 @@ def test_bad_payloads_are_counted_and_dropped_and_the_subscriber_keeps_working(
     logged = [r.getMessage() for r in caplog.records if "dropped" in r.getMessage()]
     assert len(logged) == len(set(reasons) | {"not_msgpack", "wrong_kind", "too_large"}) + 1
     out.send(dataclasses.replace(SUMMARY, episode=15))
-    assert inbox.wait(2)
+    assert inbox.wait(2, WAIT)
 
 
 def test_a_burst_on_a_reliable_publisher_all_arrives(
@@ -361,7 +345,7 @@ def test_peers_of_a_hub_talk_through_it_as_clients(
     out = publisher(actor, keys.transitions, reliable=False)
     assert out.wait_matching(WAIT)
     out.send(BATCH)
-    assert inbox.wait(1)
+    assert inbox.wait(1, WAIT)
 
 
 def test_peers_that_each_listen_mesh_through_gossip(
@@ -377,7 +361,7 @@ def test_peers_that_each_listen_mesh_through_gossip(
     out = publisher(actor, keys.transitions, reliable=True)
     assert out.wait_matching(WAIT)
     out.send(BATCH)
-    assert inbox.wait(1)
+    assert inbox.wait(1, WAIT)
 
 
 # --------------------------------------------------------------------------- acked demos
@@ -484,10 +468,10 @@ def test_a_token_is_seen_while_its_session_lives_and_its_loss_when_it_closes(
     token = declare_alive(oracle, keys, "oracle", "rrt-0")  # before the watcher: history has it
     changes = Inbox()
     watch_alive(broker, keys, lambda role, ident, alive: changes((role, ident, alive)), "oracle")
-    assert changes.wait(1)
+    assert changes.wait(1, WAIT)
     assert changes.items == [("oracle", "rrt-0", True)]
     oracle.close()  # the token goes with its session (it would go if dropped, too)
-    assert changes.wait(2)
+    assert changes.wait(2, WAIT)
     assert changes.items[1] == ("oracle", "rrt-0", False)
     del token
 

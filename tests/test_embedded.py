@@ -13,7 +13,6 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 import urllib.parse
 import urllib.request
 from pathlib import Path
@@ -21,6 +20,7 @@ from pathlib import Path
 import pytest
 
 from early.demo_store import DemoStore
+from support import wait_for
 
 EARLY = [sys.executable, "-m", "services"]
 
@@ -48,16 +48,6 @@ def start_training(run_dir: Path, tmp_path: Path, *extra: str) -> subprocess.Pop
     return subprocess.Popen(
         command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=environment(tmp_path)
     )
-
-
-def wait_for(predicate, timeout: float, what: str, interval: float = 0.2):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(interval)
-    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
 def services(run_dir: Path) -> list[dict]:
@@ -143,19 +133,28 @@ def test_embedded_run_survives_a_killed_actor_and_is_scraped_by_prometheus(
 ):
     run_dir = tmp_path / "runs" / "embedded"
     process = start_training(run_dir, tmp_path, "--actors", "2")
-    wait_for(lambda: learner_env_steps(run_dir) >= 300, 120, "the learner to receive 300 steps")
+    wait_for(
+        "the learner to receive 300 steps",
+        lambda: learner_env_steps(run_dir) >= 300,
+        120,
+        every=0.2,
+    )
     actors = [s for s in services(run_dir) if s["role"] == "actor"]
     assert len(actors) == 2
     os.kill(actors[0]["pid"], signal.SIGKILL)
     # Prometheus found every service from prometheus_targets.json and scrapes the learner.
     steps = wait_for(
+        "Prometheus to scrape the learner",
         lambda: prometheus_value(prometheus, 'early_learner_env_steps_total{role="learner"}'),
         60,
-        "Prometheus to scrape the learner",
+        every=0.2,
     )
     assert steps > 0
     up = wait_for(
-        lambda: prometheus_value(prometheus, 'count(up{job="early"} == 1)'), 60, "targets up"
+        "targets up",
+        lambda: prometheus_value(prometheus, 'count(up{job="early"} == 1)'),
+        60,
+        every=0.2,
     )
     assert up >= 4  # learner, broker, oracle, the surviving actor
     finish(process)
@@ -189,12 +188,12 @@ def test_embedded_run_survives_a_killed_actor_and_is_scraped_by_prometheus(
 def test_ctrl_c_stops_every_service(tmp_path: Path):
     run_dir = tmp_path / "runs" / "interrupted"
     process = start_training(run_dir, tmp_path, "--actors", "1")
-    wait_for(lambda: learner_env_steps(run_dir) >= 100, 120, "the run to start")
+    wait_for("the run to start", lambda: learner_env_steps(run_dir) >= 100, 120, every=0.2)
     pids = [s["pid"] for s in services(run_dir)]
     process.send_signal(signal.SIGINT)
     process.communicate(timeout=150)  # every service saves and exits; slow on a loaded machine
     for pid in pids:
-        wait_for(lambda pid=pid: not alive(pid), 20, f"service {pid} to exit")
+        wait_for(f"service {pid} to exit", lambda pid=pid: not alive(pid), 20, every=0.2)
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["status"] == "interrupted"
 
@@ -203,11 +202,14 @@ def test_ray_actors_are_restarted_when_killed(tmp_path: Path):
     run_dir = tmp_path / "runs" / "ray"
     process = start_training(run_dir, tmp_path, "--actors", "1", "--ray")
     hosted = wait_for(
+        "the Ray actor",
         lambda: [s for s in services(run_dir) if s.get("ray") and s["role"] == "actor"],
         300,  # a loaded 2-core machine takes minutes to start Ray and its workers
-        "the Ray actor",
+        every=0.2,
     )
-    wait_for(lambda: learner_env_steps(run_dir) >= 200, 120, "the Ray actor to send steps")
+    wait_for(
+        "the Ray actor to send steps", lambda: learner_env_steps(run_dir) >= 200, 120, every=0.2
+    )
     os.kill(hosted[0]["pid"], signal.SIGKILL)  # Ray restarts it; the run goes on
     finish(process, timeout=300)
     summary = json.loads((run_dir / "summary.json").read_text())

@@ -8,7 +8,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -16,6 +15,7 @@ from typer.testing import CliRunner
 
 from early.cli import app
 from early.experiment import ExperimentConfig, ExperimentError, run_experiment, run_state
+from support import wait_for
 
 EARLY = [sys.executable, "-m", "early"]
 GRID = [
@@ -50,14 +50,6 @@ def snapshot(run_dir: Path) -> dict[str, tuple[int, bytes]]:
     }
 
 
-def wait_for(condition, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.05)
-
-
 def completed(run_dir: Path) -> bool:
     try:
         return json.loads((run_dir / "summary.json").read_text())["status"] == "completed"
@@ -80,9 +72,9 @@ def interrupted_then_resumed(tmp_path_factory: pytest.TempPathFactory) -> dict:
         text=True,
     )
     try:
-        wait_for(lambda: completed(first), 150, "the first run to complete")
+        wait_for("the first run to complete", lambda: completed(first), 150, every=0.05)
         # The second run has started training: its learner has written config.json.
-        wait_for(lambda: (second / "config.json").is_file(), 60, "the second run to start")
+        wait_for("the second run to start", (second / "config.json").is_file, 60, every=0.05)
         proc.send_signal(signal.SIGINT)
         _, interrupted_err = proc.communicate(timeout=60)
     finally:

@@ -12,25 +12,20 @@ the run directory. Waits poll with generous deadlines: the machine is shared.
 from __future__ import annotations
 
 import json
-import math
 import os
 import signal
 import subprocess
 import sys
-import threading
 import time
-import urllib.request
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import msgpack
 import numpy as np
 import pytest
 import zenoh
 from prometheus_client import CollectorRegistry
-from prometheus_client.parser import text_string_to_metric_families
 
 from early.demo_store import DemoStore
 from early.envs import load_task
@@ -50,6 +45,7 @@ from services.bus import (
 )
 from services.learner.flow import FlowControl
 from services.messages import Demo, LearnerStatus, TransitionBatch, encode
+from support import Inbox, metric, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS, EVAL_EVERY, BATCH, WINDOW = 1500, 500, 128, 400
@@ -123,30 +119,6 @@ def test_a_window_under_one_step_is_refused():
 # --------------------------------------------------------------------------- the service
 
 
-class Inbox:
-    """Collects messages from a subscriber thread; ``wait(pred)`` for one that matches."""
-
-    def __init__(self) -> None:
-        self.items: list[Any] = []
-        self._cond = threading.Condition()
-
-    def __call__(self, item: Any) -> None:
-        with self._cond:
-            self.items.append(item)
-            self._cond.notify_all()
-
-    def wait(self, pred: Callable[[Any], bool], timeout: float) -> Any:
-        with self._cond:
-            found: list[Any] = []
-
-            def seen() -> bool:
-                found[:] = [m for m in self.items if pred(m)]
-                return bool(found)
-
-            assert self._cond.wait_for(seen, timeout), "no such message in time"
-            return found[0]
-
-
 @dataclass
 class Service:
     name: str
@@ -172,33 +144,11 @@ class Cluster:
     def wait_done(self) -> LearnerStatus:
         learner = self.services["learner"]
         try:
-            done = self.statuses.wait(lambda s: s.done, RUN_TIMEOUT)
+            done = self.statuses.wait_for(lambda s: s.done, RUN_TIMEOUT)
         except AssertionError:
             pytest.fail(f"no done status; learner log:\n{learner.tail()}")
         assert learner.process.wait(timeout=60) == 0, learner.tail()
         return done
-
-
-def scrape(port: int) -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:
-    """Every sample of a /metrics page, keyed by name and sorted labels."""
-    with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as page:
-        text = page.read().decode()
-    return {
-        (s.name, tuple(sorted(s.labels.items()))): s.value
-        for family in text_string_to_metric_families(text)
-        for s in family.samples
-    }
-
-
-def metric(port: int, name: str, **labels: str) -> float:
-    return scrape(port).get((name, tuple(sorted(labels.items()))), math.nan)
-
-
-def poll(check: Callable[[], bool], timeout: float, what: str, every: float = 0.2) -> None:
-    deadline = time.monotonic() + timeout
-    while not check():
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(every)
 
 
 def spawn(module: str, args: list[str], log: Path, tmp: Path) -> subprocess.Popen:
@@ -274,7 +224,7 @@ def running(cluster: Cluster) -> LearnerStatus:
     """The learner's first status: it is up and training (and not done yet)."""
     learner = cluster.services["learner"]
     try:
-        status = cluster.statuses.wait(lambda s: True, RUN_TIMEOUT)
+        status = cluster.statuses.wait_for(lambda s: True, RUN_TIMEOUT)
     except AssertionError:
         pytest.fail(f"the learner sent no status; its log:\n{learner.tail()}")
     assert not any(s.done for s in cluster.statuses.items), "the run ended too soon to test"
@@ -304,15 +254,16 @@ def test_a_demo_is_stored_before_its_ack_and_learned_once(cluster: Cluster):
         assert store.load()[0].trajectory.length == trajectory.length
     finally:
         store.close()
-    cluster.statuses.wait(lambda s: s.demos_used == 1, 30.0)
+    cluster.statuses.wait_for(lambda s: s.demos_used == 1, 30.0)
     port = cluster.services["learner"].metrics_port
     assert metric(port, "early_learner_demos_total") == 1
     assert metric(port, "early_learner_demos_duplicate_total") == 1
     assert metric(port, "early_learner_demo_store_seconds_count") == 2  # both copies
-    poll(
+    wait_for(
+        "the demo in the demo buffer",
         lambda: metric(port, "early_learner_replay_demo_size") == trajectory.length,
         10.0,
-        "the demo in the demo buffer",
+        every=0.2,
     )
 
 
@@ -350,7 +301,7 @@ def test_malformed_transitions_are_counted_and_dropped(cluster: Cluster):
             and metric(port, "early_rejected_messages_total", reason="not_finite", **labels) == 1
         )
 
-    poll(counted, 15.0, "the rejected-messages counter")
+    wait_for("the rejected-messages counter", counted, 15.0, every=0.2)
 
 
 def test_actors_stay_within_the_window_of_what_the_learner_trained_on(cluster: Cluster):
@@ -365,7 +316,7 @@ def test_actors_stay_within_the_window_of_what_the_learner_trained_on(cluster: C
 
 
 def test_the_run_survives_a_killed_actor(cluster: Cluster):
-    status = cluster.statuses.wait(lambda s: s.env_step >= 400 or s.done, RUN_TIMEOUT)
+    status = cluster.statuses.wait_for(lambda s: s.env_step >= 400 or s.done, RUN_TIMEOUT)
     assert not status.done, "the run ended before an actor could be killed"
     victim = cluster.services["a1"].process
     victim.send_signal(signal.SIGKILL)

@@ -34,7 +34,6 @@ import numpy as np
 import pytest
 import zenoh
 from prometheus_client import CollectorRegistry
-from prometheus_client.parser import text_string_to_metric_families
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect as ws_connect
 
@@ -58,6 +57,7 @@ from services.launcher import EmbeddedOptions, plan_services
 from services.messages import DemoRequest, DemoReturn
 from services.query_broker.dispatcher import Dispatcher
 from services.teaching.session import Phase, TeachingSession
+from support import scrape, wait_for
 
 playwright_api = pytest.importorskip("playwright.sync_api")
 
@@ -77,17 +77,6 @@ def environment() -> dict[str, str]:
         "EARLY_TORCH_THREADS": "1",
         "EARLY_TEACHING_TOKEN": TOKEN,
     }
-
-
-def wait_for(what: str, check: Callable[[], Any], timeout: float, log: Path | None = None) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = check()
-        if value:
-            return value
-        time.sleep(0.1)
-    tail = log.read_text()[-3000:] if log is not None and log.is_file() else ""
-    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}\n{tail}")
 
 
 def http_status(url: str) -> int:
@@ -200,14 +189,10 @@ class Station:
 
     def metric(self, name: str, **labels: str) -> float:
         """The sum of ``name``'s samples whose labels include ``labels``."""
-        url = f"http://127.0.0.1:{self.metrics_port}/metrics"
-        text = urllib.request.urlopen(url, timeout=5).read().decode()
-        total = 0.0
-        for family in text_string_to_metric_families(text):
-            for sample in family.samples:
-                if sample.name == name and labels.items() <= sample.labels.items():
-                    total += sample.value
-        return total
+        samples = scrape(self.metrics_port).items()
+        return sum(
+            (v for (n, has), v in samples if n == name and set(labels.items()) <= set(has)), 0.0
+        )
 
 
 @pytest.fixture(scope="module")
@@ -234,7 +219,7 @@ def station(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Station]:
         )
     url = f"http://127.0.0.1:{port}/?token={TOKEN}"
     try:
-        wait_for("the station's page", lambda: http_status(url) == 200, 90, log)
+        wait_for("the station's page", lambda: http_status(url) == 200, 90, log=log)
         yield Station(url, port, metrics_port, hub, keys, log)
     finally:
         proc.send_signal(signal.SIGTERM)
@@ -355,7 +340,7 @@ def test_a_page_closed_mid_demo_gives_its_request_back(station: Station):
                 if msg["type"] == "state":
                     steps.append(msg["step"])
             assert 8 <= (steps[-1] - steps[0]) / 1.5 <= 12, steps
-        wait_for("the request to come back", lambda: returns, 20, station.log)
+        wait_for("the request to come back", lambda: returns, 20, log=station.log)
         assert (returns[0].query_id, returns[0].worker_id) == ("q0042", "human-t")
         assert returns[0].reason == "page_closed" and len(returns) == 1
     finally:
@@ -451,7 +436,7 @@ def taught(tmp_path_factory: pytest.TempPathFactory, browser: Any) -> Iterator[T
         proc = subprocess.Popen(command, stdout=out, stderr=out, env=environment(), cwd=ROOT)
     url = f"http://127.0.0.1:{port}/?token={TOKEN}"
     try:
-        wait_for("the station's page", lambda: http_status(url) == 200, 120, log)
+        wait_for("the station's page", lambda: http_status(url) == 200, 120, log=log)
         yield TaughtRun(url, run_dir, log, browser)
     finally:
         proc.send_signal(signal.SIGINT)  # Ctrl-C: the launcher stops every service
@@ -626,7 +611,9 @@ def test_keys_planned_from_the_oracle_drive_a_demo_into_the_store(taught: Taught
         assert state["start"] == state["feature"][:2]  # guided: from the queried start
         qid = state["query_id"]
         crashes = drive_to_goal(page, qid, state["feature"], with_shift(page, key_steering(page)))
-        stored = wait_for("the demo in the store", lambda: taught.store().get(qid), 30, taught.log)
+        stored = wait_for(
+            "the demo in the store", lambda: taught.store().get(qid), 30, log=taught.log
+        )
         assert stored.source == "human-0" and stored.trajectory.success
         np.testing.assert_allclose(stored.trajectory.observations[0], state["feature"], atol=1e-6)
         assert stored.meta["human_seconds"] > 0 and stored.meta["human_retries"] == crashes
@@ -654,7 +641,9 @@ def test_a_crash_is_retried_and_the_retry_counted(taught: TaughtRun):
         page.keyboard.press("Enter")
         page.wait_for_function("() => view.state.phase === 'ready'", timeout=10_000)
         crashes = drive_to_goal(page, qid, state["feature"], with_shift(page, key_steering(page)))
-        stored = wait_for("the demo in the store", lambda: taught.store().get(qid), 30, taught.log)
+        stored = wait_for(
+            "the demo in the store", lambda: taught.store().get(qid), 30, log=taught.log
+        )
         assert stored.meta["human_retries"] == 1 + crashes and stored.trajectory.success
     finally:
         page.context.close()
@@ -687,7 +676,9 @@ def test_an_injected_gamepad_drives_a_demo(taught: TaughtRun):
             )
 
         crashes = drive_to_goal(page, qid, state["feature"], steer, press_retry_button, analog=True)
-        stored = wait_for("the demo in the store", lambda: taught.store().get(qid), 30, taught.log)
+        stored = wait_for(
+            "the demo in the store", lambda: taught.store().get(qid), 30, log=taught.log
+        )
         assert stored.trajectory.success and stored.meta["human_retries"] == crashes
         # Analog input: the actions are the stick's, not the keyboard's 0.5 or 0.354 steps.
         actions = np.round(np.abs(stored.trajectory.actions), 3)
@@ -709,7 +700,7 @@ def test_a_tab_closed_mid_demo_is_resent_and_stored_once(taught: TaughtRun):
         again = wait_request(page)
         assert again["query_id"] == qid and again["attempt"] > attempt  # the same query, re-sent
         drive_to_goal(page, qid, again["feature"], with_shift(page, key_steering(page)))
-        wait_for("the demo in the store", lambda: taught.store().get(qid), 30, taught.log)
+        wait_for("the demo in the store", lambda: taught.store().get(qid), 30, log=taught.log)
         time.sleep(1.0)
         store = DemoStore(taught.run_dir / "demos.sqlite")
         try:
@@ -748,7 +739,7 @@ def test_a_finished_run_waits_for_the_open_session_s_form(tmp_path: Path, browse
         proc = subprocess.Popen(command, stdout=out, stderr=out, env=environment(), cwd=ROOT)
     url = f"http://127.0.0.1:{port}/?token={TOKEN}"
     try:
-        wait_for("the station's page", lambda: http_status(url) == 200, 120, log)
+        wait_for("the station's page", lambda: http_status(url) == 200, 120, log=log)
         page = browser.new_page(viewport={"width": 1180, "height": 900})
         page.goto(url)
         # Training ends while the session is open: the learner waits and the form opens.

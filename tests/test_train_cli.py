@@ -138,6 +138,8 @@ def test_sac_method_asks_for_no_demos(tmp_path: Path):
         (["--task", "nav-9"], "no task 'nav-9'"),
         (["--method", "magic"], "unknown method"),
         (["--steps", "0"], "steps must be at least 1"),
+        (["--window", "16"], "--window is an option of the distributed services"),
+        (["--publish-every", "0"], "--publish-every must be at least 1"),
     ],
 )
 def test_bad_input_gets_a_clear_error(args: list[str], message: str, tmp_path: Path):
