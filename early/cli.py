@@ -167,6 +167,17 @@ def train(
     teach_rate: Annotated[
         float, typer.Option(help="Env steps per second while a person drives (human, mixed).")
     ] = 10.0,
+    window: Annotated[
+        int | None,
+        typer.Option(
+            help="Env steps an actor may run ahead of what the learner trained on "
+            "(distributed runs; default: the learner's, 32)."
+        ),
+    ] = None,
+    publish_every: Annotated[
+        int | None,
+        typer.Option(help="Learner updates between weights messages (distributed; default 4)."),
+    ] = None,
 ) -> None:
     """Train an agent and write its run directory."""
     from early.envs import TaskError, load_task
@@ -227,6 +238,14 @@ def train(
         _fail(f"--human-timeout must be positive, got {human_timeout}")
     if teach_rate <= 0:
         _fail(f"--teach-rate must be positive, got {teach_rate}")
+    learner_args: list[str] = []
+    for flag, value in (("--window", window), ("--publish-every", publish_every)):
+        if value is not None:
+            if value < 1:
+                _fail(f"{flag} must be at least 1, got {value}")
+            if not distributed:
+                _fail(f"{flag} is an option of the distributed services (no --inline)")
+            learner_args += [flag, str(value)]
     with TrainProgress() as progress:
         if distributed:
             options = {
@@ -238,6 +257,7 @@ def train(
                 "teach_port": teach_port,
                 "human_timeout": human_timeout,
                 "teach_rate": teach_rate,
+                "learner_args": learner_args,
             }
             summary = DISTRIBUTED_RUNNER(config, run_dir, options, progress)
         else:
