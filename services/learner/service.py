@@ -469,11 +469,14 @@ class LearnerService:
         self.publish_weights()
         self.publish_status(done=True)
         log.info(
-            "run %s: %d env steps, %d updates, final success rate %s",
+            "run %s: %d env steps, %d updates, final success rate %s; "
+            "%d transition batches lost, %d resent copies dropped",
             status,
             summary["env_steps"],
             summary["updates"],
             summary["final_success_rate"],
+            self.flow.lost_batches,
+            self.flow.duplicates,
         )
         return summary
 
