@@ -171,12 +171,12 @@ def train(
         int | None,
         typer.Option(
             help="Env steps an actor may run ahead of what the learner trained on "
-            "(distributed runs; default: the learner's, 32)."
+            "(distributed runs; default: the learner's, 16)."
         ),
     ] = None,
     publish_every: Annotated[
         int | None,
-        typer.Option(help="Learner updates between weights messages (distributed; default 4)."),
+        typer.Option(help="Learner updates between weights messages (distributed; default 1)."),
     ] = None,
 ) -> None:
     """Train an agent and write its run directory."""

@@ -4,12 +4,12 @@ The learner gives each actor a cumulative allowance of env steps,
 ``Credit.grant``, counted as the actor counts its own steps. The learner's side
 of it is this bookkeeping, with no bus and no clock of its own::
 
-    flow = FlowControl(total_steps=100_000, window=32)
+    flow = FlowControl(total_steps=100_000, window=16)
     flow.join("a1")
-    flow.grants(backlog=0)                           # {"a1": 32}
+    flow.grants(backlog=0)                           # {"a1": 16}
     count = flow.arrived("a1", seq=0, env_steps=16, steps=16)   # a batch came in
     flow.consumed("a1", count)                       # ... and was trained on
-    flow.grants(backlog=0)                           # {"a1": 48}
+    flow.grants(backlog=0)                           # {"a1": 32}
 
 Three rules bound a grant:
 
@@ -42,9 +42,12 @@ from dataclasses import dataclass
 # just trained; here an actor acts on weights up to ``publish_every`` updates old and
 # may run ``window`` steps past what the learner trained on. The policy lag of a
 # whole-episode window (200 steps on nav-1, plus 25 updates between weights) made
-# distributed runs stand still where inline runs learned (docs/results.md, issue 3).
-DEFAULT_PUBLISH_EVERY = 4
-DEFAULT_WINDOW = 32
+# distributed runs stand still where inline runs learned; a 32-step window with
+# weights every 4 updates still stood still in 16 of 90 evaluations, 16 steps with
+# weights after every update in none, for about the same throughput
+# (docs/results.md, issue 3).
+DEFAULT_PUBLISH_EVERY = 1
+DEFAULT_WINDOW = 16
 
 
 @dataclass
