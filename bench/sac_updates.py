@@ -23,9 +23,9 @@ import time
 import warnings
 from collections.abc import Callable
 
-import gymnasium as gym
 import numpy as np
 import torch
+from sb3_yardstick import sb3_sac
 
 import early  # noqa: F401  (registers the early/Nav*-v0 environments)
 from early.envs import BatchedNavEnv, load_task
@@ -75,25 +75,7 @@ def ours(batch_size: int, data: tuple[np.ndarray, ...], layer_norm: bool) -> Cal
 
 def stable_baselines(batch_size: int, data: tuple[np.ndarray, ...]) -> Callable[[int], None]:
     """``run(n)`` does n stable-baselines3 SAC gradient steps (``SAC.train``) on the same data."""
-    from stable_baselines3 import SAC as SB3SAC
-    from stable_baselines3.common.logger import configure
-
-    env = gym.make("early/Nav1-v0")
-    model = SB3SAC(
-        "MlpPolicy",
-        env,
-        learning_rate=3e-4,
-        buffer_size=CAPACITY,
-        learning_starts=0,
-        batch_size=batch_size,
-        tau=0.01,
-        gamma=0.99,
-        ent_coef="auto",
-        policy_kwargs={"net_arch": [256, 256]},
-        device="cpu",
-        seed=0,
-    )
-    model.set_logger(configure(None, [""]))  # no output: train() still records its losses
+    model = sb3_sac(batch_size, buffer_size=CAPACITY, seed=0)
     obs, actions, rewards, next_obs, terminated = data
     buffer = model.replay_buffer
     for i in range(len(rewards)):  # the buffer's public add(), one env step at a time

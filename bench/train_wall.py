@@ -45,8 +45,7 @@ def sb3_loop(steps: int, seed: int, eval_every: int, eval_episodes: int) -> dict
     """The plain SB3 loop; returns its own wall time and update count."""
     import gymnasium as gym
     import torch
-    from stable_baselines3 import SAC as SB3SAC
-    from stable_baselines3.common.logger import configure
+    from sb3_yardstick import sb3_sac
 
     import early  # noqa: F401  (registers early/Nav1-v0)
     from early.envs import load_task
@@ -57,21 +56,7 @@ def sb3_loop(steps: int, seed: int, eval_every: int, eval_episodes: int) -> dict
     started = time.perf_counter()
     torch.manual_seed(seed)
     env = gym.make("early/Nav1-v0")
-    model = SB3SAC(
-        "MlpPolicy",
-        env,
-        learning_rate=3e-4,
-        buffer_size=1_000_000,
-        learning_starts=0,
-        batch_size=BATCH,
-        tau=0.01,
-        gamma=0.99,
-        ent_coef="auto",
-        policy_kwargs={"net_arch": [256, 256]},
-        device="cpu",
-        seed=seed,
-    )
-    model.set_logger(configure(None, [""]))
+    model = sb3_sac(BATCH, buffer_size=1_000_000, seed=seed)
     evaluator = Evaluator(load_task("nav-1"), episodes=eval_episodes)
     buffer = model.replay_buffer
     updates, success = 0, []
