@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from early.envs import BUILTIN_TASKS, BatchedNavEnv, NavEnv, Task, load_task, parse_task
+from early.envs import BUILTIN_TASKS, BatchedNavEnv, NavEnv, Task, dynamics, load_task, parse_task
 
 NUM_ENVS = 64
 NUM_STEPS = 300  # more than max_steps, so timid episodes truncate and restart
@@ -224,6 +224,21 @@ def test_invalid_initial_state_raises_value_error(state: list[float], message: s
     env = BatchedNavEnv("nav-1", num_envs=2, seed=0)
     with pytest.raises(ValueError, match=f"invalid initial state: .*{message}"):
         env.reset(initial_states=np.array([[2.0, 4.0, 10.0, 16.0], state]))
+
+
+@pytest.mark.parametrize("name", BUILTIN_TASKS)
+def test_the_batch_start_check_agrees_with_the_one_that_says_why(name: str) -> None:
+    task = load_task(name)
+    states = np.random.default_rng(0).uniform(-2.0, 22.0, (5000, 4))
+    states[::97] = np.nan
+    states[::89, 1] = np.inf
+    ends = task.wall_array.reshape(-1, 2)
+    states[: len(ends), :2] = ends  # on a wall...
+    states[: len(ends), 2:] = task.sample_initial_states(np.random.default_rng(1), 1)[0, 2:]
+    expected = [dynamics.invalid_start_reason(task, s) is None for s in states]
+    assert dynamics.valid_starts(task, states).tolist() == expected
+    assert 0 < sum(expected) < len(states)
+    assert not any(expected[: len(ends)])  # ...with a goal that is fine
 
 
 def test_rejected_reset_leaves_the_episodes_unchanged() -> None:

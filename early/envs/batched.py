@@ -41,7 +41,7 @@ class BatchedNavEnv:
         if initial_states is None:
             initial_states = self.task.sample_initial_states(self.rng, count)
         initial_states = np.asarray(initial_states, dtype=np.float32).reshape(count, 4)
-        if not self._all_valid(initial_states):
+        if not dynamics.valid_starts(self.task, initial_states).all():
             # Slow path only to name the offending start.
             for state in initial_states:
                 reason = dynamics.invalid_start_reason(self.task, state)
@@ -51,21 +51,6 @@ class BatchedNavEnv:
         self.steps[mask] = 0
         self.done[mask] = False
         return self.states.copy()
-
-    def _all_valid(self, states: np.ndarray) -> bool:
-        """:func:`dynamics.invalid_start_reason` for a whole batch at once (the same tests).
-
-        Checking starts one by one cost most of a masked reset, and so most of the
-        batched env's time when many short episodes restart (bench/env_steps.py).
-        """
-        s = states.astype(np.float64)
-        width, height = self.task.size
-        inside = (s[:, 0::2] > 0.0) & (s[:, 0::2] < width) & (s[:, 1::2] > 0.0)
-        inside &= s[:, 1::2] < height
-        if not (np.isfinite(s).all() and inside.all()):
-            return False
-        on_wall = dynamics.segments_touch(s[:, :2], s[:, :2], self.task.wall_array)
-        return not on_wall.any()
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Step the running episodes; ended ones get reward 0 and keep their state."""

@@ -108,3 +108,19 @@ def invalid_start_reason(task: Task, state: np.ndarray) -> str | None:
     if segments_touch(point, point, task.wall_array)[0]:
         return f"the start ({state[0]:g}, {state[1]:g}) lies on a wall"
     return None
+
+
+def valid_starts(task: Task, states: np.ndarray) -> np.ndarray:
+    """For each row of ``states`` ``(N, 4)``: ``invalid_start_reason(task, row) is None``.
+
+    The same tests as :func:`invalid_start_reason`, for a whole batch at once:
+    checking starts one by one cost most of a batched env's masked reset.
+    """
+    s = np.asarray(states, dtype=np.float64)
+    width, height = task.size
+    ok = np.isfinite(s).all(axis=1)
+    inside = (s[:, 0::2] > 0.0) & (s[:, 0::2] < width) & (s[:, 1::2] > 0.0)
+    ok &= (inside & (s[:, 1::2] < height)).all(axis=1)
+    inside_points = s[ok, :2]  # only finite points reach the wall test
+    ok[ok] = ~segments_touch(inside_points, inside_points, task.wall_array)
+    return ok
