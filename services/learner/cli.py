@@ -61,7 +61,7 @@ def learner_command(
     check_names(run=run)
     train_config = read_train_config(config)
     try:
-        check_learner_options(train_config, utd, publish_every, window)
+        check_learner_options(utd, publish_every, window)
     except ValueError as err:
         raise typer.BadParameter(str(err)) from None
     setup_logging()

@@ -481,8 +481,8 @@ class LearnerService:
         return summary
 
 
-def check_learner_options(config: TrainConfig, utd: float, publish_every: int, window: int) -> None:
-    """``ValueError`` unless the options can work for ``config``."""
+def check_learner_options(utd: float, publish_every: int, window: int) -> None:
+    """``ValueError`` unless the learner's options can work."""
     if utd <= 0:
         raise ValueError(f"utd must be positive, got {utd}")
     if publish_every < 1:
@@ -506,7 +506,7 @@ def run_learner(
     ``utd`` is updates per env step; ``publish_every`` is updates between weights;
     ``window`` is how many env steps an actor may run ahead of what was trained on.
     """
-    check_learner_options(config, utd, publish_every, window)
+    check_learner_options(utd, publish_every, window)
     with ServiceRuntime(options, role="learner", ident="0") as runtime:
         learner = Learner(config, RunDirectory(run_dir), mode="distributed")
         service = LearnerService(runtime, learner, utd, publish_every, window, task_load_wait)
