@@ -149,6 +149,9 @@ def test_episodes_cut_into_batches_join_back_into_the_same_episodes():
             observations.append(obs), actions.append(action), rewards.append(reward)
             if terminated or truncated:
                 batches.append(cutter.cut(0, 0, terminated, episode_end=True))
+                whole = cutter.finish(terminated, truncated)
+                np.testing.assert_array_equal(whole.observations, np.array(observations))
+                np.testing.assert_array_equal(whole.actions, np.array(actions))
                 break
             if cutter.full:
                 batches.append(cutter.cut(0, 0))

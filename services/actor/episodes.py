@@ -11,6 +11,7 @@ gaps); the learner and tests join batches back into the episodes they came from:
         batch = cutter.cut(policy_version=7, env_steps=412)
     ...
     last = cutter.cut(policy_version=7, env_steps=430, terminated=True, episode_end=True)
+    rollout = cutter.finish(terminated=True, truncated=False)   # the whole episode
     episodes = join_batches(batches)             # back to whole Trajectory objects
     u = episode_uncertainty(rollout, actor, critic, config.sac, seed=seed, episode=3)
 """
@@ -24,6 +25,7 @@ import numpy as np
 import torch
 
 from early.sac import Actor, SACConfig, TwinQ
+from early.train import EpisodeRecorder
 from early.trajectory import Trajectory
 from early.uncertainty import trajectory_uncertainty
 from services.messages import EpisodeSummary, TransitionBatch
@@ -35,7 +37,8 @@ DEFAULT_BATCH_STEPS = 16
 
 
 class BatchCutter:
-    """The episode an actor is playing, cut into transition batches as it goes."""
+    """The episode an actor is playing: recorded whole, and cut into transition batches
+    as it goes (:meth:`finish` gives the whole episode back for its summary)."""
 
     def __init__(self, actor_id: str, batch_steps: int = DEFAULT_BATCH_STEPS):
         if batch_steps < 1:
@@ -43,23 +46,21 @@ class BatchCutter:
         self.actor_id = actor_id
         self.batch_steps = batch_steps
         self.seq = 0  # the next batch's number, counted over all episodes
-        self._obs: list[np.ndarray] = []
-        self._actions: list[np.ndarray] = []
-        self._rewards: list[float] = []
+        self._episode = EpisodeRecorder(np.zeros(4, dtype=np.float32))  # until start()
+        self._sent = 0  # steps of this episode already cut into batches
 
     def start(self, observation: np.ndarray) -> None:
         """A new episode from ``observation`` (whatever of the last one was not cut is dropped)."""
-        self._obs, self._actions, self._rewards = [observation], [], []
+        self._episode = EpisodeRecorder(observation)
+        self._sent = 0
 
     def record(self, action: np.ndarray, reward: float, next_observation: np.ndarray) -> None:
-        self._actions.append(action)
-        self._rewards.append(reward)
-        self._obs.append(next_observation)
+        self._episode.record(action, reward, next_observation)
 
     @property
     def pending(self) -> int:
         """Steps recorded and not yet cut into a batch."""
-        return len(self._actions)
+        return len(self._episode.actions) - self._sent
 
     @property
     def full(self) -> bool:
@@ -73,26 +74,31 @@ class BatchCutter:
         episode_end: bool = False,
     ) -> TransitionBatch:
         """The pending steps as the next batch; only an episode's last step can be terminal."""
-        if not self._actions:
+        if not self.pending:
             raise ValueError("no steps to cut")
-        obs = np.asarray(self._obs, dtype=np.float32)
-        done = np.zeros(len(self._actions), dtype=np.float32)
+        episode, start = self._episode, self._sent
+        obs = np.asarray(episode.observations[start:], dtype=np.float32)
+        done = np.zeros(self.pending, dtype=np.float32)
         done[-1] = float(terminated)
         batch = TransitionBatch(
             actor_id=self.actor_id,
             seq=self.seq,
             policy_version=policy_version,
             obs=obs[:-1],
-            actions=np.asarray(self._actions, dtype=np.float32),
-            rewards=np.asarray(self._rewards, dtype=np.float32),
+            actions=np.asarray(episode.actions[start:], dtype=np.float32),
+            rewards=np.asarray(episode.rewards[start:], dtype=np.float32),
             next_obs=obs[1:],
             terminated=done,
             env_steps=env_steps,
             episode_end=episode_end,
         )
         self.seq += 1
-        self._obs, self._actions, self._rewards = [self._obs[-1]], [], []
+        self._sent = len(episode.actions)
         return batch
+
+    def finish(self, terminated: bool, truncated: bool) -> Trajectory:
+        """The whole episode played since :meth:`start`."""
+        return self._episode.finish(terminated, truncated)
 
 
 def batch_trajectory(batch: TransitionBatch) -> Trajectory:

@@ -29,7 +29,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge
 from early.envs import NavEnv, load_task
 from early.sac import build_networks
 from early.torch_setup import configure_torch
-from early.train import EpisodeRecorder, TrainConfig
+from early.train import TrainConfig
 from early.trajectory import Trajectory
 from services.actor.episodes import (
     DEFAULT_BATCH_STEPS,
@@ -201,7 +201,6 @@ class RolloutWorker:
 
     def roll_out(self, obs: np.ndarray) -> Trajectory | None:
         """One episode from ``obs``, a step at a time within credit; ``None`` if stopped."""
-        recorder = EpisodeRecorder(obs)
         self.cutter.start(obs)
         while True:
             if self.steps >= self.feed.grant and self.cutter.pending:
@@ -214,13 +213,12 @@ class RolloutWorker:
             self.swap_weights()
             action = self.act(obs)
             obs, reward, terminated, truncated, _ = self.env.step(action)
-            recorder.record(action, reward, obs)
             self.cutter.record(action, reward, obs)
             self.steps += 1
             self.metrics.env_steps.inc()
             if terminated or truncated:
                 self.send_batch(terminated=terminated, episode_end=True)
-                return recorder.finish(terminated, truncated)
+                return self.cutter.finish(terminated, truncated)
             if self.cutter.full:
                 self.send_batch()
 
