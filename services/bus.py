@@ -553,8 +553,18 @@ class ReliableSender:
             raise ValueError("attempts must be at least 1 (or None: until cancelled)")
         self.ack_timeout = ack_timeout
         self.attempts = attempts
-        self._out = publisher(session, key, reliable=True)
+        # The ack subscriber first: by the time the demo route has matched, the ack
+        # route (declared earlier) has had at least as long to reach the receiver.
         self._acks = AckWaiter(session, ack_key, rejected)
+        self._out = publisher(session, key, reliable=True)
+
+    def wait_matching(self, timeout: float) -> bool:
+        """Wait until a receiver matches; a first copy sent before may reach no one.
+
+        Not needed for delivery (an unmatched copy only costs one resend), but a
+        caller that counts attempts wants the route there first.
+        """
+        return self._out.wait_matching(timeout)
 
     def send(self, msg: Message) -> Delivery:
         """Block until ``msg`` (it has a ``query_id``) is acked; :class:`DeliveryFailed` if not."""

@@ -378,6 +378,11 @@ class Learner:
         self.acks = publisher(session, keys.demo_ack, reliable=True)
         self.sub = subscribe(session, keys.demo_answer, Demo, self.on_demo, rejected)
 
+    def settle(self, sender: ReliableSender) -> None:
+        """Wait for both routes, demo and ack: a copy sent before may reach no one,
+        which costs a resend (CI once saw it) and breaks a test that counts attempts."""
+        assert sender.wait_matching(WAIT) and self.acks.wait_matching(WAIT)
+
     def on_demo(self, msg: Demo) -> None:
         self.copies.append(msg.query_id)
         first = len(self.copies) == 1
@@ -408,6 +413,7 @@ def test_a_lost_demo_or_ack_is_resent_with_the_same_query_id(
     # The first copy or its ack is dropped, so one timeout always passes; it is long
     # enough that the second copy's ack beats it on a loaded machine (0.3 s did not).
     sender = ReliableSender(oracle, keys.demo_answer, keys.demo_ack, rejected, ack_timeout=2.0)
+    learner.settle(sender)
     delivery = sender.send(demo("q0001"))
     assert delivery.attempts == 2 and learner.copies == ["q0001", "q0001"]
     assert delivery.ack.query_id == "q0001" and delivery.ack.stored
@@ -420,10 +426,11 @@ def test_a_demo_sent_twice_is_stored_once_and_acked_as_a_duplicate(
     pair: tuple[zenoh.Session, zenoh.Session], rejected: RejectCounter, store: DemoStore
 ):
     oracle, session = pair
-    Learner(session, store, rejected)
+    learner = Learner(session, store, rejected)
     # A long ack timeout: this is about the duplicate, not about resends (a loaded
     # machine can take over a second to commit the first copy).
     sender = ReliableSender(oracle, keys.demo_answer, keys.demo_ack, rejected, ack_timeout=10.0)
+    learner.settle(sender)
     first, second = sender.send(demo("q0002")), sender.send(demo("q0002"))
     assert (first.ack.duplicate, second.ack.duplicate) == (False, True)
     assert first.attempts == second.attempts == 1 and len(store) == 1

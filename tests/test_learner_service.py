@@ -240,6 +240,7 @@ def test_a_demo_is_stored_before_its_ack_and_learned_once(cluster: Cluster):
         cluster.hub, cluster.keys.demo_answer, cluster.keys.demo_ack, cluster.rejected, 2.0, 10
     )
     try:
+        assert sender.wait_matching(30.0)  # so the first copy counts: see test_bus's settle
         demo = Demo.from_trajectory("q-test-1", "rrt-test", trajectory, {"planner": "rrt*"})
         first = sender.send(demo)
         assert first.ack.stored and not first.ack.duplicate
@@ -288,6 +289,7 @@ def test_malformed_transitions_are_counted_and_dropped(cluster: Cluster):
     running(cluster)
     out = publisher(cluster.hub, cluster.keys.transitions, reliable=True)
     try:
+        assert out.wait_matching(30.0)  # a put before the route is there reaches no one
         out.put(b"\xc1 not msgpack at all")
         out.put(nan_batch())
     finally:
