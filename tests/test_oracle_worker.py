@@ -11,13 +11,13 @@ their fixtures::
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
 import sys
 import threading
 import time
-import urllib.request
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +26,6 @@ import numpy as np
 import pytest
 import zenoh
 from prometheus_client import CollectorRegistry
-from prometheus_client.parser import text_string_to_metric_families
 
 from early.demo_store import DemoStore
 from early.envs import Task, load_task
@@ -45,6 +44,7 @@ from services.bus import (
     watch_alive,
 )
 from services.messages import Demo, DemoAck, DemoRequest
+from support import metric, sample, scrape, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 WORKER = "rrt-test"
@@ -105,15 +105,8 @@ class Worker:
             )
         )
 
-    def metrics(self) -> dict[str, float]:
-        url = f"http://127.0.0.1:{self.metrics_port}/metrics"
-        text = urllib.request.urlopen(url, timeout=5).read().decode()
-        values = {}
-        for family in text_string_to_metric_families(text):
-            for s in family.samples:
-                labels = ",".join(f'{k}="{v}"' for k, v in sorted(s.labels.items()))
-                values[f"{s.name}{{{labels}}}" if labels else s.name] = s.value
-        return values
+    def metric(self, name: str, **labels: str) -> float:
+        return metric(self.metrics_port, name, **labels)
 
 
 def start_worker(*args: str, log: Path) -> subprocess.Popen[bytes]:
@@ -203,37 +196,41 @@ def test_a_repeated_request_is_answered_again_from_the_cache(worker: Worker):
     feature = starts(worker.task, 1, seed=13)[0]
     worker.request("w0003", feature)
     [first] = worker.learner.wait_copies("w0003", 1)
-    planned = worker.metrics()["early_oracle_planning_seconds_count"]
+    planned = worker.metric("early_oracle_planning_seconds_count")
     worker.request("w0003", feature, attempt=2)  # a broker resend that crossed the ack
     _, again = worker.learner.wait_copies("w0003", 2)
     np.testing.assert_array_equal(again.actions, first.actions)
-    metrics = worker.metrics()
-    assert metrics["early_oracle_planning_seconds_count"] == planned  # not planned twice
-    assert metrics["early_oracle_cached_answers_total"] >= 1
+    samples = scrape(worker.metrics_port)
+    assert sample(samples, "early_oracle_planning_seconds_count") == planned  # not planned twice
+    assert sample(samples, "early_oracle_cached_answers_total") >= 1
 
 
 def test_a_malformed_request_is_counted_and_the_worker_keeps_serving(worker: Worker):
-    before = worker.metrics()
+    labels = {"service": "oracle", "kind": "demo_request", "reason": "not_msgpack"}
+    before = worker.metric("early_rejected_messages_total", **labels)
+    before = 0.0 if math.isnan(before) else before  # no sample until the first rejection
     worker.requests.put(b"\xc1 not a request")
-    label = (
-        'early_rejected_messages_total{kind="demo_request",reason="not_msgpack",service="oracle"}'
+    wait_for(
+        "the rejection to be counted",
+        lambda: worker.metric("early_rejected_messages_total", **labels) == before + 1,
+        30.0,
+        log=worker.log,
     )
-    deadline = time.monotonic() + 30
-    while worker.metrics().get(label, 0) < before.get(label, 0) + 1:
-        assert time.monotonic() < deadline, worker.log.read_text()
-        time.sleep(0.05)
     worker.request("w0004", starts(worker.task, 1, seed=14)[0])
     [demo] = worker.learner.wait_copies("w0004", 1)
     assert demo.trajectory.success and worker.proc.poll() is None
+
     # Every valid request of the module gets one acked delivery; the count catches up once
     # the worker has its last ack.
-    while True:
-        metrics = worker.metrics()
-        if metrics["early_oracle_demos_sent_total"] == metrics["early_oracle_requests_total"]:
-            break
-        assert time.monotonic() < deadline, metrics
-        time.sleep(0.05)
-    assert metrics["early_oracle_failures_total"] == 0
+    def all_sent() -> dict[str, float] | None:
+        samples = scrape(worker.metrics_port)
+        counts = {
+            name: sample(samples, f"early_oracle_{name}_total")
+            for name in ("demos_sent", "requests", "failures")
+        }
+        return counts if counts["demos_sent"] == counts["requests"] else None
+
+    assert wait_for("every request answered", all_sent, 30.0, log=worker.log)["failures"] == 0
 
 
 @pytest.mark.parametrize("kind", ["llm"])  # any unknown kind takes the same path
