@@ -48,8 +48,13 @@ class Agent(Protocol):
         next_observations: np.ndarray,
         terminated: np.ndarray,
         ended: np.ndarray | None = None,
+        stream: str = "",
     ) -> None:
-        """Roll-out steps, in order; ``ended`` marks the last step of an episode (if known)."""
+        """Roll-out steps, in order; ``ended`` marks the last step of an episode (if known).
+
+        ``stream`` names whose steps these are (an actor's id): steps of one stream are
+        in order, streams may interleave.
+        """
         ...
 
     def add_demo(self, trajectory: Trajectory) -> None: ...
@@ -74,7 +79,9 @@ class SACAgent:
     @classmethod
     def build(cls, config: TrainConfig, task: Task) -> SACAgent:
         sac = SAC(OBS_DIM, ACTION_DIM, NavEnv(task).observation_space.high, config.sac)
-        replay = DualReplay(OBS_DIM, ACTION_DIM, config.buffer_capacity)
+        replay = DualReplay(
+            OBS_DIM, ACTION_DIM, config.buffer_capacity, config.sac.gamma, config.sac.n_step
+        )
         return cls(sac, replay, config.sac.batch_size)
 
     @property
@@ -92,8 +99,11 @@ class SACAgent:
         next_observations: np.ndarray,
         terminated: np.ndarray,
         ended: np.ndarray | None = None,
+        stream: str = "",
     ) -> None:
-        self.replay.add_agent(observations, actions, rewards, next_observations, terminated)
+        self.replay.add_agent(
+            observations, actions, rewards, next_observations, terminated, ended, stream
+        )
 
     def add_demo(self, trajectory: Trajectory) -> None:
         self.replay.add_demo(trajectory)

@@ -134,6 +134,9 @@ def train(
     initial_std: Annotated[
         float | None, typer.Option(help="The untrained policy's action std.")
     ] = SAC_DEFAULTS.initial_std,
+    n_step: Annotated[
+        int, typer.Option(help="SAC bootstraps after this many steps' rewards (1: textbook).")
+    ] = SAC_DEFAULTS.n_step,
     actors: Annotated[int, typer.Option(help="Actor processes (distributed runs).")] = 2,
     oracle_workers: Annotated[
         int, typer.Option(help="RRT* demonstrator processes (distributed runs).")
@@ -208,6 +211,7 @@ def train(
             target_entropy=target_entropy,
             initial_std=initial_std,
             critic_layer_norm=critic_layer_norm,
+            n_step=n_step,
         ),
     )
     try:

@@ -145,14 +145,16 @@ class Learner:
         next_observations: np.ndarray,
         terminated: np.ndarray,
         ended: np.ndarray | None = None,
+        stream: str = "",
     ) -> None:
         """Roll-out steps into the agent's replay; they count as environment steps.
 
-        ``ended`` marks each episode's last step (terminated or truncated); agents that
-        chain steps into n-step returns need it, the others ignore it.
+        ``ended`` marks each episode's last step (terminated or truncated) and ``stream``
+        whose steps they are (an actor's id); agents that chain steps into n-step
+        returns need both, the others ignore them.
         """
         self.agent.add_transitions(
-            observations, actions, rewards, next_observations, terminated, ended
+            observations, actions, rewards, next_observations, terminated, ended, stream
         )
         self.env_steps += len(rewards)
 

@@ -3,11 +3,15 @@
 Batches are half agent, half demo as soon as both hold data, so the few demos
 keep a steady share of every update however many roll-outs pile up::
 
-    replay = DualReplay(obs_dim=4, action_dim=2, capacity=1_000_000)
+    replay = DualReplay(obs_dim=4, action_dim=2, capacity=1_000_000, gamma=0.99)
     replay.add_agent(obs, action, reward, next_obs, terminated)
     replay.add_demo(trajectory)
     if replay.ready(batch_size=128):
         batch = replay.sample(128)
+
+Every row carries the discount its bootstrap takes (``gamma``, or 0 after a
+terminal step), so with ``n_step > 1`` the same rows hold n-step transitions
+instead (``early/n_step.py``) and the learner's target is the same expression.
 """
 
 from __future__ import annotations
@@ -15,25 +19,30 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from early.n_step import NStepAdder, n_step_transitions, stack
 from early.sac import Batch
 from early.trajectory import Trajectory
+
+Transitions = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+"""Observations, actions, rewards, next observations, terminated, discounts: ``n`` rows each."""
 
 
 class TransitionBuffer:
     """Preallocated float32 rows, sampled by index; overwrites the oldest when full.
 
-    One row holds a whole transition, ``[obs | action | reward | next_obs | terminated]``,
-    so drawing a batch is one index of one tensor (the fields are column views), and
-    appending one roll-out step is one row copy::
+    One row holds a whole transition,
+    ``[obs | action | reward | next_obs | terminated | discount]``, so drawing a batch is
+    one index of one tensor (the fields are column views), and appending one roll-out
+    step is one row copy::
 
         buf = TransitionBuffer(obs_dim=4, action_dim=2, capacity=1000)
-        buf.add(obs, actions, rewards, next_obs, terminated)
+        buf.add(obs, actions, rewards, next_obs, terminated, discounts)
         batch = buf.gather(torch.randint(len(buf), (128,)))
     """
 
     def __init__(self, obs_dim: int, action_dim: int, capacity: int):
         self.capacity = capacity
-        self._widths = (obs_dim, action_dim, 1, obs_dim, 1)
+        self._widths = (obs_dim, action_dim, 1, obs_dim, 1, 1)
         self.rows = torch.zeros(capacity, sum(self._widths))
         (
             self.observations,
@@ -41,6 +50,7 @@ class TransitionBuffer:
             self.rewards,
             self.next_observations,
             self.terminated,
+            self.discounts,
         ) = _fields(self.rows, self._widths)
         self.size = 0
         self._next = 0
@@ -55,12 +65,13 @@ class TransitionBuffer:
         rewards: np.ndarray,
         next_observations: np.ndarray,
         terminated: np.ndarray,
+        discounts: np.ndarray,
     ) -> None:
         """Append ``n`` transitions (arrays with a leading dimension ``n``)."""
         n = len(rewards)
         if n > self.capacity:
             raise ValueError(f"cannot add {n} transitions to a buffer of capacity {self.capacity}")
-        columns = (observations, actions, rewards, next_observations, terminated)
+        columns = (observations, actions, rewards, next_observations, terminated, discounts)
         rows = np.empty((n, self.rows.shape[1]), dtype=np.float32)
         offset = 0
         for column, width in zip(columns, self._widths, strict=True):
@@ -82,31 +93,69 @@ class TransitionBuffer:
 
 def _fields(rows: torch.Tensor, widths: tuple[int, ...]) -> list[torch.Tensor]:
     """The column views of packed transition rows, in :class:`Batch` order."""
-    obs_w, act_w, _, next_w, _ = widths
+    obs_w, act_w, _, next_w, _, _ = widths
     o = 0
     a = o + obs_w
     r = a + act_w
     n = r + 1
     t = n + next_w
-    return [rows[:, o:a], rows[:, a:r], rows[:, r], rows[:, n:t], rows[:, t]]
+    d = t + 1
+    return [rows[:, o:a], rows[:, a:r], rows[:, r], rows[:, n:t], rows[:, t], rows[:, d]]
 
 
-def trajectory_transitions(
-    trajectory: Trajectory,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """A trajectory as transition arrays; only its last step can be terminal."""
+def trajectory_transitions(trajectory: Trajectory, gamma: float, n_step: int = 1) -> Transitions:
+    """A trajectory as transition rows; with ``n_step > 1``, its n-step transitions."""
+    if n_step > 1:
+        return _n_step_columns(n_step_transitions(trajectory, n_step, gamma))
     terminated = np.zeros(trajectory.length, dtype=np.float32)
     terminated[-1] = float(trajectory.terminated)
     obs = trajectory.observations
-    return obs[:-1], trajectory.actions, trajectory.rewards, obs[1:], terminated
+    return (
+        obs[:-1],
+        trajectory.actions,
+        trajectory.rewards,
+        obs[1:],
+        terminated,
+        gamma * (1.0 - terminated),
+    )
+
+
+def _n_step_columns(rows: dict[str, np.ndarray]) -> Transitions:
+    """n-step rows as buffer columns: the return is the reward, ``s_{t+m}`` the next state."""
+    discounts = rows["n_discounts"]
+    terminated = (discounts == 0).astype(np.float32)
+    return (
+        rows["observations"],
+        rows["actions"],
+        rows["n_returns"],
+        rows["n_observations"],
+        terminated,
+        discounts,
+    )
 
 
 class DualReplay:
-    """The agent buffer (a ring of ``capacity``) and the demo buffer (never drops)."""
+    """The agent buffer (a ring of ``capacity``) and the demo buffer (never drops).
 
-    def __init__(self, obs_dim: int, action_dim: int, capacity: int = 1_000_000):
+    With ``n_step > 1`` steps wait in one :class:`~early.n_step.NStepAdder` per
+    ``stream`` (an actor's id) until their return is complete, so that interleaved
+    batches from several actors are each chained with their own episode's steps.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        capacity: int = 1_000_000,
+        gamma: float = 0.99,
+        n_step: int = 1,
+    ):
+        if n_step < 1:
+            raise ValueError(f"n_step must be at least 1, got {n_step}")
         self.agent = TransitionBuffer(obs_dim, action_dim, capacity)
         self._obs_dim, self._action_dim = obs_dim, action_dim
+        self.gamma, self.n_step = gamma, n_step
+        self._adders: dict[str, NStepAdder] = {}
         # Demos are scarce (tens of episodes), so a buffer that grows by doubling suffices.
         self.demo = TransitionBuffer(obs_dim, action_dim, 1024)
         self.demo_episodes = 0
@@ -118,14 +167,40 @@ class DualReplay:
         rewards: np.ndarray,
         next_observations: np.ndarray,
         terminated: np.ndarray,
+        ended: np.ndarray | None = None,
+        stream: str = "",
     ) -> None:
-        self.agent.add(observations, actions, rewards, next_observations, terminated)
+        """Roll-out steps of one ``stream``, in order; ``ended`` marks episode ends.
+
+        n-step rows of an episode's last steps come out at its end; without ``ended``,
+        at the next episode's first step (the adder sees the chain break there).
+        """
+        if self.n_step == 1:
+            discounts = self.gamma * (1.0 - np.asarray(terminated, dtype=np.float32))
+            self.agent.add(observations, actions, rewards, next_observations, terminated, discounts)
+            return
+        if stream not in self._adders:
+            self._adders[stream] = NStepAdder(self.n_step, self.gamma)
+        adder = self._adders[stream]
+        rows = []
+        for t in range(len(rewards)):
+            rows += adder.add(
+                observations[t],
+                actions[t],
+                float(rewards[t]),
+                next_observations[t],
+                bool(terminated[t]),
+                ended is not None and bool(ended[t]),
+            )
+        if rows:
+            self.agent.add(*_n_step_columns(stack(rows)))
 
     def add_demo(self, trajectory: Trajectory) -> None:
-        needed = len(self.demo) + trajectory.length
+        rows = trajectory_transitions(trajectory, self.gamma, self.n_step)
+        needed = len(self.demo) + len(rows[2])
         if needed > self.demo.capacity:
             self._grow_demo(needed)
-        self.demo.add(*trajectory_transitions(trajectory))
+        self.demo.add(*rows)
         self.demo_episodes += 1
 
     def _grow_demo(self, needed: int) -> None:

@@ -47,6 +47,11 @@ class SACConfig:
     target_entropy: float | None = None  # None: -action_dim
     initial_std: float | None = None  # the untrained policy's std; None: exp(-1.5) = 0.22
     critic_layer_norm: bool = True  # layer norm in the critics' hidden layers
+    # Bootstrap after n steps' rewards (early/n_step.py); 1 is textbook SAC. The replay
+    # builds the n-step rows, so the update is the same either way. An n-step return of
+    # off-policy steps is not corrected for the policy having changed, and the entropy
+    # bonus of the steps in between is left out.
+    n_step: int = 1
 
 
 class Batch(NamedTuple):
@@ -57,6 +62,9 @@ class Batch(NamedTuple):
     rewards: torch.Tensor  # (B,)
     next_observations: torch.Tensor  # (B, obs_dim)
     terminated: torch.Tensor  # (B,)
+    # The factor of next_observations' value in the target: gamma, gamma^m for an m-step
+    # return, 0 after a terminal step.
+    discount: torch.Tensor  # (B,)
 
 
 class Losses(NamedTuple):
@@ -256,7 +264,7 @@ class SAC:
         taking gradients with ``torch.autograd.grad`` (only the ones needed, no
         ``.grad`` to zero) and stepping Adam with one fused kernel per network.
         """
-        gamma, alpha = self.config.gamma, self.alpha
+        alpha = self.alpha
 
         # Critic: regress both Qs on the soft Bellman target of the slow target critics.
         with torch.no_grad():
@@ -264,7 +272,7 @@ class SAC:
             next_q = self.critic_target.min_q(batch.next_observations, next_action)
             soft_next_value = next_q - alpha * next_log_prob
             rewards = self.config.reward_scale * batch.rewards
-            target = rewards + gamma * (1.0 - batch.terminated) * soft_next_value
+            target = rewards + batch.discount * soft_next_value
         q = self.critic(batch.observations, batch.actions)
         # The mean squared error of each critic, summed over the two.
         critic_loss = (q - target).square().mean(dim=1).sum()

@@ -13,17 +13,12 @@ import numpy as np
 import pytest
 import torch
 
-from early.baselines.ddpg_lfd import (
-    DDPGLfD,
-    DDPGLfDConfig,
-    NStepAdder,
-    PrioritisedReplay,
-    n_step_transitions,
-)
+from early.baselines.ddpg_lfd import DDPGLfD, DDPGLfDConfig, PrioritisedReplay
 from early.baselines.i_arld import IARLDConfig, IARLDTeacher, StateQuery
 from early.demo_store import DemoStore
 from early.envs import NavEnv, load_task
 from early.evaluate import Evaluator
+from early.n_step import NStepAdder, n_step_transitions
 from early.oracle import RRTStarOracle
 from early.query import BernoulliQuery, CurrentQuery, EarlyQuery
 from early.sac import SAC, SACConfig

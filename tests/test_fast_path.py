@@ -98,6 +98,7 @@ def reference_sample(replay: DualReplay, batch_size: int, generator: torch.Gener
             buffer.rewards[:n].clone()[index],
             buffer.next_observations[:n].clone()[index],
             buffer.terminated[:n].clone()[index],
+            buffer.discounts[:n].clone()[index],
         ]
 
     from_demo = batch_size // 2

@@ -20,6 +20,7 @@ def fixed_batch(n: int = 128, seed: int = 0) -> Batch:
         rewards=torch.where(terminal, 1000.0, -1.0),  # the goal reward ends an episode
         next_observations=obs + torch.rand(n, 4, generator=g) - 0.5,
         terminated=terminal.float(),
+        discount=0.99 * (1 - terminal.float()),
     )
 
 

@@ -132,6 +132,15 @@ def test_sac_method_asks_for_no_demos(tmp_path: Path):
     assert summary["demos_used"] == 0 and summary["method"] == "sac"
 
 
+def test_n_step_sac_trains_and_records_its_setting(tmp_path: Path):
+    args = ["train", "--inline", "--steps", "600", "--eval-every", "300", "--eval-episodes", "10"]
+    result = run_cli([*args, "--n-step", "5", "--run-dir", str(tmp_path / "r")], tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert json.loads((tmp_path / "r" / "config.json").read_text())["config"]["sac"]["n_step"] == 5
+    with (tmp_path / "r" / "metrics.csv").open() as rows:
+        assert [int(row["env_step"]) for row in csv.DictReader(rows)] == [300, 600]
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
@@ -140,6 +149,8 @@ def test_sac_method_asks_for_no_demos(tmp_path: Path):
         (["--steps", "0"], "steps must be at least 1"),
         (["--window", "16"], "--window is an option of the distributed services"),
         (["--publish-every", "0"], "--publish-every must be at least 1"),
+        (["--n-step", "0"], "n_step must be at least 1"),
+        (["--method", "gail", "--n-step", "3"], "gail does not use it"),
     ],
 )
 def test_bad_input_gets_a_clear_error(args: list[str], message: str, tmp_path: Path):

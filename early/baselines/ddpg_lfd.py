@@ -25,7 +25,6 @@ for learning from a few demos kept in the buffer from the start:
 from __future__ import annotations
 
 import dataclasses
-from collections import deque
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -35,6 +34,7 @@ import torch
 from early.agent import ACTION_DIM, OBS_DIM
 from early.baselines.networks import ScaledMLP
 from early.envs import NavEnv, Task
+from early.n_step import NStepAdder, n_step_transitions, stack
 from early.sac import Losses
 from early.trajectory import Trajectory
 
@@ -78,85 +78,6 @@ FIELDS = {  # name -> width of one n-step transition's fields
     "n_observations": OBS_DIM,  # s_{t+m}
     "n_discounts": 0,  # gamma^m, or 0 when step t+m-1 was terminal
 }
-
-
-class NStepAdder:
-    """Turns a stream of steps into 1-step-plus-n-step transitions.
-
-    A step's n-step return is complete ``n - 1`` steps later, or when its episode
-    ends; so transitions come out delayed by up to ``n - 1`` steps, in order::
-
-        adder = NStepAdder(n=10, gamma=0.99)
-        ready = adder.add(obs, action, reward, next_obs, terminated, ended)  # dict of arrays
-    """
-
-    def __init__(self, n: int, gamma: float):
-        if n < 1:
-            raise ValueError(f"n must be at least 1, got {n}")
-        self.n = n
-        self.gamma = gamma
-        self.pending: deque[tuple[np.ndarray, np.ndarray, float, np.ndarray, bool]] = deque()
-
-    def add(
-        self,
-        obs: np.ndarray,
-        action: np.ndarray,
-        reward: float,
-        next_obs: np.ndarray,
-        terminated: bool,
-        ended: bool,
-    ) -> list[dict[str, Any]]:
-        """One step; returns the transitions whose n-step return is now complete."""
-        self.pending.append((obs, action, float(reward), next_obs, bool(terminated)))
-        ready = []
-        if len(self.pending) == self.n:
-            ready.append(self._emit())
-        if ended or terminated:
-            while self.pending:  # the episode is over: the rest get shorter returns
-                ready.append(self._emit())
-        return ready
-
-    def _emit(self) -> dict[str, Any]:
-        obs, action, reward, next_obs, terminated = self.pending[0]
-        n_return, discount = 0.0, 1.0
-        last_next, last_terminated = next_obs, terminated
-        for _, _, r, nxt, term in self.pending:  # at most n steps, the window's
-            n_return += discount * r
-            discount *= self.gamma
-            last_next, last_terminated = nxt, term
-        self.pending.popleft()
-        return {
-            "observations": obs,
-            "actions": action,
-            "rewards": reward,
-            "next_observations": next_obs,
-            "terminated": float(terminated),
-            "n_returns": n_return,
-            "n_observations": last_next,
-            "n_discounts": 0.0 if last_terminated else discount,
-        }
-
-
-def n_step_transitions(trajectory: Trajectory, n: int, gamma: float) -> dict[str, np.ndarray]:
-    """A whole episode's transitions with their n-step returns, as stacked arrays."""
-    adder = NStepAdder(n, gamma)
-    rows: list[dict[str, Any]] = []
-    obs = trajectory.observations
-    for t in range(trajectory.length):
-        last = t == trajectory.length - 1
-        rows += adder.add(
-            obs[t],
-            trajectory.actions[t],
-            trajectory.rewards[t],
-            obs[t + 1],
-            last and trajectory.terminated,
-            last,
-        )
-    return stack(rows)
-
-
-def stack(rows: list[dict[str, Any]]) -> dict[str, np.ndarray]:
-    return {name: np.asarray([row[name] for row in rows], dtype=np.float32) for name in FIELDS}
 
 
 # --------------------------------------------------------------------------- prioritised replay
@@ -297,7 +218,7 @@ class DDPGLfD:
         self.replay = PrioritisedReplay(
             capacity, config.priority_alpha, config.priority_epsilon, config.demo_bonus
         )
-        self.adder = NStepAdder(config.n_step, config.gamma)
+        self.adders: dict[str, NStepAdder] = {}  # one per stream (actor) of steps
         self.noise = np.random.default_rng([seed, 0xDD])
         self.updates = 0
 
@@ -333,14 +254,18 @@ class DDPGLfD:
         next_observations: np.ndarray,
         terminated: np.ndarray,
         ended: np.ndarray | None = None,
+        stream: str = "",
     ) -> None:
         """Steps in order; without ``ended``, a batch's last step is taken as its episode's end."""
         n = len(rewards)
         if ended is None:
             ended = np.arange(n) == n - 1
+        if stream not in self.adders:
+            self.adders[stream] = NStepAdder(self.config.n_step, self.config.gamma)
+        adder = self.adders[stream]
         rows: list[dict[str, Any]] = []
         for t in range(n):
-            rows += self.adder.add(
+            rows += adder.add(
                 observations[t],
                 actions[t],
                 rewards[t],

@@ -67,7 +67,7 @@ class GAILAgent(SACAgent):
     def build(cls, config: TrainConfig, task: Task) -> GAILAgent:
         obs_high = NavEnv(task).observation_space.high
         sac = SAC(OBS_DIM, ACTION_DIM, obs_high, config.sac)
-        replay = DualReplay(OBS_DIM, ACTION_DIM, config.buffer_capacity)
+        replay = DualReplay(OBS_DIM, ACTION_DIM, config.buffer_capacity, config.sac.gamma)
         return cls(sac, replay, config.sac.batch_size, obs_high, config.gail)
 
     def logits(self, observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:

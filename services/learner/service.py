@@ -39,6 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from early.learner import Learner
@@ -327,8 +328,16 @@ class LearnerService:
     def learn_from(self, arrival: Arrival) -> None:
         """The batch into the agent buffer: its steps count, its updates become owed."""
         batch = arrival.batch
+        ended = np.zeros(len(batch.rewards), dtype=bool)
+        ended[-1] = batch.episode_end
         self.learner.add_transitions(
-            batch.obs, batch.actions, batch.rewards, batch.next_obs, batch.terminated
+            batch.obs,
+            batch.actions,
+            batch.rewards,
+            batch.next_obs,
+            batch.terminated,
+            ended,
+            stream=batch.actor_id,  # n-step returns chain each actor's steps apart
         )
         if batch.episode_end:
             self.learner.end_episode(batch_trajectory(batch).success)
