@@ -273,8 +273,18 @@ def train(
 def evaluate(
     run_dir: Annotated[Path, typer.Option(help="A run directory with a policy.pt checkpoint.")],
     episodes: Annotated[int | None, typer.Option(help="Test episodes; default: the run's.")] = None,
+    plot: Annotated[
+        bool,
+        typer.Option(
+            "--plot", help="Also draw where it fails: eval_outcomes.png in the run directory."
+        ),
+    ] = False,
 ) -> None:
-    """Re-evaluate a saved policy on the task's fixed test starts."""
+    """Re-evaluate a saved policy on the task's fixed test starts.
+
+    Writes eval.json (the success rate, and how many episodes reached the goal,
+    crashed or ran out of time) and with --plot a map of the failures.
+    """
     import torch
 
     from early.envs import parse_task
@@ -293,7 +303,7 @@ def evaluate(
         policy = load_policy(checkpoint, task)
     except ValueError as error:
         _fail(f"{run.checkpoint_path}: {error}")
-    result = Evaluator(task, episodes=episodes).evaluate(policy)
+    result = Evaluator(task, episodes=episodes).evaluate(policy, record_paths=plot)
     record = {
         "task": task.name,
         "episodes": episodes,
@@ -301,9 +311,17 @@ def evaluate(
         "success_rate": result.success_rate,
         "mean_return": result.mean_return,
         "mean_length": result.mean_length,
+        "outcomes": result.outcome_counts(),
     }
     run.write_json("eval.json", record)
     console.print_json(json.dumps(record))
+    if plot:
+        from early.plots import plot_eval_outcomes
+
+        title = f"{task.name}, {config.get('method', '?')} seed {config.get('seed', '?')}"
+        title += f", env step {checkpoint['env_step']}"
+        path = plot_eval_outcomes(result, task, run.path / "eval_outcomes.png", title=title)
+        console.print(f"failures drawn in {path}")
 
 
 # --- experiments and reports (`early experiment`, `early report`) -----------------------

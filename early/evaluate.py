@@ -37,11 +37,26 @@ def test_starts(task: Task, episodes: int, seed: int = EVAL_SEED) -> np.ndarray:
     return task.sample_initial_states(np.random.default_rng(seed), episodes)
 
 
+OUTCOMES = ("goal", "crash", "time limit")
+"""How a test episode ended, by index: ``EvalResult.outcomes`` holds these indices."""
+
+
 @dataclass
 class EvalResult:
     success_rate: float
     mean_return: float
     mean_length: float
+    # Per test episode, in the order of the starts: how it ended (an index of OUTCOMES)
+    # and, when asked for, the positions it went through, (steps + 1, episodes, 2).
+    starts: np.ndarray | None = None
+    outcomes: np.ndarray | None = None
+    paths: np.ndarray | None = None
+
+    def outcome_counts(self) -> dict[str, int]:
+        """Test episodes per way of ending, e.g. ``{"goal": 912, "crash": 3, ...}``."""
+        assert self.outcomes is not None
+        counts = np.bincount(self.outcomes, minlength=len(OUTCOMES))
+        return {name: int(n) for name, n in zip(OUTCOMES, counts, strict=True)}
 
 
 class Evaluator:
@@ -52,10 +67,13 @@ class Evaluator:
         self.starts = test_starts(task, episodes, seed)
         self.env = BatchedNavEnv(task, num_envs=episodes)
 
-    def evaluate(self, policy: Policy) -> EvalResult:
+    def evaluate(self, policy: Policy, record_paths: bool = False) -> EvalResult:
+        """Every test episode to its end; ``record_paths`` keeps where each one went."""
         obs = self.env.reset(initial_states=self.starts)
         returns = np.zeros(len(self.starts))
         success = np.zeros(len(self.starts), dtype=bool)
+        crashed = np.zeros(len(self.starts), dtype=bool)
+        paths = [obs[:, :2].copy()] if record_paths else []
         while not self.env.done.all():
             running = ~self.env.done
             actions = np.zeros((len(obs), 2), dtype=np.float32)
@@ -63,10 +81,17 @@ class Evaluator:
             obs, rewards, terminated, _ = self.env.step(actions)
             returns += rewards
             success |= terminated & (rewards > 0)
+            crashed |= terminated & (rewards <= 0)
+            if record_paths:
+                paths.append(obs[:, :2].copy())  # ended episodes keep their last position
+        outcomes = np.where(success, 0, np.where(crashed, 1, 2)).astype(np.int64)
         return EvalResult(
             success_rate=float(success.mean()),
             mean_return=float(returns.mean()),
             mean_length=float(self.env.steps.mean()),
+            starts=self.starts,
+            outcomes=outcomes,
+            paths=np.stack(paths) if record_paths else None,
         )
 
 

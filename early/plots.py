@@ -1,4 +1,4 @@
-"""Plots a person would rather look at than read: learning curves and demo starts."""
+"""Plots a person would rather look at than read: learning curves, demo starts, failures."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from early.envs import Task
-from early.evaluate import CONVERGENCE_TOLERANCE
+from early.evaluate import CONVERGENCE_TOLERANCE, OUTCOMES, EvalResult
 from early.run_dir import read_csv
 from early.summary import GroupSummary, RunRecord
 
@@ -323,6 +323,53 @@ def plot_steps_to_converge(
         ax.set_title(task)
         ax.grid(axis="y", alpha=0.25)
     fig.suptitle(title or "steps to converge (converged / runs)", fontsize=10)
+    fig.tight_layout()
+    return _save(fig, out)
+
+
+OUTCOME_COLORS = {"goal": "tab:green", "crash": "tab:red", "time limit": "tab:orange"}
+
+
+def plot_eval_outcomes(
+    result: EvalResult, task: Task, out: Path, title: str = "", max_paths: int = 40
+) -> Path:
+    """Where a policy fails: each test start coloured by how its episode ended.
+
+    The paths of up to ``max_paths`` failed episodes are drawn (a cross where each
+    ended), so a crash into one wall or a stop short of the goal shows as a bundle.
+    ``result`` must come from ``Evaluator.evaluate(policy, record_paths=True)``.
+    """
+    if result.outcomes is None or result.starts is None or result.paths is None:
+        raise ValueError("plot_eval_outcomes needs an evaluation with record_paths=True")
+    fig, ax = plt.subplots(figsize=(6.4, 6.4 * task.size[1] / task.size[0] + 0.9))
+    _draw_start_region(ax, task)
+    draw_map(ax, task)
+    failed = np.flatnonzero(result.outcomes != 0)
+    for episode in failed[:max_paths]:
+        color = OUTCOME_COLORS[OUTCOMES[result.outcomes[episode]]]
+        path = result.paths[:, episode]
+        ax.plot(path[:, 0], path[:, 1], color=color, lw=0.7, alpha=0.6)
+        ax.plot(*path[-1], marker="x", color=color, ms=5, mew=1.2)
+    counts = result.outcome_counts()
+    for index, name in enumerate(OUTCOMES):  # successes first, so failures lie on top
+        starts = result.starts[result.outcomes == index]
+        ax.scatter(
+            starts[:, 0],
+            starts[:, 1],
+            s=6 if name == "goal" else 14,
+            color=OUTCOME_COLORS[name],
+            alpha=0.35 if name == "goal" else 0.9,
+            lw=0,
+            label=f"{name}: {counts[name]}",
+        )
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.02), ncol=3, fontsize=8, frameon=False)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    for spine in ax.spines.values():
+        spine.set_visible(False)
+    shown = min(len(failed), max_paths)
+    note = f"{len(result.outcomes)} test starts; paths of {shown} of {len(failed)} failures"
+    ax.set_title("\n".join(t for t in (title, note) if t), fontsize=9)
     fig.tight_layout()
     return _save(fig, out)
 

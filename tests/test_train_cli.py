@@ -104,11 +104,16 @@ def test_queries_and_demo_store_agree(early_run: Path):
 
 
 def test_eval_re_evaluates_the_saved_policy(early_run: Path, tmp_path: Path):
-    result = run_cli(["eval", "--run-dir", str(early_run)], tmp_path)
+    result = run_cli(["eval", "--run-dir", str(early_run), "--plot"], tmp_path)
     assert result.returncode == 0, result.stderr
     record = json.loads((early_run / "eval.json").read_text())
     last = list(csv.DictReader((early_run / "metrics.csv").open()))[-1]
     assert record["success_rate"] == pytest.approx(float(last["success_rate"]))
+    outcomes = record["outcomes"]
+    assert set(outcomes) == {"goal", "crash", "time limit"}
+    assert sum(outcomes.values()) == record["episodes"] == 20
+    assert outcomes["goal"] == round(record["success_rate"] * 20)
+    assert (early_run / "eval_outcomes.png").stat().st_size > 10_000
 
 
 def test_same_seed_gives_the_same_metrics(early_run: Path, tmp_path: Path):
