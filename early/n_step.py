@@ -9,6 +9,8 @@ episode's last steps bootstrap after the fewer steps they have. Used by DDPG-LfD
 
     adder = NStepAdder(n=10, gamma=0.99)
     rows = adder.add(obs, action, reward, next_obs, terminated, ended)  # the completed ones
+    streams = NStepStreams(n=10, gamma=0.99)                           # one adder per actor
+    batch = streams.add("actor-0", obs, actions, rewards, next_obs, terminated, ended)
     demo_rows = n_step_transitions(trajectory, n=10, gamma=0.99)       # a whole episode
 """
 
@@ -77,6 +79,29 @@ class NStepAdder:
             ready += self.flush()  # the episode is over: the rest get shorter returns
         return ready
 
+    def add_steps(
+        self,
+        observations: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_observations: np.ndarray,
+        terminated: np.ndarray,
+        ended: np.ndarray | None,
+    ) -> list[dict[str, Any]]:
+        """:meth:`add` for ``n`` steps in order (arrays with a leading ``n``; no ``ended``:
+        no step is marked as an episode's last)."""
+        ready = []
+        for t in range(len(rewards)):
+            ready += self.add(
+                observations[t],
+                actions[t],
+                float(rewards[t]),
+                next_observations[t],
+                bool(terminated[t]),
+                ended is not None and bool(ended[t]),
+            )
+        return ready
+
     def flush(self) -> list[dict[str, Any]]:
         """Every waiting step, each with the return of the steps after it that are here."""
         return [self._emit() for _ in range(len(self.pending))]
@@ -102,21 +127,54 @@ class NStepAdder:
         }
 
 
+class NStepStreams:
+    """One :class:`NStepAdder` per stream of steps (an actor's id), made on first use.
+
+    Batches of several actors may interleave; each is chained with its own
+    episode's steps only::
+
+        streams = NStepStreams(n=5, gamma=0.99)
+        rows = streams.add("a0", obs, actions, rewards, next_obs, terminated, ended)
+        if len(rows["rewards"]):  # the rows whose return is complete, stacked
+            ...
+    """
+
+    def __init__(self, n: int, gamma: float):
+        NStepAdder(n, gamma)  # a bad n fails here, not at the first step
+        self.n, self.gamma = n, gamma
+        self._adders: dict[str, NStepAdder] = {}
+
+    def add(
+        self,
+        stream: str,
+        observations: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_observations: np.ndarray,
+        terminated: np.ndarray,
+        ended: np.ndarray | None,
+    ) -> dict[str, np.ndarray]:
+        """``stream``'s next steps; the transitions now complete, stacked (maybe none)."""
+        if stream not in self._adders:
+            self._adders[stream] = NStepAdder(self.n, self.gamma)
+        rows = self._adders[stream].add_steps(
+            observations, actions, rewards, next_observations, terminated, ended
+        )
+        return stack(rows)
+
+
 def n_step_transitions(trajectory: Trajectory, n: int, gamma: float) -> dict[str, np.ndarray]:
     """A whole episode's transitions with their n-step returns, as stacked arrays."""
-    adder = NStepAdder(n, gamma)
-    rows: list[dict[str, Any]] = []
     obs = trajectory.observations
-    for t in range(trajectory.length):
-        last = t == trajectory.length - 1
-        rows += adder.add(
-            obs[t],
-            trajectory.actions[t],
-            trajectory.rewards[t],
-            obs[t + 1],
-            last and trajectory.terminated,
-            last,
-        )
+    last = np.arange(trajectory.length) == trajectory.length - 1
+    rows = NStepAdder(n, gamma).add_steps(
+        obs[:-1],
+        trajectory.actions,
+        trajectory.rewards,
+        obs[1:],
+        last & trajectory.terminated,
+        last,
+    )
     return stack(rows)
 
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from early.n_step import NStepAdder, n_step_transitions, stack
+from early.n_step import NStepStreams, n_step_transitions
 from early.sac import Batch
 from early.trajectory import Trajectory
 
@@ -137,9 +137,10 @@ def _n_step_columns(rows: dict[str, np.ndarray]) -> Transitions:
 class DualReplay:
     """The agent buffer (a ring of ``capacity``) and the demo buffer (never drops).
 
-    With ``n_step > 1`` steps wait in one :class:`~early.n_step.NStepAdder` per
-    ``stream`` (an actor's id) until their return is complete, so that interleaved
-    batches from several actors are each chained with their own episode's steps.
+    With ``n_step > 1`` steps wait in :class:`~early.n_step.NStepStreams`, one adder
+    per ``stream`` (an actor's id), until their return is complete, so that
+    interleaved batches from several actors are each chained with their own
+    episode's steps.
     """
 
     def __init__(
@@ -155,7 +156,7 @@ class DualReplay:
         self.agent = TransitionBuffer(obs_dim, action_dim, capacity)
         self._obs_dim, self._action_dim = obs_dim, action_dim
         self.gamma, self.n_step = gamma, n_step
-        self._adders: dict[str, NStepAdder] = {}
+        self._streams = NStepStreams(n_step, gamma)
         # Demos are scarce (tens of episodes), so a buffer that grows by doubling suffices.
         self.demo = TransitionBuffer(obs_dim, action_dim, 1024)
         self.demo_episodes = 0
@@ -179,21 +180,11 @@ class DualReplay:
             discounts = self.gamma * (1.0 - np.asarray(terminated, dtype=np.float32))
             self.agent.add(observations, actions, rewards, next_observations, terminated, discounts)
             return
-        if stream not in self._adders:
-            self._adders[stream] = NStepAdder(self.n_step, self.gamma)
-        adder = self._adders[stream]
-        rows = []
-        for t in range(len(rewards)):
-            rows += adder.add(
-                observations[t],
-                actions[t],
-                float(rewards[t]),
-                next_observations[t],
-                bool(terminated[t]),
-                ended is not None and bool(ended[t]),
-            )
-        if rows:
-            self.agent.add(*_n_step_columns(stack(rows)))
+        rows = self._streams.add(
+            stream, observations, actions, rewards, next_observations, terminated, ended
+        )
+        if len(rows["rewards"]):
+            self.agent.add(*_n_step_columns(rows))
 
     def add_demo(self, trajectory: Trajectory) -> None:
         rows = trajectory_transitions(trajectory, self.gamma, self.n_step)

@@ -34,7 +34,7 @@ import torch
 from early.agent import ACTION_DIM, OBS_DIM
 from early.baselines.networks import ScaledMLP
 from early.envs import NavEnv, Task
-from early.n_step import NStepAdder, n_step_transitions, stack
+from early.n_step import NStepStreams, n_step_transitions
 from early.sac import Losses
 from early.trajectory import Trajectory
 
@@ -218,7 +218,7 @@ class DDPGLfD:
         self.replay = PrioritisedReplay(
             capacity, config.priority_alpha, config.priority_epsilon, config.demo_bonus
         )
-        self.adders: dict[str, NStepAdder] = {}  # one per stream (actor) of steps
+        self.n_step = NStepStreams(config.n_step, config.gamma)
         self.noise = np.random.default_rng([seed, 0xDD])
         self.updates = 0
 
@@ -260,21 +260,11 @@ class DDPGLfD:
         n = len(rewards)
         if ended is None:
             ended = np.arange(n) == n - 1
-        if stream not in self.adders:
-            self.adders[stream] = NStepAdder(self.config.n_step, self.config.gamma)
-        adder = self.adders[stream]
-        rows: list[dict[str, Any]] = []
-        for t in range(n):
-            rows += adder.add(
-                observations[t],
-                actions[t],
-                rewards[t],
-                next_observations[t],
-                bool(terminated[t]),
-                bool(ended[t]),
-            )
-        if rows:
-            self.replay.add(stack(rows), demo=False)
+        rows = self.n_step.add(
+            stream, observations, actions, rewards, next_observations, terminated, ended
+        )
+        if len(rows["rewards"]):
+            self.replay.add(rows, demo=False)
 
     def add_demo(self, trajectory: Trajectory) -> None:
         self.replay.add(n_step_transitions(trajectory, self.config.n_step, self.config.gamma), True)
