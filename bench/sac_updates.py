@@ -10,6 +10,7 @@ probed in the same rounds::
 
     python bench/sac_updates.py                # batch 128 and 256, 2 torch threads
     python bench/sac_updates.py --threads 1 --rounds 9
+    python bench/sac_updates.py --no-compiled  # without the torch.compile run (its compile takes a minute)
 
 The last line is ``ours/sb3 at batch 128: R.RRx ...``.
 """
@@ -56,10 +57,12 @@ def nav_transitions(n: int, seed: int = 0) -> tuple[np.ndarray, ...]:
     return tuple(np.concatenate(column)[:n] for column in zip(*parts, strict=True))
 
 
-def ours(batch_size: int, data: tuple[np.ndarray, ...], layer_norm: bool) -> Callable[[int], None]:
+def ours(
+    batch_size: int, data: tuple[np.ndarray, ...], layer_norm: bool, compile: bool = False
+) -> Callable[[int], None]:
     """``run(n)`` does n of our updates, sampling like the learner does."""
     torch.manual_seed(0)
-    config = SACConfig(batch_size=batch_size, critic_layer_norm=layer_norm)
+    config = SACConfig(batch_size=batch_size, critic_layer_norm=layer_norm, compile=compile)
     sac = SAC(4, 2, np.full(4, 20.0), config)
     replay = DualReplay(4, 2, CAPACITY)
     obs, actions, rewards, next_obs, terminated = data
@@ -145,6 +148,12 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=60, help="updates per round and agent")
     default_threads = int(os.environ.get("EARLY_TORCH_THREADS", 2))
     parser.add_argument("--threads", type=int, default=default_threads)
+    parser.add_argument(
+        "--compiled",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also time our update with --compile (torch.compile of the losses)",
+    )
     args = parser.parse_args()
     threads = configure_torch(args.threads)
     warnings.filterwarnings("ignore")
@@ -157,11 +166,17 @@ def main() -> None:
             "ours-no-ln": ours(batch_size, data, layer_norm=False),
             "sb3": stable_baselines(batch_size, data),
         }
+        ours_names = ["ours", "ours-no-ln"]
+        if args.compiled:
+            runners["ours-compiled"] = ours(batch_size, data, layer_norm=True, compile=True)
+            ours_names.append("ours-compiled")
         probe = matmul_probe(batch_size)
         probe_flops = probe_flops_of(batch_size)
-        flops = {name: update_flops(batch_size, name == "ours") for name in ("ours", "ours-no-ln")}
-        for run in runners.values():
-            run(10)  # warm up: allocator, first-call dispatch
+        flops = {name: update_flops(batch_size, name != "ours-no-ln") for name in ours_names}
+        for name, run in runners.items():
+            wall, _ = timed(lambda r=run: r(10))  # warm up: allocator, first-call dispatch
+            if name == "ours-compiled":
+                print(f"batch {batch_size}: compiling our losses took {wall:.0f} s (wall)")
         # Per clock ("wall", "cpu"), per runner, the rate of each round.
         rates = {c: {name: [] for name in [*runners, "probe"]} for c in ("wall", "cpu")}
         n = args.updates
@@ -176,7 +191,7 @@ def main() -> None:
         parts = []
         for clock in ("cpu", "wall"):
             med = {name: statistics.median(r) for name, r in rates[clock].items()}
-            for name in ("ours", "ours-no-ln"):
+            for name in ours_names:
                 limit = med["probe"] / flops[name]
                 print(
                     f"batch {batch_size} {name} ({clock} clock): {med[name]:.0f} updates/s, "
@@ -185,9 +200,11 @@ def main() -> None:
                     f"({med['probe'] / 1e9:.0f} GFLOP/s probe) -> {med[name] / limit:.0%} of limit"
                 )
             limit = med["probe"] / flops["ours"]
-            parts.append(
-                f"{med['ours'] / med['sb3']:.2f}x sb3, {med['ours'] / limit:.0%} of limit ({clock})"
-            )
+            part = f"{med['ours'] / med['sb3']:.2f}x sb3, {med['ours'] / limit:.0%} of limit"
+            if args.compiled:
+                compiled = med["ours-compiled"]
+                part += f", compiled {compiled / med['sb3']:.2f}x sb3, {compiled / limit:.0%}"
+            parts.append(f"{part} ({clock})")
         summary.append(f"batch {batch_size}: " + ", ".join(parts))
     print("ours/sb3 at " + "; ".join(summary))
 

@@ -137,6 +137,14 @@ def train(
     n_step: Annotated[
         int, typer.Option(help="SAC bootstraps after this many steps' rewards (1: textbook).")
     ] = SAC_DEFAULTS.n_step,
+    compile_updates: Annotated[
+        bool,
+        typer.Option(
+            "--compile",
+            help="torch.compile SAC's losses: about 1.2x faster updates after a compile "
+            "of about a minute at the start (long runs).",
+        ),
+    ] = SAC_DEFAULTS.compile,
     actors: Annotated[int, typer.Option(help="Actor processes (distributed runs).")] = 2,
     oracle_workers: Annotated[
         int, typer.Option(help="RRT* demonstrator processes (distributed runs).")
@@ -212,6 +220,7 @@ def train(
             initial_std=initial_std,
             critic_layer_norm=critic_layer_norm,
             n_step=n_step,
+            compile=compile_updates,
         ),
     )
     try:

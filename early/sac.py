@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -52,6 +52,11 @@ class SACConfig:
     # off-policy steps is not corrected for the policy having changed, and the entropy
     # bonus of the steps in between is left out.
     n_step: int = 1
+    # Compile the two losses and their gradients with torch.compile (inductor's C++
+    # backend): fewer, fused kernels per update, the same numbers as eager (the noise
+    # is drawn by eager's generator). It costs a compile of a minute or so at the first
+    # update, so it pays on long runs (docs/performance.md).
+    compile: bool = False
 
 
 class Batch(NamedTuple):
@@ -227,6 +232,19 @@ def _adam_step(optimizer: torch.optim.Adam, grads: Sequence[torch.Tensor]) -> No
     )
 
 
+def _compiled(*functions: Callable) -> list[Callable]:
+    """``torch.compile`` of each function, drawing random numbers as eager torch does.
+
+    Inductor would otherwise generate its own (different) noise, so a compiled run
+    would not repeat an eager run of the same seed; with eager's generator the two
+    give the same losses to float tolerance (tests/test_fast_path.py).
+    """
+    import torch._inductor.config
+
+    torch._inductor.config.fallback_random = True
+    return [torch.compile(function) for function in functions]
+
+
 class SAC:
     """The SAC agent: actor, twin critics, their target and the temperature."""
 
@@ -250,6 +268,9 @@ class SAC:
         self._critic_params = list(self.critic.parameters())
         self._target_params = list(self.critic_target.parameters())
         self._actor_params = list(self.actor.parameters())
+        self._critic_loss, self._actor_loss = self.critic_loss, self.actor_loss
+        if config.compile:
+            self._critic_loss, self._actor_loss = _compiled(self.critic_loss, self.actor_loss)
         self.updates = 0
 
     @property
@@ -266,30 +287,20 @@ class SAC:
         """
         alpha = self.alpha
 
-        # Critic: regress both Qs on the soft Bellman target of the slow target critics.
-        with torch.no_grad():
-            next_action, next_log_prob = self.actor.sample(batch.next_observations)
-            next_q = self.critic_target.min_q(batch.next_observations, next_action)
-            soft_next_value = next_q - alpha * next_log_prob
-            rewards = self.config.reward_scale * batch.rewards
-            target = rewards + batch.discount * soft_next_value
-        q = self.critic(batch.observations, batch.actions)
-        # The mean squared error of each critic, summed over the two.
-        critic_loss = (q - target).square().mean(dim=1).sum()
+        critic_loss, mean_q = self._critic_loss(batch, alpha)
         critic_grads = torch.autograd.grad(critic_loss, self._critic_params)
         _adam_step(self.critic_optimizer, critic_grads)
 
-        # Actor: maximise min-Q minus alpha * log-prob. Only the actor's gradients are
-        # asked for, so the critics' weights get none and need no freezing.
-        action, log_prob = self.actor.sample(batch.observations)
-        actor_loss = (alpha * log_prob - self.critic.min_q(batch.observations, action)).mean()
+        # Only the actor's gradients are asked for, so the critics' weights get none
+        # and need no freezing.
+        actor_loss, log_prob = self._actor_loss(batch, alpha)
         actor_grads = torch.autograd.grad(actor_loss, self._actor_params)
         _adam_step(self.actor_optimizer, actor_grads)
 
         # Temperature: move the policy's entropy towards the target entropy. The loss
         # -mean(log_alpha * (log_prob + H)) has the gradient -mean(log_prob + H).
         if self.config.autotune_entropy:
-            alpha_grad = (log_prob.detach() + self.target_entropy).mean().neg()
+            alpha_grad = (log_prob + self.target_entropy).mean().neg()
             _adam_step(self.alpha_optimizer, (alpha_grad,))
 
         # Targets trail the critics slowly: theta_target <- tau theta + (1 - tau) theta_target.
@@ -298,9 +309,32 @@ class SAC:
         self.updates += 1
         # One read of the four scalars instead of four.
         critic, actor, alpha_value, mean_q = torch.stack(
-            [critic_loss.detach(), actor_loss.detach(), alpha, q.detach().mean()]
+            [critic_loss.detach(), actor_loss.detach(), alpha, mean_q]
         ).tolist()
         return Losses(critic=critic, actor=actor, alpha=alpha_value, mean_q=mean_q)
+
+    def critic_loss(self, batch: Batch, alpha: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Both critics' squared error on the soft Bellman target, and their mean Q.
+
+        The target comes from the slow target critics and the current policy at the
+        next observation; ``batch.discount`` is 0 after a terminal step.
+        """
+        with torch.no_grad():
+            next_action, next_log_prob = self.actor.sample(batch.next_observations)
+            next_q = self.critic_target.min_q(batch.next_observations, next_action)
+            soft_next_value = next_q - alpha * next_log_prob
+            rewards = self.config.reward_scale * batch.rewards
+            target = rewards + batch.discount * soft_next_value
+        q = self.critic(batch.observations, batch.actions)
+        # The mean squared error of each critic, summed over the two.
+        loss = (q - target).square().mean(dim=1).sum()
+        return loss, q.detach().mean()
+
+    def actor_loss(self, batch: Batch, alpha: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``mean(alpha * log_prob - min Q)`` of fresh actions, and their log-probabilities."""
+        action, log_prob = self.actor.sample(batch.observations)
+        loss = (alpha * log_prob - self.critic.min_q(batch.observations, action)).mean()
+        return loss, log_prob.detach()
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:

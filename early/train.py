@@ -71,12 +71,14 @@ class TrainConfig:
             raise ValueError(f"demo_budget must not be negative, got {self.demo_budget}")
         if self.sac.n_step < 1:
             raise ValueError(f"n_step must be at least 1, got {self.sac.n_step}")
-        if self.sac.n_step > 1 and METHODS[self.method].agent != SACAgent.build:
-            sac_methods = [name for name, m in METHODS.items() if m.agent == SACAgent.build]
-            raise ValueError(
-                f"n_step is a setting of the SAC learner ({', '.join(sac_methods)}); "
-                f"{self.method} does not use it"
-            )
+        sac_settings = {"n_step": self.sac.n_step > 1, "compile": self.sac.compile}
+        for setting, used in sac_settings.items():
+            if used and METHODS[self.method].agent != SACAgent.build:
+                sac_methods = [name for name, m in METHODS.items() if m.agent == SACAgent.build]
+                raise ValueError(
+                    f"{setting} is a setting of the SAC learner ({', '.join(sac_methods)}); "
+                    f"{self.method} does not use it"
+                )
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -170,8 +170,13 @@ def assert_same(fast_losses, ref_losses, fast_params, ref_params) -> None:
 
 @pytest.mark.parametrize(
     "config",
-    [SACConfig(), SACConfig(critic_layer_norm=False), SACConfig(reward_scale=0.01, tau=0.05)],
-    ids=["default", "no-layer-norm", "scaled-rewards"],
+    [
+        SACConfig(),
+        SACConfig(critic_layer_norm=False),
+        SACConfig(reward_scale=0.01, tau=0.05),
+        SACConfig(compile=True),
+    ],
+    ids=["default", "no-layer-norm", "scaled-rewards", "compiled"],
 )
 def test_fast_update_matches_plain_reference(config: SACConfig):
     fast_losses, ref_losses, fast_params, ref_params = run_both(config)

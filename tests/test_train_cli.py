@@ -146,6 +146,15 @@ def test_n_step_sac_trains_and_records_its_setting(tmp_path: Path):
         assert [int(row["env_step"]) for row in csv.DictReader(rows)] == [300, 600]
 
 
+def test_a_compiled_run_trains_and_records_its_setting(tmp_path: Path):
+    args = ["train", "--inline", "--steps", "400", "--eval-every", "200", "--eval-episodes", "10"]
+    result = run_cli([*args, "--compile", "--run-dir", str(tmp_path / "r")], tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert json.loads((tmp_path / "r" / "config.json").read_text())["config"]["sac"]["compile"]
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert summary["status"] == "completed" and summary["env_steps"] == 400
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
@@ -156,6 +165,7 @@ def test_n_step_sac_trains_and_records_its_setting(tmp_path: Path):
         (["--publish-every", "0"], "--publish-every must be at least 1"),
         (["--n-step", "0"], "n_step must be at least 1"),
         (["--method", "gail", "--n-step", "3"], "gail does not use it"),
+        (["--method", "bc", "--compile"], "compile is a setting of the SAC learner"),
     ],
 )
 def test_bad_input_gets_a_clear_error(args: list[str], message: str, tmp_path: Path):
