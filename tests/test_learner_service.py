@@ -37,6 +37,7 @@ from services.bus import (
     Keys,
     RejectCounter,
     ReliableSender,
+    declare_alive,
     free_port,
     loopback_endpoint,
     open_session,
@@ -44,7 +45,8 @@ from services.bus import (
     subscribe,
 )
 from services.learner.flow import FlowControl
-from services.messages import Demo, LearnerStatus, TransitionBatch, encode
+from services.learner.service import IDLE_WAIT
+from services.messages import Credit, Demo, LearnerStatus, TransitionBatch, encode
 from support import Inbox, metric, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -347,3 +349,70 @@ def test_the_run_directory_holds_every_file(cluster: Cluster):
     for i, mark in enumerate(marks, start=1):
         assert i * EVAL_EVERY <= mark < i * EVAL_EVERY + load_task("nav-1").max_steps
     assert done.env_step == summary["env_steps"] and done.updates == summary["updates"]
+
+
+# --------------------------------------------------------------------------- lockstep
+
+
+def test_a_one_step_window_gets_its_credit_without_the_idle_wait(tmp_path: Path):
+    """At ``--window 1`` an actor waits for the learner after every step, so the credit a
+    finished batch earns must go out at once, not after the learner's idle wait.
+
+    The test plays the actor: one step per batch, then it waits for the next grant.
+    Once the buffer holds a batch, each round trip includes one SAC update.
+    """
+    endpoint = loopback_endpoint()
+    hub = open_session(BusConfig.hub(endpoint))
+    keys, actor_id = Keys("lockstep-test"), "played"
+    rejected = RejectCounter("test", registry=CollectorRegistry())
+    credits, statuses = Inbox(), Inbox()
+    subs = [
+        subscribe(hub, keys.credit(actor_id), Credit, credits, rejected),
+        subscribe(hub, keys.status, LearnerStatus, statuses, rejected),
+    ]
+    config = TrainConfig(
+        task="nav-1", method="sac", steps=100_000, eval_every=100_000, eval_episodes=20
+    )
+    config_path = tmp_path / "train_config.json"
+    config_path.write_text(json.dumps(config.to_dict()))
+    args = ["--run", keys.run, "--config", str(config_path), "--connect", endpoint]
+    args += ["--metrics-port", str(free_port()), "--run-dir", str(tmp_path / "run")]
+    batches = publisher(hub, keys.transitions, reliable=False)  # as actors send them
+    token = declare_alive(hub, keys, "actor", actor_id)
+    learner = spawn("services.learner", [*args, "--window", "1"], tmp_path / "l.log", tmp_path)
+    rng = np.random.default_rng(0)
+    round_trips: list[float] = []
+    try:
+        assert statuses.wait(1, RUN_TIMEOUT), (tmp_path / "l.log").read_text()[-3000:]
+        credits.wait_for(lambda c: c.grant >= 1, RUN_TIMEOUT)
+        for step in range(1, BATCH + 100):
+            obs = rng.uniform(1, 19, (1, 4)).astype(np.float32)
+            sent = time.perf_counter()
+            batches.put(
+                encode(
+                    TransitionBatch(
+                        actor_id=actor_id,
+                        seq=step - 1,
+                        policy_version=0,
+                        obs=obs,
+                        actions=rng.uniform(-1, 1, (1, 2)).astype(np.float32),
+                        rewards=np.full(1, -1.0, np.float32),
+                        next_obs=obs,
+                        terminated=np.zeros(1, np.float32),
+                        env_steps=step,
+                        episode_end=False,
+                    )
+                )
+            )
+            credits.wait_for(lambda c, s=step: c.grant > s, 30.0)
+            round_trips.append(time.perf_counter() - sent)
+    finally:
+        del token
+        stop(learner)
+        for sub in subs:
+            sub.undeclare()
+        hub.close()
+    updating = sorted(round_trips[BATCH:])  # the steps that each brought an update
+    median = updating[len(updating) // 2]
+    print(f"median round trip with an update: {median * 1000:.1f} ms")
+    assert median < IDLE_WAIT, f"median round trip {median * 1000:.0f} ms"

@@ -262,11 +262,14 @@ class LearnerService:
                 status = "interrupted"
                 break
             self.handle_events(wait=0.0)
-            self.serve_bus()
             if self.owed() > 0:
+                self.serve_bus()
                 self.train(TRAIN_SLICE)
                 continue
+            # The batch's updates are done: the credit they earn goes out now, before
+            # any wait below (an actor held to a small window waits for exactly this).
             self.finish_batch()
+            self.serve_bus()
             if self.learner.maybe_evaluate() is not None:
                 self.on_evaluated()
             if self.learner.env_steps >= self.config.steps:
