@@ -182,7 +182,7 @@ def train(
         int | None,
         typer.Option(
             help="Env steps an actor may run ahead of what the learner trained on "
-            "(distributed runs; default: the learner's, 16)."
+            "(distributed runs; default: the learner's, 1: in lockstep, as inline)."
         ),
     ] = None,
     publish_every: Annotated[

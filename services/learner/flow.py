@@ -44,10 +44,13 @@ from dataclasses import dataclass
 # whole-episode window (200 steps on nav-1, plus 25 updates between weights) made
 # distributed runs stand still where inline runs learned; a 32-step window with
 # weights every 4 updates still stood still in 16 of 90 evaluations, 16 steps with
-# weights after every update in none, for about the same throughput
-# (docs/results.md, issue 3).
+# weights after every update in none, but still converged later than inline (median
+# 30 000 against 22 000 env steps over 1e5-step runs). One step, the actor in lockstep
+# with the learner as inline, converged at a median of 19 000 on the same seeds; once
+# the learner sent a finished batch's credit before its idle wait, a lockstep round
+# trip costs about 11 ms beside a 7-10 ms update (docs/results.md, issue 3).
 DEFAULT_PUBLISH_EVERY = 1
-DEFAULT_WINDOW = 16
+DEFAULT_WINDOW = 1
 
 
 @dataclass
