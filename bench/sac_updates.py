@@ -10,7 +10,7 @@ probed in the same rounds::
 
     python bench/sac_updates.py                # batch 128 and 256, 2 torch threads
     python bench/sac_updates.py --threads 1 --rounds 9
-    python bench/sac_updates.py --no-compiled  # without the torch.compile run (its compile takes a minute)
+    python bench/sac_updates.py --no-compiled  # without the torch.compile run (a minute)
 
 The last line is ``ours/sb3 at batch 128: R.RRx ...``.
 """
