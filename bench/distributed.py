@@ -9,6 +9,7 @@ runs' ``queries.csv`` it also reports the time from an uncertain episode's end
 to its demo being stored by the learner::
 
     python bench/distributed.py --steps 4000 --actors 1,2,4
+    python bench/distributed.py --steps 3000 --windows 1,16   # also actors 16 steps ahead
 """
 
 from __future__ import annotations
@@ -74,13 +75,23 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=4000)
     parser.add_argument("--actors", default="1,2,4")
+    parser.add_argument(
+        "--windows",
+        default="",
+        help="flow-control windows to run each actor count at (default: the learner's)",
+    )
     parser.add_argument("--out", type=Path, default=Path("bench/out/distributed"))
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     results: dict[str, dict] = {}
-    configs = [("inline", ["--inline"])] + [
-        (f"{k} actor(s)", ["--actors", k]) for k in args.actors.split(",")
-    ]
+    windows = [w for w in args.windows.split(",") if w] or [None]
+    configs = [("inline", ["--inline"])]
+    for window in windows:
+        for k in args.actors.split(","):
+            if window is None:
+                configs.append((f"{k} actor(s)", ["--actors", k]))
+            else:
+                configs.append((f"{k} actor(s) w{window}", ["--actors", k, "--window", window]))
     for name, extra in configs:
         run_dir = args.out / name.replace(" ", "-").replace("(", "").replace(")", "")
         if run_dir.exists():
@@ -97,13 +108,13 @@ def main() -> None:
         }
     base = results["inline"]["env_rate"]
     print(
-        f"{'run':<12} {'env steps/s':>11} {'updates/s':>9} {'vs inline':>9} {'wall s':>7} "
+        f"{'run':<16} {'env steps/s':>11} {'updates/s':>9} {'vs inline':>9} {'wall s':>7} "
         f"{'demos':>5} {'episode->demo median s':>22}"
     )
     for name, r in results.items():
         latency = f"{statistics.median(r['latency']):.3f}" if r["latency"] else "-"
         print(
-            f"{name:<12} {r['env_rate']:>11.1f} {r['update_rate']:>9.1f} "
+            f"{name:<16} {r['env_rate']:>11.1f} {r['update_rate']:>9.1f} "
             f"{r['env_rate'] / base:>9.2f} {r['wall']:>7.1f} {r['summary']['demos_used']:>5} "
             f"{latency:>22}"
         )
