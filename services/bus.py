@@ -35,11 +35,13 @@ from __future__ import annotations
 
 import json
 import logging
+import random
 import socket
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal, TypeVar
 
 import zenoh
@@ -121,10 +123,43 @@ def open_session(config: BusConfig | None = None) -> zenoh.Session:
     return zenoh.open((config or BusConfig()).to_zenoh())
 
 
+def ephemeral_ports() -> tuple[int, int]:
+    """The range the kernel draws ports from for outgoing connections and ``bind(0)``."""
+    try:
+        low, high = map(int, Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
+    except (OSError, ValueError):
+        low, high = 32768, 60999  # Linux's default
+    return low, high
+
+
+_handed_out: set[int] = set()  # ports this process picked, never picked twice
+_FIRST_PICKED_PORT = 20000
+
+
 def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port free right now (another process may take it before you: fine for tests)."""
+    """A TCP port free now, for a service to listen on, picked below the ephemeral range.
+
+    A port from the ephemeral range (what ``bind(0)`` gives) can be taken, between
+    picking it and a service binding it, by any outgoing connection on the machine,
+    zenoh's own among them; an embedded run with four actors once lost its learner to
+    that. Below the range only another listener can take it.
+    """
+    low, _ = ephemeral_ports()
+    rng = random.SystemRandom()
+    if low - _FIRST_PICKED_PORT > 1000:
+        for _ in range(200):
+            port = rng.randrange(_FIRST_PICKED_PORT, low)
+            if port in _handed_out:
+                continue
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+                try:
+                    probe.bind((host, port))
+                except OSError:
+                    continue
+            _handed_out.add(port)
+            return port
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
-        probe.bind((host, 0))
+        probe.bind((host, 0))  # an odd port range: the kernel's pick, with its risk
         return int(probe.getsockname()[1])
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -29,6 +30,8 @@ from services.bus import (
     RejectCounter,
     ReliableSender,
     declare_alive,
+    ephemeral_ports,
+    free_port,
     loopback_endpoint,
     open_session,
     publisher,
@@ -252,6 +255,21 @@ def test_size_limits_are_per_kind_and_can_be_overridden():
 
 
 # --------------------------------------------------------------------------- pub / sub
+
+
+def test_free_ports_are_distinct_bindable_and_below_the_ephemeral_range():
+    """Outgoing connections draw from the ephemeral range; a picked port stays clear of it."""
+    low, _ = ephemeral_ports()
+    ports = [free_port() for _ in range(50)]
+    assert len(set(ports)) == len(ports)
+    assert all(port < low for port in ports)
+    # Busy ports are never handed out: hold one and ask again.
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as held:
+        held.bind(("127.0.0.1", ports[0]))
+        assert ports[0] not in [free_port() for _ in range(50)]
+    for port in ports[:5]:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as server:
+            server.bind(("127.0.0.1", port))
 
 
 @pytest.mark.parametrize("msg", examples(), ids=lambda m: m.KIND)
