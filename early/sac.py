@@ -287,12 +287,13 @@ class SAC:
         """
         alpha = self.alpha
 
+        # Critic: regress both Qs on the soft Bellman target of the slow target critics.
         critic_loss, mean_q = self._critic_loss(batch, alpha)
         critic_grads = torch.autograd.grad(critic_loss, self._critic_params)
         _adam_step(self.critic_optimizer, critic_grads)
 
-        # Only the actor's gradients are asked for, so the critics' weights get none
-        # and need no freezing.
+        # Actor: maximise min-Q minus alpha * log-prob. Only the actor's gradients are
+        # asked for, so the critics' weights get none and need no freezing.
         actor_loss, log_prob = self._actor_loss(batch, alpha)
         actor_grads = torch.autograd.grad(actor_loss, self._actor_params)
         _adam_step(self.actor_optimizer, actor_grads)
