@@ -172,7 +172,8 @@ def main() -> None:
             ours_names.append("ours-compiled")
         probe = matmul_probe(batch_size)
         probe_flops = probe_flops_of(batch_size)
-        flops = {name: update_flops(batch_size, name != "ours-no-ln") for name in ours_names}
+        flops = {name: update_flops(batch_size, name == "ours") for name in ("ours", "ours-no-ln")}
+        flops["ours-compiled"] = flops["ours"]  # the same maths; the counter runs eager
         for name, run in runners.items():
             wall, _ = timed(lambda r=run: r(10))  # warm up: allocator, first-call dispatch
             if name == "ours-compiled":

@@ -71,9 +71,9 @@ class TrainConfig:
             raise ValueError(f"demo_budget must not be negative, got {self.demo_budget}")
         if self.sac.n_step < 1:
             raise ValueError(f"n_step must be at least 1, got {self.sac.n_step}")
-        sac_settings = {"n_step": self.sac.n_step > 1, "compile": self.sac.compile}
-        for setting, used in sac_settings.items():
-            if used and METHODS[self.method].agent != SACAgent.build:
+        if METHODS[self.method].agent != SACAgent.build:
+            sac_settings = {"n_step": self.sac.n_step > 1, "compile": self.sac.compile}
+            for setting in (name for name, used in sac_settings.items() if used):
                 sac_methods = [name for name, m in METHODS.items() if m.agent == SACAgent.build]
                 raise ValueError(
                     f"{setting} is a setting of the SAC learner ({', '.join(sac_methods)}); "
