@@ -24,10 +24,16 @@ def configure_torch(threads: int | None = None) -> int:
 
         configure_torch()      # every core this process may use
         configure_torch(1)     # one of several busy processes
+
+    It also flushes denormal floats to zero. DDPG-LfD's weights and gradients drift
+    into the denormal range, where the CPU's float units slow down about a hundred
+    times: its updates ran 3x slower for it (docs/performance.md). SAC's runs never
+    got there, and give the same losses either way.
     """
     global _configured
     wanted = threads or int(os.environ.get("EARLY_TORCH_THREADS", "0")) or _usable_cores()
     torch.set_num_threads(wanted)
+    torch.set_flush_denormal(True)
     if not _configured:
         # Raises if already set, or once work has run in this process: keep what is there.
         with contextlib.suppress(RuntimeError):
