@@ -18,6 +18,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -180,15 +181,43 @@ def stop(process: subprocess.Popen) -> None:
             process.wait()
 
 
+@dataclass
+class LoopbackHub:
+    """A hub session on a free loopback port, and what a test needs to start services on it."""
+
+    hub: zenoh.Session
+    endpoint: str
+    keys: Keys
+    rejected: RejectCounter
+    tmp: Path
+
+    def service_args(self, config: TrainConfig) -> list[str]:
+        """The arguments every service of the run takes: its name, config file and hub."""
+        config_path = self.tmp / "train_config.json"
+        config_path.write_text(json.dumps(config.to_dict()))
+        return ["--run", self.keys.run, "--config", str(config_path), "--connect", self.endpoint]
+
+    def inbox(self, key: str, kind: type) -> Inbox:
+        """Every message of ``kind`` that arrives on ``key`` from now on."""
+        messages = Inbox()
+        subscribe(self.hub, key, kind, messages, self.rejected)
+        return messages
+
+
+@contextmanager
+def loopback_hub(tmp: Path, run: str) -> Iterator[LoopbackHub]:
+    endpoint = loopback_endpoint()
+    hub = open_session(BusConfig.hub(endpoint))
+    rejected = RejectCounter("test", registry=CollectorRegistry())
+    try:
+        yield LoopbackHub(hub, endpoint, Keys(run), rejected, tmp)
+    finally:
+        hub.close()  # also undeclares the inboxes' subscribers
+
+
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cluster]:
     tmp = tmp_path_factory.mktemp("learner")
-    endpoint = loopback_endpoint()
-    hub = open_session(BusConfig.hub(endpoint))
-    keys = Keys("learner-test")
-    rejected = RejectCounter("test", registry=CollectorRegistry())
-    statuses = Inbox()
-    status_sub = subscribe(hub, keys.status, LearnerStatus, statuses, rejected)
     config = TrainConfig(
         task="nav-1",
         method="sac",
@@ -198,28 +227,26 @@ def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cluster]:
         seed=0,
         random_steps=300,
     )
-    config_path = tmp / "train_config.json"
-    config_path.write_text(json.dumps(config.to_dict()))
     run_dir = tmp / "run"
-    common = ["--run", keys.run, "--config", str(config_path), "--connect", endpoint]
     services: dict[str, Service] = {}
+    with loopback_hub(tmp, "learner-test") as net:
+        statuses = net.inbox(net.keys.status, LearnerStatus)
+        common = net.service_args(config)
 
-    def start(name: str, module: str, *args: str) -> None:
-        port = free_port()
-        log = tmp / f"{name}.log"
-        process = spawn(module, [*common, "--metrics-port", str(port), *args], log, tmp)
-        services[name] = Service(name, process, log, port)
+        def start(name: str, module: str, *args: str) -> None:
+            port = free_port()
+            log = tmp / f"{name}.log"
+            process = spawn(module, [*common, "--metrics-port", str(port), *args], log, tmp)
+            services[name] = Service(name, process, log, port)
 
-    try:
-        start("learner", "services.learner", "--run-dir", str(run_dir), "--window", str(WINDOW))
-        for actor in ("a0", "a1"):
-            start(actor, "services.actor", "--actor-id", actor)
-        yield Cluster(hub, keys, config, run_dir, services, statuses, rejected)
-    finally:
-        for service in services.values():
-            stop(service.process)
-        status_sub.undeclare()
-        hub.close()
+        try:
+            start("learner", "services.learner", "--run-dir", str(run_dir), "--window", str(WINDOW))
+            for actor in ("a0", "a1"):
+                start(actor, "services.actor", "--actor-id", actor)
+            yield Cluster(net.hub, net.keys, config, run_dir, services, statuses, net.rejected)
+        finally:
+            for service in services.values():
+                stop(service.process)
 
 
 def running(cluster: Cluster) -> LearnerStatus:
@@ -354,6 +381,23 @@ def test_the_run_directory_holds_every_file(cluster: Cluster):
 # --------------------------------------------------------------------------- lockstep
 
 
+def one_step_batch(actor_id: str, step: int, rng: np.random.Generator) -> TransitionBatch:
+    """The ``step``-th env step of a played actor: a random move that goes nowhere."""
+    obs = rng.uniform(1, 19, (1, 4)).astype(np.float32)
+    return TransitionBatch(
+        actor_id=actor_id,
+        seq=step - 1,
+        policy_version=0,
+        obs=obs,
+        actions=rng.uniform(-1, 1, (1, 2)).astype(np.float32),
+        rewards=np.full(1, -1.0, np.float32),
+        next_obs=obs,
+        terminated=np.zeros(1, np.float32),
+        env_steps=step,
+        episode_end=False,
+    )
+
+
 def test_a_one_step_window_gets_its_credit_without_the_idle_wait(tmp_path: Path):
     """At ``--window 1`` an actor waits for the learner after every step, so the credit a
     finished batch earns must go out at once, not after the learner's idle wait.
@@ -361,57 +405,31 @@ def test_a_one_step_window_gets_its_credit_without_the_idle_wait(tmp_path: Path)
     The test plays the actor: one step per batch, then it waits for the next grant.
     Once the buffer holds a batch, each round trip includes one SAC update.
     """
-    endpoint = loopback_endpoint()
-    hub = open_session(BusConfig.hub(endpoint))
-    keys, actor_id = Keys("lockstep-test"), "played"
-    rejected = RejectCounter("test", registry=CollectorRegistry())
-    credits, statuses = Inbox(), Inbox()
-    subs = [
-        subscribe(hub, keys.credit(actor_id), Credit, credits, rejected),
-        subscribe(hub, keys.status, LearnerStatus, statuses, rejected),
-    ]
+    actor_id = "played"
     config = TrainConfig(
         task="nav-1", method="sac", steps=100_000, eval_every=100_000, eval_episodes=20
     )
-    config_path = tmp_path / "train_config.json"
-    config_path.write_text(json.dumps(config.to_dict()))
-    args = ["--run", keys.run, "--config", str(config_path), "--connect", endpoint]
-    args += ["--metrics-port", str(free_port()), "--run-dir", str(tmp_path / "run")]
-    batches = publisher(hub, keys.transitions, reliable=False)  # as actors send them
-    token = declare_alive(hub, keys, "actor", actor_id)
-    learner = spawn("services.learner", [*args, "--window", "1"], tmp_path / "l.log", tmp_path)
     rng = np.random.default_rng(0)
     round_trips: list[float] = []
-    try:
-        assert statuses.wait(1, RUN_TIMEOUT), (tmp_path / "l.log").read_text()[-3000:]
-        credits.wait_for(lambda c: c.grant >= 1, RUN_TIMEOUT)
-        for step in range(1, BATCH + 100):
-            obs = rng.uniform(1, 19, (1, 4)).astype(np.float32)
-            sent = time.perf_counter()
-            batches.put(
-                encode(
-                    TransitionBatch(
-                        actor_id=actor_id,
-                        seq=step - 1,
-                        policy_version=0,
-                        obs=obs,
-                        actions=rng.uniform(-1, 1, (1, 2)).astype(np.float32),
-                        rewards=np.full(1, -1.0, np.float32),
-                        next_obs=obs,
-                        terminated=np.zeros(1, np.float32),
-                        env_steps=step,
-                        episode_end=False,
-                    )
-                )
-            )
-            credits.wait_for(lambda c, s=step: c.grant > s, 30.0)
-            round_trips.append(time.perf_counter() - sent)
-    finally:
-        del token
-        stop(learner)
-        for sub in subs:
-            sub.undeclare()
-        hub.close()
+    with loopback_hub(tmp_path, "lockstep-test") as net:
+        credits = net.inbox(net.keys.credit(actor_id), Credit)
+        statuses = net.inbox(net.keys.status, LearnerStatus)
+        args = [*net.service_args(config), "--metrics-port", str(free_port())]
+        args += ["--run-dir", str(tmp_path / "run"), "--window", "1"]
+        batches = publisher(net.hub, net.keys.transitions, reliable=False)  # as actors send
+        token = declare_alive(net.hub, net.keys, "actor", actor_id)
+        learner = spawn("services.learner", args, tmp_path / "l.log", tmp_path)
+        try:
+            assert statuses.wait(1, RUN_TIMEOUT), (tmp_path / "l.log").read_text()[-3000:]
+            credits.wait_for(lambda c: c.grant >= 1, RUN_TIMEOUT)
+            for step in range(1, BATCH + 100):
+                sent = time.perf_counter()
+                batches.put(encode(one_step_batch(actor_id, step, rng)))
+                credits.wait_for(lambda c, s=step: c.grant > s, 30.0)
+                round_trips.append(time.perf_counter() - sent)
+        finally:
+            del token
+            stop(learner)
     updating = sorted(round_trips[BATCH:])  # the steps that each brought an update
     median = updating[len(updating) // 2]
     print(f"median round trip with an update: {median * 1000:.1f} ms")
