@@ -368,6 +368,9 @@ class ExperimentProgress:
             completed=status.done + partial,
             detail=f"{status.done}/{status.total} runs{failed}",
         )
+        for run in status.ended:  # a line per run, kept in logs where no bar is drawn
+            word = "done" if run.completed else "[red]failed[/red]"
+            self.bar.console.print(f"{word} {run.name}: {run.outcome}", soft_wrap=True)
         for name in [n for n in self.rows if n not in status.running]:
             self.bar.remove_task(self.rows.pop(name))
         for name, step in status.running.items():

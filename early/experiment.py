@@ -372,6 +372,31 @@ class Status:
     failed: int
     running: dict[str, int | None]  # run name -> env step reached (None: not known)
     steps: int
+    ended: list[EndedRun] = field(default_factory=list)  # since the last status
+
+
+@dataclass
+class EndedRun:
+    """A run that has just finished, and one line on how it went (for logs of long grids)."""
+
+    name: str
+    completed: bool
+    outcome: str  # e.g. "converged at 14000 steps, final success 0.994, 1650 s"
+
+
+def _outcome(run_dir: Path) -> str:
+    """The line ``early experiment`` prints when a run ends, from its summary.json."""
+    try:
+        summary = json.loads((run_dir / "summary.json").read_text())
+    except (OSError, ValueError):
+        return f"no summary; see {run_dir / 'train.log'}"
+    converge = summary.get("steps_to_converge")
+    parts = [f"converged at {converge} steps" if converge is not None else "never converged"]
+    if summary.get("final_success_rate") is not None:
+        parts.append(f"final success {summary['final_success_rate']:.3f}")
+    if summary.get("wall_seconds") is not None:
+        parts.append(f"{summary['wall_seconds']:.0f} s")
+    return ", ".join(parts)
 
 
 def _last_env_step(run_dir: Path) -> int | None:
@@ -429,12 +454,14 @@ def run_experiment(
 
     completed: list[GridRun] = []
     failed: list[GridRun] = []
+    ended: list[EndedRun] = []
 
     def report_status() -> None:
         if on_status is not None and runner is not None:
             running = {r.name: _last_env_step(runs_dir / r.name) for r in runner.running()}
             done = len(skipped) + len(completed)
-            on_status(Status(len(grid), done, len(failed), running, config.steps))
+            on_status(Status(len(grid), done, len(failed), running, config.steps, list(ended)))
+        ended.clear()
 
     previous = signal.getsignal(signal.SIGTERM)
     in_main_thread = threading.current_thread() is threading.main_thread()  # signals need it
@@ -454,7 +481,9 @@ def run_experiment(
                 runner.start(run, args, run_dir)
             for run, code in runner.finished():
                 state = run_state(runs_dir / run.name, config.train_args_of(run))
-                (completed if code == 0 and state == "complete" else failed).append(run)
+                ok = code == 0 and state == "complete"
+                (completed if ok else failed).append(run)
+                ended.append(EndedRun(run.name, ok, _outcome(runs_dir / run.name)))
             report_status()
             time.sleep(0.5)
         report_status()

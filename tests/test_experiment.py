@@ -118,6 +118,21 @@ def test_resume_keeps_the_finished_run_and_completes_the_other(interrupted_then_
     assert [int(m["env_step"]) for m in metrics] == [500, 1000, 1500]
 
 
+def test_each_run_that_ends_gets_a_line_with_its_outcome(interrupted_then_resumed):
+    r = interrupted_then_resumed
+    # Printed as each run ends, so a grid's log (no progress bar there) shows how it goes.
+    summary = json.loads((r["first"] / "summary.json").read_text())
+    converged = (
+        f"converged at {summary['steps_to_converge']} steps"
+        if summary["steps_to_converge"] is not None
+        else "never converged"
+    )
+    line = f"done nav-1-early-0: {converged}, final success {summary['final_success_rate']:.3f}"
+    assert line in r["interrupted_err"]
+    assert "done nav-1-sac-0: " in r["resumed"].stderr
+    assert "done nav-1-early-0" not in r["resumed"].stderr  # skipped: complete from before
+
+
 def test_resume_writes_summary_and_report(interrupted_then_resumed):
     out = interrupted_then_resumed["out"]
     rows = list(csv.DictReader((out / "summary.csv").open()))
