@@ -24,6 +24,7 @@ from early.summary import (
     GroupSummary,
     HumanSummary,
     RunRecord,
+    base_method,
     load_runs,
     summarize,
     summarize_human,
@@ -158,9 +159,11 @@ def write_report(run_paths: Sequence[Path], config: ReportConfig) -> ReportFiles
 
 
 def _method_order(runs: Sequence[RunRecord], wanted: Sequence[str]) -> list[str]:
+    """The methods present, ``wanted``'s (or the paper's) first; a method's variants together."""
     present = list(dict.fromkeys(r.method for r in runs))
-    first = list(wanted) if wanted else [m for m in PAPER_ORDER if m in present]
-    return [m for m in first if m in present] + [m for m in present if m not in first]
+    first = list(wanted) if wanted else list(PAPER_ORDER)
+    ordered = [label for m in first for label in present if base_method(label) == m]
+    return ordered + [label for label in present if label not in ordered]
 
 
 def _slug(name: str) -> str:
@@ -220,7 +223,7 @@ def _results_table(groups: Sequence[GroupSummary]) -> list[str]:
             f"| {_pm(g.final_success_mean, g.final_success_sd)} "
             f"| {_pm(g.best_success_mean, g.best_success_sd)} "
             f"| {_pm(g.demos_used_mean, None, '{:.0f}')} "
-            f"| {PAPER_RESULTS.get((g.task, g.method), NONE)} |"
+            f"| {PAPER_RESULTS.get((g.task, base_method(g.method)), NONE)} |"
         )
     return lines
 
@@ -240,7 +243,7 @@ def _human_tables(human: Sequence[HumanSummary]) -> list[str]:
         "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for h in human:
-        paper = PAPER_HUMAN.get(h.method) if h.task == "nav-1" else None
+        paper = PAPER_HUMAN.get(base_method(h.method)) if h.task == "nav-1" else None
         # Of the taught runs only: the runs a person taught are the ones to set beside
         # the paper's human study.
         if h.converged == 0:
@@ -274,7 +277,7 @@ def _human_tables(human: Sequence[HumanSummary]) -> list[str]:
             "| --- | --- | ---: |" + " ---: |" * len(TLX_SCALES) + " ---: |",
         ]
         for h in with_load:
-            paper = PAPER_HUMAN.get(h.method) if h.task == "nav-1" else None
+            paper = PAPER_HUMAN.get(base_method(h.method)) if h.task == "nav-1" else None
             scales = " | ".join(_pm(h.tlx_mean[s], h.tlx_sd[s], "{:.2f}") for s in TLX_SCALES)
             lines.append(
                 f"| {h.task} | {h.method} | {h.responses} | {scales} "

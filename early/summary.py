@@ -73,6 +73,8 @@ class RunRecord:
     task_map: dict[str, Any] = field(default_factory=dict)  # config.json's task, for the map
     human_demos: list[dict[str, str]] | None = None  # human_demos.csv rows, if a person taught
     task_load: list[dict[str, str]] | None = None  # task_load.csv rows (NASA-TLX), if any
+    # config.json's train settings flattened ("sac.alpha": 0.2, ...) and its mode.
+    settings: dict[str, Any] = field(default_factory=dict)
 
     @property
     def converged(self) -> bool:
@@ -118,6 +120,7 @@ def load_run(path: Path) -> RunRecord:
         task_map=task_map,
         human_demos=_optional_csv(path / "human_demos.csv"),
         task_load=_optional_csv(path / "task_load.csv"),
+        settings={**_flat(config), "mode": config_file.get("mode")},
     )
 
 
@@ -126,15 +129,62 @@ def _optional_csv(path: Path) -> list[dict[str, str]] | None:
 
 
 def load_runs(paths: Iterable[Path]) -> tuple[list[RunRecord], list[str]]:
-    """Every readable run of ``paths`` (sorted by task, method, seed) and a warning per other."""
+    """Every readable run of ``paths`` (sorted by task, method, seed) and a warning per other.
+
+    Runs of one task and method trained with different settings are told apart (see
+    :func:`label_variants`), so their statistics are never pooled.
+    """
     runs, warnings = [], []
     for path in paths:
         try:
             runs.append(load_run(path))
         except RunError as error:
             warnings.append(str(error))
+    label_variants(runs)
     runs.sort(key=lambda r: (r.task, r.method, r.seed, str(r.path)))
     return runs, warnings
+
+
+# Settings that change from run to run of one grid: not what makes a variant.
+PER_RUN_SETTINGS = frozenset({"seed", "oracle.seed"})
+
+
+def label_variants(runs: Sequence[RunRecord]) -> None:
+    """Name each run's variant in its ``method`` where runs of a (task, method) differ.
+
+    Among the runs of one task and method, the settings whose values differ (other than
+    the seeds; settings some runs do not record are left out) are added to the method:
+    ``early`` runs with and without ``--distinct-queries`` become
+    ``early (distinct_queries=False)`` and ``early (distinct_queries=True)``, and each
+    is its own group in tables and figures. Runs of one grid share their settings and
+    keep the plain method name. :func:`base_method` recovers it.
+    """
+    groups: dict[tuple[str, str], list[RunRecord]] = {}
+    for run in runs:
+        groups.setdefault((run.task, run.method), []).append(run)
+    for group in groups.values():
+        shared = set.intersection(*(set(r.settings) for r in group)) - PER_RUN_SETTINGS
+        differing = sorted(k for k in shared if len({repr(r.settings[k]) for r in group}) > 1)
+        if not differing:
+            continue
+        for run in group:
+            run.method += " (" + ", ".join(f"{k}={run.settings[k]}" for k in differing) + ")"
+
+
+def base_method(label: str) -> str:
+    """The method of a label, without the variant :func:`label_variants` may have added."""
+    return label.split(" (", 1)[0]
+
+
+def _flat(settings: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested settings as one level: ``{"sac": {"alpha": 0.2}}`` -> ``{"sac.alpha": 0.2}``."""
+    flat: dict[str, Any] = {}
+    for key, value in settings.items():
+        if isinstance(value, dict):
+            flat.update(_flat(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
 
 
 def _curve(metrics: Path) -> tuple[list[int], list[float]]:

@@ -31,11 +31,12 @@ def make_run(
     best: float,
     demos: int,
     task: str = "nav-1",
+    **settings: object,
 ) -> Path:
-    """A run directory as `early train` writes it, with the figures given."""
+    """A run directory as `early train` writes it, with the figures and train settings given."""
     path = root / f"{task}-{method}-{seed}"
     path.mkdir(parents=True)
-    config = {"task": task, "method": method, "seed": seed, "steps": BUDGET}
+    config = {"task": task, "method": method, "seed": seed, "steps": BUDGET, **settings}
     task_map = load_task(task).to_dict()
     (path / "config.json").write_text(json.dumps({"config": config, "task": task_map}))
     summary = {
@@ -128,6 +129,27 @@ def test_report_writes_table_and_figures(runs: list[Path], tmp_path: Path):
     assert "≈40k, expert level" in report  # the paper's figure beside ours
     assert "| nav-1 | sac | 1 | 0/1 | never | ≥ 3.0k |" in report
     assert "Human teaching" not in report
+
+
+def test_runs_of_one_method_with_other_settings_are_told_apart(tmp_path: Path):
+    plain, variant = tmp_path / "plain", tmp_path / "variant"
+    runs = [
+        make_run(plain, "early", 0, 1000, final=1.0, best=1.0, demos=60, distinct_queries=False),
+        make_run(plain, "early", 1, 2000, final=1.0, best=1.0, demos=60, distinct_queries=False),
+        make_run(variant, "early", 0, None, final=0.2, best=0.3, demos=60, distinct_queries=True),
+        make_run(plain, "sac", 0, None, final=0.0, best=0.1, demos=0, distinct_queries=False),
+    ]
+    out = tmp_path / "report"
+    run_report(runs, out)
+    rows = read_summary(out)
+    # Never pooled: each setting of the early runs is its own row; sac's runs agree.
+    assert set(rows) == {"early (distinct_queries=False)", "early (distinct_queries=True)", "sac"}
+    assert rows["early (distinct_queries=False)"]["seeds"] == "0 1"
+    assert rows["early (distinct_queries=True)"]["converged"] == "0"
+    report = (out / "report.md").read_text()
+    # Both keep the paper's EARLY figure beside them, and the seeds alone make no variant.
+    assert "| nav-1 | early (distinct_queries=True) | 1 | 0/1 |" in report
+    assert report.count("≈40k, expert level") == 2
 
 
 def test_report_takes_a_folder_of_runs_and_skips_unfinished_ones(runs: list[Path], tmp_path):
