@@ -17,12 +17,11 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 import warnings
 from collections.abc import Callable
 
 import torch
-from sac_updates import nav_transitions, ours, stable_baselines
+from sac_updates import nav_transitions, ours, stable_baselines, timed
 
 from early.torch_setup import configure_torch
 
@@ -30,9 +29,9 @@ PRECISIONS = ("highest", "medium")
 
 
 def cpu_rate(fn: Callable[[int], object], n: int) -> float:
-    started = time.process_time()
-    fn(n)
-    return n / (time.process_time() - started)
+    """``n`` calls' worth of ``fn(n)`` per CPU second of this process (sac_updates' clock)."""
+    _, cpu = timed(lambda: fn(n))
+    return n / cpu
 
 
 def main() -> None:
