@@ -377,7 +377,9 @@ def encode(msg: Message) -> bytes:
     wire: dict[str, Any] = {"kind": cls.KIND}
     for name, spec in cls._FIELDS.items():
         wire[name] = _to_wire(name, spec, getattr(msg, name))
-    _from_wire(wire, cls)  # the same checks as decode: never send what a receiver refuses
+    # The same checks as decode: never send what a receiver refuses. Arrays are read in
+    # place (no copies): a weights message is most of a megabyte, sent after every update.
+    _from_wire(wire, cls, copy=False)
     return msgpack.packb(wire, use_bin_type=True)
 
 
@@ -419,7 +421,7 @@ def _array_to_wire(name: str, value: Any, dtype: str) -> dict[str, Any]:
     return {"dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
 
 
-def _from_wire(wire: Any, cls: type[M]) -> M:
+def _from_wire(wire: Any, cls: type[M], copy: bool = True) -> M:
     if not isinstance(wire, dict):
         raise BadMessage("bad_type", f"top level is {type(wire).__name__}, not a map")
     if "kind" not in wire:
@@ -440,15 +442,15 @@ def _from_wire(wire: Any, cls: type[M]) -> M:
         if name not in wire:
             raise BadMessage("missing_field", name)
         if isinstance(spec, ArraySpec):
-            values[name] = _array_from_wire(name, spec, wire[name], dims)
+            values[name] = _array_from_wire(name, spec, wire[name], dims, copy=copy)
         else:
-            values[name] = _scalar_from_wire(name, spec, wire[name])
+            values[name] = _scalar_from_wire(name, spec, wire[name], copy)
     msg = cls(**values)
     msg.check()
     return msg
 
 
-def _scalar_from_wire(name: str, spec: Any, value: Any) -> Any:
+def _scalar_from_wire(name: str, spec: Any, value: Any, copy: bool = True) -> Any:
     if spec is str:
         return _expect(name, value, str)
     if spec is bool:
@@ -468,7 +470,9 @@ def _scalar_from_wire(name: str, spec: Any, value: Any) -> Any:
         if len(tensors) > Weights.MAX_TENSORS:
             raise BadMessage("too_large", f"{len(tensors)} tensors in {name}")
         return {
-            _key(name, k): _array_from_wire(f"{name}[{k}]", _ANY_FLOAT32, v, {}, any_rank=True)
+            _key(name, k): _array_from_wire(
+                f"{name}[{k}]", _ANY_FLOAT32, v, {}, any_rank=True, copy=copy
+            )
             for k, v in tensors.items()
         }
     if spec == dict[str, MetaValue]:
@@ -484,7 +488,12 @@ def _scalar_from_wire(name: str, spec: Any, value: Any) -> Any:
 
 
 def _array_from_wire(
-    name: str, spec: ArraySpec, value: Any, dims: dict[str, int], any_rank: bool = False
+    name: str,
+    spec: ArraySpec,
+    value: Any,
+    dims: dict[str, int],
+    any_rank: bool = False,
+    copy: bool = True,
 ) -> np.ndarray:
     if not isinstance(value, dict) or set(value) != {"dtype", "shape", "data"}:
         raise BadMessage("bad_type", f"{name} is not an array map")
@@ -508,8 +517,9 @@ def _array_from_wire(
     itemsize = np.dtype(spec.dtype).itemsize
     if len(data) != math.prod(shape) * itemsize:
         raise BadMessage("bad_shape", f"{name}: {len(data)} bytes for shape {shape}")
-    # A copy: frombuffer over bytes is read-only, and receivers may write (torch, replay).
-    a = np.frombuffer(data, dtype=spec.dtype).reshape(shape).copy()
+    a = np.frombuffer(data, dtype=spec.dtype).reshape(shape)
+    if copy:  # frombuffer over bytes is read-only, and receivers may write (torch, replay)
+        a = a.copy()
     if not np.isfinite(a).all():
         raise BadMessage("not_finite", name)
     return a

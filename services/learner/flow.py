@@ -48,9 +48,13 @@ from dataclasses import dataclass
 # 30 000 against 22 000 env steps over 1e5-step runs). One step, the actor in lockstep
 # with the learner as inline, converged at a median of 19 000 on the same seeds; once
 # the learner sent a finished batch's credit before its idle wait, a lockstep round
-# trip costs about 11 ms beside a 7-10 ms update (docs/results.md, issue 3).
+# trip costs about 11 ms beside a 7-10 ms update (docs/results.md, issue 3). Two
+# steps: the actor takes its next step while the learner trains on the last one, so
+# the round trip hides behind the update (lockstep ran at 0.53x inline's steps/s,
+# two steps at 0.81x before weights got cheaper) and the policy acting is one
+# update older than inline's (docs/performance.md, issue 4).
 DEFAULT_PUBLISH_EVERY = 1
-DEFAULT_WINDOW = 1
+DEFAULT_WINDOW = 2
 
 
 @dataclass

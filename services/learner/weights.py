@@ -35,17 +35,30 @@ def sac_tensors(sac: SAC) -> dict[str, np.ndarray]:
 def load_tensors(actor: nn.Module, critic: nn.Module, tensors: dict[str, np.ndarray]) -> None:
     """Load :func:`sac_tensors` into an actor's copies; ``KeyError``/``RuntimeError`` on a
     mismatch (a learner with other network sizes), before anything is changed."""
-    states: dict[str, dict[str, torch.Tensor]] = {part: {} for part in PARTS}
-    for key, value in tensors.items():
+    for key in tensors:
         part, _, name = key.partition(".")
-        if part not in states or not name:
+        if part not in PARTS or not name:
             raise KeyError(f"unexpected weights tensor {key!r}")
-        states[part][name] = torch.from_numpy(np.array(value, dtype=np.float32))
-    for module, part in ((actor, "actor"), (critic, "critic")):
-        # strict: a missing or extra tensor is an error, not a half-loaded network
-        expected = {k: v.shape for k, v in module.state_dict().items()}
-        got = {k: v.shape for k, v in states[part].items()}
+    # The live tensors themselves (keep_vars), copied into in place: an actor loads
+    # weights after every update, and load_state_dict's per-module walk cost more
+    # than the copies.
+    live = {
+        f"{part}.{name}": value
+        for part, module in (("actor", actor), ("critic", critic))
+        for name, value in module.state_dict(keep_vars=True).items()
+    }
+    # strict: a missing or extra tensor is an error, not a half-loaded network
+    for part in PARTS:
+        expected = {k: tuple(v.shape) for k, v in live.items() if k.startswith(f"{part}.")}
+        got = {k: v.shape for k, v in tensors.items() if k.startswith(f"{part}.")}
         if expected != got:
             raise RuntimeError(f"{part} weights do not fit: expected {expected}, got {got}")
-    actor.load_state_dict(states["actor"])
-    critic.load_state_dict(states["critic"])
+    with torch.no_grad():
+        for key, value in live.items():
+            value.copy_(torch.from_numpy(_writable(tensors[key])))
+
+
+def _writable(array: np.ndarray) -> np.ndarray:
+    """``array`` as float32 torch may wrap: a decoded message's arrays are already."""
+    array = np.asarray(array, dtype=np.float32)
+    return array if array.flags.writeable else array.copy()
