@@ -19,6 +19,7 @@ do the same number of updates::
 
     python bench/train_wall.py                  # 1e5 steps each (hours on 2 cores)
     python bench/train_wall.py --steps 5000 --threads 1
+    python bench/train_wall.py --threads 1 --windows 1,2   # the actor in lockstep, and 2 ahead
 
 The last line is ``sb3/inline R.RRx, distributed/inline R.RRx ...``.
 """
@@ -106,6 +107,12 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, default=1000)
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument(
+        "--windows",
+        default="",
+        help="distributed runs at these --window values, e.g. 1,2 (default: one run at "
+        "the learner's default)",
+    )
+    parser.add_argument(
         "--threads", type=int, default=0, help="EARLY_TORCH_THREADS for all (0: each its default)"
     )
     parser.add_argument("--out", type=Path, default=None, help="where the runs go (default: tmp)")
@@ -129,7 +136,14 @@ def main() -> None:
     sb3_cmd += ["--seed", str(args.seed), "--eval-every", str(args.eval_every)]
     sb3_cmd += ["--eval-episodes", str(args.eval_episodes)]
 
-    whole: dict[str, list[float]] = {"sb3": [], "inline": [], "distributed": []}
+    windows = [int(w) for w in args.windows.split(",") if w.strip()]
+    variants = [("inline", ["--inline"])]
+    if windows:
+        for window in windows:
+            variants.append((f"distributed-w{window}", ["--actors", "1", "--window", str(window)]))
+    else:
+        variants.append(("distributed", ["--actors", "1"]))
+    whole: dict[str, list[float]] = {"sb3": []} | {name: [] for name, _ in variants}
     own: dict[str, list[float]] = {name: [] for name in whole}
     cpu: dict[str, list[float]] = {name: [] for name in whole}
     updates: dict[str, int] = {}
@@ -141,7 +155,7 @@ def main() -> None:
         result = json.loads(log.read_text().strip().splitlines()[-1])
         own["sb3"].append(result["wall_seconds"])
         updates["sb3"] = result["updates"]
-        for name, extra in (("inline", ["--inline"]), ("distributed", ["--actors", "1"])):
+        for name, extra in variants:
             run_dir = out / f"{name}-{r}"
             command = [*early_cmd, *extra, "--run-dir", str(run_dir)]
             wall, seconds = run(command, env, out / f"{name}-{r}.log")
@@ -162,14 +176,15 @@ def main() -> None:
             f"({updates[name] / med_own[name]:.0f} updates/s)"
         )
     print(f"runs in {out}")
+    others = ["sb3"] + [name for name, _ in variants if name != "inline"]
+
+    def ratios(of: dict[str, float]) -> str:
+        return " and ".join(f"{of[name] / of['inline']:.2f}x" for name in others)
+
     print(
-        f"sb3/inline {med['sb3'] / med['inline']:.2f}x, "
-        f"distributed/inline {med['distributed'] / med['inline']:.2f}x "
-        f"(whole commands, {args.steps} steps; by the runs' clocks "
-        f"{med_own['sb3'] / med_own['inline']:.2f}x and "
-        f"{med_own['distributed'] / med_own['inline']:.2f}x; CPU seconds "
-        f"{med_cpu['sb3'] / med_cpu['inline']:.2f}x and "
-        f"{med_cpu['distributed'] / med_cpu['inline']:.2f}x)"
+        ", ".join(f"{name}/inline {med[name] / med['inline']:.2f}x" for name in others)
+        + f" (whole commands, {args.steps} steps; by the runs' clocks {ratios(med_own)}; "
+        f"CPU seconds {ratios(med_cpu)})"
     )
 
 

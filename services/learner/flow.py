@@ -49,12 +49,13 @@ from dataclasses import dataclass
 # with the learner as inline, converged at a median of 19 000 on the same seeds; once
 # the learner sent a finished batch's credit before its idle wait, a lockstep round
 # trip costs about 11 ms beside a 7-10 ms update (docs/results.md, issue 3). Two
-# steps: the actor takes its next step while the learner trains on the last one, so
-# the round trip hides behind the update (lockstep ran at 0.53x inline's steps/s,
-# two steps at 0.81x before weights got cheaper) and the policy acting is one
-# update older than inline's (docs/performance.md, issue 4).
+# steps let the actor take its next step while the learner trains on the last one
+# (0.75-0.81x inline's steps/s against lockstep's 0.53-0.55x, one actor), with a
+# policy one update older than inline's; over 1e5 steps two seeds of it converged
+# at 37 000 and not by 75 000, behind lockstep and inline (docs/results.md, issue 4),
+# so lockstep stays the default.
 DEFAULT_PUBLISH_EVERY = 1
-DEFAULT_WINDOW = 2
+DEFAULT_WINDOW = 1
 
 
 @dataclass
