@@ -1,0 +1,77 @@
+"""Weights on the wire: what the learner publishes loads into an actor's networks exactly,
+and networks that do not fit are refused before anything changes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from early.sac import SAC, SACConfig, build_networks
+from services.learner.weights import load_tensors, sac_tensors
+from services.messages import BadMessage, Weights, decode, encode
+
+OBS_HIGH = np.full(4, 20.0)
+
+
+def trained_sac() -> SAC:
+    """A SAC whose weights differ from a fresh one's: a few updates on random data."""
+    torch.manual_seed(3)
+    sac = SAC(4, 2, OBS_HIGH, SACConfig(batch_size=8))
+    with torch.no_grad():
+        for parameter in [*sac.actor.parameters(), *sac.critic.parameters()]:
+            parameter.add_(torch.randn_like(parameter))
+    return sac
+
+
+def state(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.clone() for k, v in module.state_dict().items()}
+
+
+def test_published_weights_load_into_an_actor_exactly() -> None:
+    sac = trained_sac()
+    payload = encode(Weights(policy_version=4, tensors=sac_tensors(sac)))
+    received = decode(payload, Weights)
+    actor, critic = build_networks(4, 2, OBS_HIGH, SACConfig(batch_size=8))
+    before = state(actor)
+    load_tensors(actor, critic, received.tensors)
+    for mine, theirs in ((actor, sac.actor), (critic, sac.critic)):
+        for (name, got), want in zip(
+            mine.state_dict().items(), theirs.state_dict().values(), strict=True
+        ):
+            assert torch.equal(got, want), name
+    assert any(not torch.equal(before[k], v) for k, v in actor.state_dict().items())
+    # The actor's tensors are its own, not views of the message's arrays.
+    next(iter(received.tensors.values()))[...] = 0.0
+    assert torch.equal(
+        next(iter(actor.state_dict().values())), next(iter(sac.actor.state_dict().values()))
+    )
+
+
+def test_weights_of_other_networks_are_refused_and_change_nothing() -> None:
+    sac = trained_sac()
+    tensors = sac_tensors(sac)
+    actor, critic = build_networks(4, 2, OBS_HIGH, SACConfig(hidden=64))
+    before_actor, before_critic = state(actor), state(critic)
+    with pytest.raises(RuntimeError, match="do not fit"):
+        load_tensors(actor, critic, tensors)
+    with pytest.raises(KeyError, match="unexpected weights tensor"):
+        load_tensors(actor, critic, {**tensors, "optimiser.lr": np.zeros(1, np.float32)})
+    for module, before in ((actor, before_actor), (critic, before_critic)):
+        for name, value in module.state_dict().items():
+            assert torch.equal(value, before[name]), name
+
+
+def test_sending_still_refuses_what_a_receiver_would_and_leaves_the_message_alone() -> None:
+    tensors = sac_tensors(trained_sac())
+    kept = {k: v.copy() for k, v in tensors.items()}
+    first = encode(Weights(policy_version=1, tensors=tensors, sent_at=5.0))
+    assert encode(Weights(policy_version=1, tensors=tensors, sent_at=5.0)) == first
+    for name, value in tensors.items():
+        np.testing.assert_array_equal(value, kept[name])
+    broken = {k: v.copy() for k, v in tensors.items()}
+    next(iter(broken.values())).flat[0] = np.nan
+    with pytest.raises(BadMessage, match="not_finite"):
+        encode(Weights(policy_version=2, tensors=broken))
+    received = decode(first, Weights)
+    assert all(a.flags.writeable for a in received.tensors.values())
