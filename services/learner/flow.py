@@ -51,9 +51,10 @@ from dataclasses import dataclass
 # trip costs about 11 ms beside a 7-10 ms update (docs/results.md, issue 3). Two
 # steps let the actor take its next step while the learner trains on the last one
 # (0.75-0.81x inline's steps/s against lockstep's 0.53-0.55x, one actor), with a
-# policy one update older than inline's; over 1e5 steps two seeds of it converged
-# at 37 000 and not by 75 000, behind lockstep and inline (docs/results.md, issue 4),
-# so lockstep stays the default.
+# policy one update older than inline's. Over 1e5 steps it took 1.07x inline's wall
+# time (lockstep 1.73x), but three seeds of it converged at 37 000, 70 000 and not
+# by 75 000, behind lockstep and inline (docs/results.md, issue 4), so lockstep
+# stays the default.
 DEFAULT_PUBLISH_EVERY = 1
 DEFAULT_WINDOW = 1
 
