@@ -15,7 +15,7 @@ OBS_HIGH = np.full(4, 20.0)
 
 
 def trained_sac() -> SAC:
-    """A SAC whose weights differ from a fresh one's: a few updates on random data."""
+    """A SAC whose weights differ from a fresh one's: random noise added to each."""
     torch.manual_seed(3)
     sac = SAC(4, 2, OBS_HIGH, SACConfig(batch_size=8))
     with torch.no_grad():

@@ -35,27 +35,29 @@ def sac_tensors(sac: SAC) -> dict[str, np.ndarray]:
 def load_tensors(actor: nn.Module, critic: nn.Module, tensors: dict[str, np.ndarray]) -> None:
     """Load :func:`sac_tensors` into an actor's copies; ``KeyError``/``RuntimeError`` on a
     mismatch (a learner with other network sizes), before anything is changed."""
-    for key in tensors:
+    received: dict[str, dict[str, np.ndarray]] = {part: {} for part in PARTS}
+    for key, value in tensors.items():
         part, _, name = key.partition(".")
-        if part not in PARTS or not name:
+        if part not in received or not name:
             raise KeyError(f"unexpected weights tensor {key!r}")
+        received[part][name] = value
     # The live tensors themselves (keep_vars), copied into in place: an actor loads
     # weights after every update, and load_state_dict's per-module walk cost more
     # than the copies.
     live = {
-        f"{part}.{name}": value
-        for part, module in (("actor", actor), ("critic", critic))
-        for name, value in module.state_dict(keep_vars=True).items()
+        part: module.state_dict(keep_vars=True)
+        for part, module in zip(PARTS, (actor, critic), strict=True)
     }
-    # strict: a missing or extra tensor is an error, not a half-loaded network
     for part in PARTS:
-        expected = {k: tuple(v.shape) for k, v in live.items() if k.startswith(f"{part}.")}
-        got = {k: v.shape for k, v in tensors.items() if k.startswith(f"{part}.")}
+        # strict: a missing or extra tensor is an error, not a half-loaded network
+        expected = {k: tuple(v.shape) for k, v in live[part].items()}
+        got = {k: v.shape for k, v in received[part].items()}
         if expected != got:
             raise RuntimeError(f"{part} weights do not fit: expected {expected}, got {got}")
     with torch.no_grad():
-        for key, value in live.items():
-            value.copy_(torch.from_numpy(_writable(tensors[key])))
+        for part in PARTS:
+            for name, value in live[part].items():
+                value.copy_(torch.from_numpy(_writable(received[part][name])))
 
 
 def _writable(array: np.ndarray) -> np.ndarray:
