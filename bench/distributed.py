@@ -10,6 +10,7 @@ to its demo being stored by the learner::
 
     python bench/distributed.py --steps 4000 --actors 1,2,4
     python bench/distributed.py --steps 3000 --windows 1,16   # also actors 16 steps ahead
+    python bench/distributed.py --steps 3000 --actors 1 --train-ahead 0,1   # learner ahead
 """
 
 from __future__ import annotations
@@ -80,18 +81,27 @@ def main() -> None:
         default="",
         help="flow-control windows to run each actor count at (default: the learner's)",
     )
+    parser.add_argument(
+        "--train-ahead",
+        default="",
+        help="learner --train-ahead values to run each window at (default: the learner's)",
+    )
     parser.add_argument("--out", type=Path, default=Path("bench/out/distributed"))
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     results: dict[str, dict] = {}
     windows = [w for w in args.windows.split(",") if w] or [None]
+    aheads = [a for a in args.train_ahead.split(",") if a] or [None]
     configs = [("inline", ["--inline"])]
     for window in windows:
-        for k in args.actors.split(","):
-            if window is None:
-                configs.append((f"{k} actor(s)", ["--actors", k]))
-            else:
-                configs.append((f"{k} actor(s) w{window}", ["--actors", k, "--window", window]))
+        for ahead in aheads:
+            for k in args.actors.split(","):
+                name, extra = f"{k} actor(s)", ["--actors", k]
+                if window is not None:
+                    name, extra = f"{name} w{window}", [*extra, "--window", window]
+                if ahead is not None:
+                    name, extra = f"{name} a{ahead}", [*extra, "--train-ahead", ahead]
+                configs.append((name, extra))
     for name, extra in configs:
         run_dir = args.out / name.replace(" ", "-").replace("(", "").replace(")", "")
         if run_dir.exists():

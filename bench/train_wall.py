@@ -20,6 +20,7 @@ do the same number of updates::
     python bench/train_wall.py                  # 1e5 steps each (hours on 2 cores)
     python bench/train_wall.py --steps 5000 --threads 1
     python bench/train_wall.py --threads 1 --windows 1,2   # the actor in lockstep, and 2 ahead
+    python bench/train_wall.py --threads 1 --train-ahead 0,1 --no-sb3   # the learner ahead
 
 The last line is ``sb3/inline R.RRx, distributed/inline R.RRx ...``.
 """
@@ -113,6 +114,17 @@ def main() -> None:
         "the learner's default)",
     )
     parser.add_argument(
+        "--train-ahead",
+        default="",
+        help="distributed runs at these learner --train-ahead values, e.g. 0,1 (each window)",
+    )
+    parser.add_argument(
+        "--no-sb3",
+        action="store_true",
+        help="leave out the SB3 loop (20 minutes at 1e5 steps) when only distributed/inline "
+        "is wanted",
+    )
+    parser.add_argument(
         "--threads", type=int, default=0, help="EARLY_TORCH_THREADS for all (0: each its default)"
     )
     parser.add_argument("--out", type=Path, default=None, help="where the runs go (default: tmp)")
@@ -136,25 +148,31 @@ def main() -> None:
     sb3_cmd += ["--seed", str(args.seed), "--eval-every", str(args.eval_every)]
     sb3_cmd += ["--eval-episodes", str(args.eval_episodes)]
 
-    windows = [int(w) for w in args.windows.split(",") if w.strip()]
+    windows = [w.strip() for w in args.windows.split(",") if w.strip()] or [None]
+    aheads = [a.strip() for a in args.train_ahead.split(",") if a.strip()] or [None]
     variants = [("inline", ["--inline"])]
-    if windows:
-        for window in windows:
-            variants.append((f"distributed-w{window}", ["--actors", "1", "--window", str(window)]))
-    else:
-        variants.append(("distributed", ["--actors", "1"]))
-    whole: dict[str, list[float]] = {"sb3": []} | {name: [] for name, _ in variants}
+    for window in windows:
+        for ahead in aheads:
+            name, extra = "distributed", ["--actors", "1"]
+            if window is not None:
+                name, extra = f"{name}-w{window}", [*extra, "--window", window]
+            if ahead is not None:
+                name, extra = f"{name}-a{ahead}", [*extra, "--train-ahead", ahead]
+            variants.append((name, extra))
+    yardsticks = [] if args.no_sb3 else ["sb3"]
+    whole: dict[str, list[float]] = {y: [] for y in yardsticks} | {n: [] for n, _ in variants}
     own: dict[str, list[float]] = {name: [] for name in whole}
     cpu: dict[str, list[float]] = {name: [] for name in whole}
     updates: dict[str, int] = {}
     for r in range(args.repeats):
-        log = out / f"sb3-{r}.log"
-        wall, seconds = run(sb3_cmd, env, log)
-        whole["sb3"].append(wall)
-        cpu["sb3"].append(seconds)
-        result = json.loads(log.read_text().strip().splitlines()[-1])
-        own["sb3"].append(result["wall_seconds"])
-        updates["sb3"] = result["updates"]
+        if yardsticks:
+            log = out / f"sb3-{r}.log"
+            wall, seconds = run(sb3_cmd, env, log)
+            whole["sb3"].append(wall)
+            cpu["sb3"].append(seconds)
+            result = json.loads(log.read_text().strip().splitlines()[-1])
+            own["sb3"].append(result["wall_seconds"])
+            updates["sb3"] = result["updates"]
         for name, extra in variants:
             run_dir = out / f"{name}-{r}"
             command = [*early_cmd, *extra, "--run-dir", str(run_dir)]
@@ -176,7 +194,7 @@ def main() -> None:
             f"({updates[name] / med_own[name]:.0f} updates/s)"
         )
     print(f"runs in {out}")
-    others = ["sb3"] + [name for name, _ in variants if name != "inline"]
+    others = yardsticks + [name for name, _ in variants if name != "inline"]
 
     def ratios(of: dict[str, float]) -> str:
         return " and ".join(f"{of[name] / of['inline']:.2f}x" for name in others)

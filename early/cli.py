@@ -189,6 +189,14 @@ def train(
         int | None,
         typer.Option(help="Learner updates between weights messages (distributed; default 1)."),
     ] = None,
+    train_ahead: Annotated[
+        int | None,
+        typer.Option(
+            help="Updates the learner may run for steps an actor was granted and has not "
+            "sent yet, so it trains while the actor steps (distributed; default: the "
+            "learner's)."
+        ),
+    ] = None,
 ) -> None:
     """Train an agent and write its run directory."""
     from early.envs import TaskError, load_task
@@ -259,6 +267,12 @@ def train(
             if not distributed:
                 _fail(f"{flag} is an option of the distributed services (no --inline)")
             learner_args += [flag, str(value)]
+    if train_ahead is not None:
+        if train_ahead < 0:
+            _fail(f"--train-ahead must be 0 or more, got {train_ahead}")
+        if not distributed:
+            _fail("--train-ahead is an option of the distributed services (no --inline)")
+        learner_args += ["--train-ahead", str(train_ahead)]
     with TrainProgress() as progress:
         if distributed:
             options = {

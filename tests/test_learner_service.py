@@ -21,6 +21,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -47,7 +48,7 @@ from services.bus import (
 )
 from services.learner.flow import FlowControl
 from services.learner.service import IDLE_WAIT
-from services.messages import Credit, Demo, LearnerStatus, TransitionBatch, encode
+from services.messages import Credit, Demo, LearnerStatus, TransitionBatch, Weights, encode
 from support import Inbox, metric, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -398,6 +399,56 @@ def one_step_batch(actor_id: str, step: int, rng: np.random.Generator) -> Transi
     )
 
 
+@dataclass
+class PlayedActor:
+    """A learner in lockstep with an actor the test plays, one env step per batch."""
+
+    net: LoopbackHub
+    credits: Inbox
+    weights: Inbox
+    rng: np.random.Generator
+    batches: Any
+    actor_id: str = "played"
+
+    def step(self, step: int) -> None:
+        """Send the ``step``-th env step and wait for the credit of the next one."""
+        self.batches.put(encode(one_step_batch(self.actor_id, step, self.rng)))
+        self.credits.wait_for(lambda c: c.grant > step, 30.0)
+
+    def version(self) -> int:
+        """The newest weights version the learner has published (one per update)."""
+        return max(w.policy_version for w in self.weights.snapshot())
+
+
+@contextmanager
+def played_actor(tmp_path: Path, run: str, *learner_args: str) -> Iterator[PlayedActor]:
+    """A learner at ``--window 1`` (and ``learner_args``) that has granted the first step."""
+    config = TrainConfig(
+        task="nav-1", method="sac", steps=100_000, eval_every=100_000, eval_episodes=20
+    )
+    with loopback_hub(tmp_path, run) as net:
+        played = PlayedActor(
+            net,
+            credits=net.inbox(net.keys.credit("played"), Credit),
+            weights=net.inbox(net.keys.weights, Weights),
+            rng=np.random.default_rng(0),
+            batches=publisher(net.hub, net.keys.transitions, reliable=False),  # as actors send
+        )
+        statuses = net.inbox(net.keys.status, LearnerStatus)
+        args = [*net.service_args(config), "--metrics-port", str(free_port())]
+        args += ["--run-dir", str(tmp_path / "run"), "--window", "1", *learner_args]
+        token = declare_alive(net.hub, net.keys, "actor", played.actor_id)
+        log = tmp_path / "l.log"
+        learner = spawn("services.learner", args, log, tmp_path)
+        try:
+            assert statuses.wait(1, RUN_TIMEOUT), log.read_text()[-3000:]
+            played.credits.wait_for(lambda c: c.grant >= 1, RUN_TIMEOUT)
+            yield played
+        finally:
+            del token
+            stop(learner)
+
+
 def test_a_one_step_window_gets_its_credit_without_the_idle_wait(tmp_path: Path):
     """At ``--window 1`` an actor waits for the learner after every step, so the credit a
     finished batch earns must go out at once, not after the learner's idle wait.
@@ -405,32 +456,36 @@ def test_a_one_step_window_gets_its_credit_without_the_idle_wait(tmp_path: Path)
     The test plays the actor: one step per batch, then it waits for the next grant.
     Once the buffer holds a batch, each round trip includes one SAC update.
     """
-    actor_id = "played"
-    config = TrainConfig(
-        task="nav-1", method="sac", steps=100_000, eval_every=100_000, eval_episodes=20
-    )
-    rng = np.random.default_rng(0)
     round_trips: list[float] = []
-    with loopback_hub(tmp_path, "lockstep-test") as net:
-        credits = net.inbox(net.keys.credit(actor_id), Credit)
-        statuses = net.inbox(net.keys.status, LearnerStatus)
-        args = [*net.service_args(config), "--metrics-port", str(free_port())]
-        args += ["--run-dir", str(tmp_path / "run"), "--window", "1"]
-        batches = publisher(net.hub, net.keys.transitions, reliable=False)  # as actors send
-        token = declare_alive(net.hub, net.keys, "actor", actor_id)
-        learner = spawn("services.learner", args, tmp_path / "l.log", tmp_path)
-        try:
-            assert statuses.wait(1, RUN_TIMEOUT), (tmp_path / "l.log").read_text()[-3000:]
-            credits.wait_for(lambda c: c.grant >= 1, RUN_TIMEOUT)
-            for step in range(1, BATCH + 100):
-                sent = time.perf_counter()
-                batches.put(encode(one_step_batch(actor_id, step, rng)))
-                credits.wait_for(lambda c, s=step: c.grant > s, 30.0)
-                round_trips.append(time.perf_counter() - sent)
-        finally:
-            del token
-            stop(learner)
+    with played_actor(tmp_path, "lockstep-test") as actor:
+        for step in range(1, BATCH + 100):
+            sent = time.perf_counter()
+            actor.step(step)
+            round_trips.append(time.perf_counter() - sent)
     updating = sorted(round_trips[BATCH:])  # the steps that each brought an update
     median = updating[len(updating) // 2]
     print(f"median round trip with an update: {median * 1000:.1f} ms")
     assert median < IDLE_WAIT, f"median round trip {median * 1000:.0f} ms"
+
+
+@pytest.mark.parametrize("ahead", [0, 1])
+def test_the_learner_trains_ahead_only_on_steps_it_granted(tmp_path: Path, ahead: int):
+    """``--train-ahead 1``: once a step is granted, its update runs before the step
+    arrives; one update, never more (the actor holds one step of credit). At 0 the
+    learner waits for the step. Weights go out after every update, so their version
+    counts the updates: inline's after ``s`` steps are ``s - BATCH + 1``.
+    """
+
+    def inline_updates(steps: int) -> int:
+        return max(0, steps - BATCH + 1)
+
+    with played_actor(tmp_path, f"ahead-{ahead}-test", "--train-ahead", str(ahead)) as actor:
+        for step in range(1, BATCH + 8):
+            actor.step(step)  # now granted step + 1
+            # Before the buffer holds a batch, no update can run, ahead or not.
+            expected = inline_updates(step + ahead) if step >= BATCH else 0
+            if step < BATCH - 3:
+                continue
+            actor.weights.wait_for(lambda w, e=expected: w.policy_version >= e, 30.0)
+            time.sleep(0.3)  # time for an update it should not run
+            assert actor.version() == expected, f"after step {step}"

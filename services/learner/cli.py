@@ -16,7 +16,7 @@ from typing import Annotated
 
 import typer
 
-from services.learner.flow import DEFAULT_PUBLISH_EVERY, DEFAULT_WINDOW
+from services.learner.flow import DEFAULT_PUBLISH_EVERY, DEFAULT_TRAIN_AHEAD, DEFAULT_WINDOW
 from services.options import (
     ConfigOption,
     ConnectOption,
@@ -46,6 +46,13 @@ def learner_command(
             "how stale the data an update sees can be."
         ),
     ] = DEFAULT_WINDOW,
+    train_ahead: Annotated[
+        int,
+        typer.Option(
+            help="Updates the learner may run for env steps an actor was granted and has "
+            "not yet sent (0: none, each update waits for its step)."
+        ),
+    ] = DEFAULT_TRAIN_AHEAD,
     task_load_wait: Annotated[
         float,
         typer.Option(
@@ -61,7 +68,7 @@ def learner_command(
     check_names(run=run)
     train_config = read_train_config(config)
     try:
-        check_learner_options(utd, publish_every, window)
+        check_learner_options(utd, publish_every, window, train_ahead)
     except ValueError as err:
         raise typer.BadParameter(str(err)) from None
     setup_logging()
@@ -74,6 +81,7 @@ def learner_command(
         publish_every=publish_every,
         window=window,
         task_load_wait=task_load_wait,
+        train_ahead=train_ahead,
     )
 
 

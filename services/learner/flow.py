@@ -57,6 +57,9 @@ from dataclasses import dataclass
 # stays the default.
 DEFAULT_PUBLISH_EVERY = 1
 DEFAULT_WINDOW = 1
+# Updates the learner may run for steps an actor has been granted and not yet sent:
+# the update a step is owed runs while the actor takes it, on the buffer without it.
+DEFAULT_TRAIN_AHEAD = 0
 
 
 @dataclass

@@ -15,9 +15,12 @@ long evaluation, and queues it for the main loop to learn from.
 The main loop, in the order the inline loop does things: take the next episode,
 train until the updates owed for it are done, then evaluate if an ``eval_every``
 mark was passed; stop once ``config.steps`` env steps have arrived and been
-trained on. Between chunks of updates it serves the bus: credit (see
-:mod:`services.learner.flow`), weights every ``publish_every`` updates and
-status a few times a second.
+trained on. With ``train_ahead`` the learner does not sit idle while an actor
+takes the step it was just granted: it runs that step's update before the step
+arrives, on the buffer without it, so the actor's next action still comes from
+weights that count every update inline would have done. Between chunks of
+updates it serves the bus: credit (see :mod:`services.learner.flow`), weights
+every ``publish_every`` updates and status a few times a second.
 
 People. A demo from a teaching station carries the person's time in its meta, which
 :meth:`Learner.store_demo` also writes to ``human_demos.csv``; the station's NASA-TLX
@@ -35,6 +38,7 @@ import queue
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -48,7 +52,12 @@ from early.train import UPFRONT_METHODS, TrainConfig
 from early.trajectory import Trajectory
 from services.actor.episodes import batch_trajectory
 from services.bus import TEACHER, check_chunk, publisher, subscribe, watch_alive
-from services.learner.flow import DEFAULT_PUBLISH_EVERY, DEFAULT_WINDOW, FlowControl
+from services.learner.flow import (
+    DEFAULT_PUBLISH_EVERY,
+    DEFAULT_TRAIN_AHEAD,
+    DEFAULT_WINDOW,
+    FlowControl,
+)
 from services.learner.weights import sac_tensors
 from services.messages import (
     TLX_SCALES,
@@ -129,6 +138,7 @@ class LearnerService:
         publish_every: int,
         window: int,
         task_load_wait: float = 0.0,
+        train_ahead: int = 0,
     ):
         self.runtime = runtime
         self.task_load_wait = task_load_wait
@@ -138,6 +148,7 @@ class LearnerService:
         self.config = learner.config
         self.utd = utd
         self.publish_every = publish_every
+        self.train_ahead = train_ahead
         self.metrics = LearnerMetrics(runtime.registry)
         self.metrics.demos.inc(learner.demos_used)  # reloaded from the demo store
         self.flow = FlowControl(self.config.steps, window)
@@ -276,6 +287,8 @@ class LearnerService:
                 break
             if self.arrived:
                 self.learn_from(self.arrived.popleft())
+            elif self.owed_ahead() > 0:
+                self.train(TRAIN_SLICE, self.owed_ahead)
             else:
                 self.handle_events(wait=IDLE_WAIT)
         return self.finish(status)
@@ -364,11 +377,28 @@ class LearnerService:
         done = self.learner.sac.updates + self.skipped
         return self.target_updates(self.learner.env_steps) - done
 
-    def train(self, seconds: float) -> None:
-        """Updates owed, for at most ``seconds``; publish weights on every ``publish_every``."""
+    def owed_ahead(self) -> int:
+        """Updates the learner may run before their steps arrive (``train_ahead``).
+
+        Only for steps an actor has been granted and not yet sent, so every update
+        ahead is one the run will owe; and only once the buffer holds a batch, so none
+        is skipped that inline would have done.
+        """
+        if self.train_ahead == 0 or self.arrived or self.current is not None:
+            return 0
+        if not self.learner.replay.ready(self.config.sac.batch_size):
+            return 0
+        ahead = min(self.train_ahead, self.flow.outstanding)
+        steps = min(self.learner.env_steps + ahead, self.config.steps)
+        return self.target_updates(steps) - self.learner.sac.updates - self.skipped
+
+    def train(self, seconds: float, owed: Callable[[], int] | None = None) -> None:
+        """Updates ``owed`` (default: for the steps received), for at most ``seconds``;
+        publish weights on every ``publish_every``."""
+        owed = owed or self.owed
         deadline = time.perf_counter() + seconds
         before = self.learner.sac.updates
-        while self.owed() > 0:
+        while owed() > 0:
             if self.learner.update() is None:
                 self.skipped += 1  # a buffer smaller than a batch: owed, but impossible
             if self.learner.sac.updates - self.published_at_update >= self.publish_every:
@@ -388,7 +418,7 @@ class LearnerService:
     def serve_bus(self) -> None:
         now = time.monotonic()
         queued = sum(len(a.batch.rewards) for a in self.arrived)
-        self.metrics.backlog.set(self.owed() + math.floor(self.utd * queued))
+        self.metrics.backlog.set(max(0, self.owed()) + math.floor(self.utd * queued))
         current = len(self.current.batch.rewards) if self.current is not None else 0
         self.metrics.consumed.set(self.learner.env_steps - current)
         self.metrics.agent_size.set(len(self.learner.replay.agent))
@@ -493,7 +523,9 @@ class LearnerService:
         return summary
 
 
-def check_learner_options(utd: float, publish_every: int, window: int) -> None:
+def check_learner_options(
+    utd: float, publish_every: int, window: int, train_ahead: int = 0
+) -> None:
     """``ValueError`` unless the learner's options can work."""
     if utd <= 0:
         raise ValueError(f"utd must be positive, got {utd}")
@@ -501,6 +533,8 @@ def check_learner_options(utd: float, publish_every: int, window: int) -> None:
         raise ValueError(f"publish_every must be at least 1, got {publish_every}")
     if window < 1:
         raise ValueError(f"window must be at least one env step, got {window}")
+    if train_ahead < 0:
+        raise ValueError(f"train_ahead must be 0 or more updates, got {train_ahead}")
 
 
 def run_learner(
@@ -512,22 +546,28 @@ def run_learner(
     publish_every: int = DEFAULT_PUBLISH_EVERY,
     window: int = DEFAULT_WINDOW,
     task_load_wait: float = 0.0,
+    train_ahead: int = DEFAULT_TRAIN_AHEAD,
 ) -> dict[str, Any]:
     """Serve one run's learner until ``config.steps`` env steps are learned from; the summary.
 
     ``utd`` is updates per env step; ``publish_every`` is updates between weights;
-    ``window`` is how many env steps an actor may run ahead of what was trained on.
+    ``window`` is how many env steps an actor may run ahead of what was trained on;
+    ``train_ahead`` is how many updates the learner may run for steps granted and
+    not yet arrived.
     """
-    check_learner_options(utd, publish_every, window)
+    check_learner_options(utd, publish_every, window, train_ahead)
     with ServiceRuntime(options, role="learner", ident="0") as runtime:
         learner = Learner(config, RunDirectory(run_dir), mode="distributed")
-        service = LearnerService(runtime, learner, utd, publish_every, window, task_load_wait)
+        service = LearnerService(
+            runtime, learner, utd, publish_every, window, task_load_wait, train_ahead
+        )
         log.info(
-            "learner of run %s: %d steps, utd %g, window %d, metrics at %s",
+            "learner of run %s: %d steps, utd %g, window %d, train ahead %d, metrics at %s",
             options.run,
             config.steps,
             utd,
             window,
+            train_ahead,
             runtime.metrics_url,
         )
         return service.run()
