@@ -344,6 +344,10 @@ class Credit(Message):
     actor_id: str
     grant: int
     env_step: int  # the learner's count of env steps received, for the actor's metrics
+    # The actor's own count at its last batch the learner has trained on (-1: not said).
+    # An actor scores a finished episode once this reaches the episode's end, with the
+    # critics the learner sent before this credit: those that trained on all of it.
+    consumed: int = -1
     sent_at: float = field(default_factory=now)
     version: int = SCHEMA_VERSION
 

@@ -36,6 +36,7 @@ from services.actor.episodes import (
     join_batches,
     uncertainty_seed,
 )
+from services.actor.service import SCORE_WAIT
 from services.bus import (
     BusConfig,
     Keys,
@@ -251,3 +252,56 @@ def test_the_actor_stays_within_credit_and_reports_what_it_did(
         )
     )
     assert process.wait(timeout=30) == 0, log.read_text()[-3000:]
+
+
+def test_a_finished_episode_is_scored_with_the_critics_that_trained_on_it(
+    setup: tuple[PlayedLearner, subprocess.Popen, Path],
+):
+    """A learner that says what it trained on (``Credit.consumed``) sends the critics for a
+    finished episode once it has trained on the episode's last batch, before the credit
+    that says so. The actor waits for that credit to score the episode, with those
+    critics; one that never comes is scored after ``SCORE_WAIT`` with what it has."""
+    played, _, log = setup
+    acting, trained = fresh_sac(1), fresh_sac(2)
+    full = Weights(policy_version=3, tensors=sac_tensors(acting))
+    critics = Weights(policy_version=3, tensors=sac_tensors(trained, ("critic",)))
+
+    def started() -> bool:
+        played.weights_out.send(full)
+        played.credit_out.send(Credit(actor_id=ACTOR, grant=500, env_step=0, consumed=0))
+        try:
+            return metric(played.actor_port, "early_actor_policy_version") == 3
+        except OSError:  # its metrics server is not up yet
+            return False
+
+    try:
+        wait_for("the actor to take weights v3", started, START_TIMEOUT, every=0.3)
+    except AssertionError:
+        pytest.fail(f"the actor did not start; its log:\n{log.read_text()[-3000:]}")
+    first_end = played.batches.wait_for(lambda b: b.episode_end, 30.0)
+    time.sleep(0.5)
+    assert not played.summaries.snapshot(), "scored before the learner trained on it"
+
+    played.weights_out.send(critics)
+    ends = first_end.env_steps
+    played.credit_out.send(Credit(actor_id=ACTOR, grant=500, env_step=ends, consumed=ends))
+    summary = played.summaries.wait_for(lambda s: s.episode == 0, 10.0)
+    batches = list({b.seq: b for b in played.batches.snapshot()}.values())
+    trajectory = join_batches(sorted(batches, key=lambda b: b.seq))[0]
+    assert summary.env_steps == ends and summary.policy_version == 3
+
+    def uncertainty(critic_source: SAC) -> float:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(uncertainty_seed(SEED, 0))
+            return trajectory_uncertainty(
+                trajectory, critic_source.critic, acting.actor, acting.config.gamma
+            )
+
+    assert summary.uncertainty == pytest.approx(uncertainty(trained), rel=1e-5, abs=1e-6)
+    assert summary.uncertainty != pytest.approx(uncertainty(acting), rel=1e-3)
+
+    # The next episodes end too (credit to 500 steps), and are never said to be trained on.
+    played.batches.wait_for(lambda b: b.episode_end and b.env_steps > ends, 30.0)
+    assert played.summaries.wait_for(lambda s: s.episode == 1, SCORE_WAIT + 10.0)
+    stale = "early_actor_episodes_scored_without_fresh_critics_total"
+    assert metric(played.actor_port, stale) >= 1

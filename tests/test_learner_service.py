@@ -48,6 +48,7 @@ from services.bus import (
 )
 from services.learner.flow import FlowControl
 from services.learner.service import IDLE_WAIT
+from services.learner.weights import tensor_parts
 from services.messages import Credit, Demo, LearnerStatus, TransitionBatch, Weights, encode
 from support import Inbox, metric, wait_for
 
@@ -382,7 +383,9 @@ def test_the_run_directory_holds_every_file(cluster: Cluster):
 # --------------------------------------------------------------------------- lockstep
 
 
-def one_step_batch(actor_id: str, step: int, rng: np.random.Generator) -> TransitionBatch:
+def one_step_batch(
+    actor_id: str, step: int, rng: np.random.Generator, episode_end: bool = False
+) -> TransitionBatch:
     """The ``step``-th env step of a played actor: a random move that goes nowhere."""
     obs = rng.uniform(1, 19, (1, 4)).astype(np.float32)
     return TransitionBatch(
@@ -395,7 +398,7 @@ def one_step_batch(actor_id: str, step: int, rng: np.random.Generator) -> Transi
         next_obs=obs,
         terminated=np.zeros(1, np.float32),
         env_steps=step,
-        episode_end=False,
+        episode_end=episode_end,
     )
 
 
@@ -410,10 +413,10 @@ class PlayedActor:
     batches: Any
     actor_id: str = "played"
 
-    def step(self, step: int) -> None:
+    def step(self, step: int, episode_end: bool = False) -> Credit:
         """Send the ``step``-th env step and wait for the credit of the next one."""
-        self.batches.put(encode(one_step_batch(self.actor_id, step, self.rng)))
-        self.credits.wait_for(lambda c: c.grant > step, 30.0)
+        self.batches.put(encode(one_step_batch(self.actor_id, step, self.rng, episode_end)))
+        return self.credits.wait_for(lambda c: c.grant > step, 30.0)
 
     def version(self) -> int:
         """The newest weights version the learner has published (one per update)."""
@@ -489,3 +492,24 @@ def test_the_learner_trains_ahead_only_on_steps_it_granted(tmp_path: Path, ahead
             actor.weights.wait_for(lambda w, e=expected: w.policy_version >= e, 30.0)
             time.sleep(0.3)  # time for an update it should not run
             assert actor.version() == expected, f"after step {step}"
+
+
+def test_the_policy_goes_out_after_every_update_and_the_critics_at_episode_ends(
+    tmp_path: Path,
+):
+    """Every update's weights carry the policy alone; once the learner has trained on an
+    episode's last batch it sends the critics, and then the credit that says so."""
+    end = BATCH + 3
+    with played_actor(tmp_path, "critics-test") as actor:
+        for step in range(1, end):
+            actor.step(step)
+        assert actor.step(end, episode_end=True).consumed == end
+        critics = actor.weights.wait_for(
+            lambda w: w.policy_version > 0 and "critic" in tensor_parts(w.tensors), 10.0
+        )
+        sent = actor.weights.snapshot()
+    assert critics.policy_version == end - BATCH + 1  # the updates inline did by then
+    assert tensor_parts(critics.tensors) == {"critic"}
+    policies = [w for w in sent if w.policy_version > 0 and w is not critics]
+    assert [w.policy_version for w in policies] == list(range(1, end - BATCH + 2))
+    assert all(tensor_parts(w.tensors) == {"actor"} for w in policies)

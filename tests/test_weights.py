@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from early.sac import SAC, SACConfig, build_networks
-from services.learner.weights import load_tensors, sac_tensors
+from services.learner.weights import load_tensors, sac_tensors, tensor_parts
 from services.messages import BadMessage, Weights, decode, encode
 
 OBS_HIGH = np.full(4, 20.0)
@@ -75,3 +75,25 @@ def test_sending_still_refuses_what_a_receiver_would_and_leaves_the_message_alon
         encode(Weights(policy_version=2, tensors=broken))
     received = decode(first, Weights)
     assert all(a.flags.writeable for a in received.tensors.values())
+
+
+def test_a_message_of_one_part_loads_that_part_and_leaves_the_other() -> None:
+    sac = trained_sac()
+    policy_only = sac_tensors(sac, ("actor",))
+    assert tensor_parts(policy_only) == {"actor"}
+    assert tensor_parts(sac_tensors(sac)) == {"actor", "critic"}
+    actor, critic = build_networks(4, 2, OBS_HIGH, SACConfig(batch_size=8))
+    before_critic = state(critic)
+    load_tensors(actor, critic, policy_only)
+    for (name, got), want in zip(
+        actor.state_dict().items(), sac.actor.state_dict().values(), strict=True
+    ):
+        assert torch.equal(got, want), name
+    for name, value in critic.state_dict().items():
+        assert torch.equal(value, before_critic[name]), name
+    # A part that came must come whole; a message of nothing is refused.
+    partial = {k: v for k, v in policy_only.items() if not k.endswith(".bias")}
+    with pytest.raises(RuntimeError, match="actor weights do not fit"):
+        load_tensors(actor, critic, partial)
+    with pytest.raises(KeyError, match="no tensors"):
+        load_tensors(actor, critic, {})

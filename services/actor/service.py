@@ -8,8 +8,12 @@ uniformly random while the learner's env step is below ``config.random_steps``
 and from the stochastic policy after, never past its ``Credit.grant``. Its steps
 go out as :class:`TransitionBatch` es (best effort) of at most ``batch_steps``,
 and before it waits for credit it sends what it has, so the learner can train on
-them and grant more. Each finished episode is scored with the actor's copy of
-the critics and sent as an :class:`EpisodeSummary` (reliable). Batches and
+them and grant more. Each finished episode is scored for uncertainty and sent as
+an :class:`EpisodeSummary` (reliable), as inline, with the critics that trained on
+its last step: the learner sends the critics once it has trained on an episode's
+last batch, before the credit whose ``consumed`` says so, and the actor keeps
+stepping meanwhile (it scores the episode at the first step that credit has
+come, or after ``SCORE_WAIT`` seconds with the critics it has). Batches and
 summaries are tagged with the newest policy version that acted: newer weights
 are swapped in at any step, as inline. It stops on SIGTERM or when the learner
 says the run is done.
@@ -21,6 +25,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -38,7 +43,7 @@ from services.actor.episodes import (
     episode_uncertainty,
 )
 from services.bus import publisher, subscribe
-from services.learner.weights import load_tensors
+from services.learner.weights import load_tensors, tensor_parts
 from services.messages import Credit, LearnerStatus, TransitionBatch, Weights
 from services.service import ServiceOptions, ServiceRuntime
 
@@ -48,6 +53,9 @@ POLL = 0.1  # seconds between looks at the stop flag while waiting (signals do n
 # Seconds between resends of the last batch while waiting for credit: if it was lost,
 # nothing else would tell the learner the steps were taken (the learner drops copies).
 RESEND_EVERY = 1.0
+# Seconds a finished episode waits for the critics that trained on it before it is
+# scored with the critics the actor has (a learner that restarted, or a lost batch).
+SCORE_WAIT = 10.0
 
 
 class ActorMetrics:
@@ -72,6 +80,11 @@ class ActorMetrics:
         self.grant = Gauge(
             "early_actor_credit_grant", "Env steps granted so far", registry=registry
         )
+        self.scored_stale = Counter(
+            "early_actor_episodes_scored_without_fresh_critics",
+            f"Episodes scored after {SCORE_WAIT:g} s without the critics that trained on them",
+            registry=registry,
+        )
         self.policy_version.set(-1)
 
 
@@ -89,6 +102,25 @@ class PolicyCopy:
         action, _ = self.actor.sample(torch.as_tensor(obs, dtype=torch.float32)[None])
         return action[0].numpy()
 
+    def load(self, weights: Weights, part: str) -> None:
+        """``part`` (``actor`` or ``critic``) of ``weights`` into this copy; ``KeyError``/
+        ``RuntimeError`` if it does not fit, with nothing changed."""
+        prefix = f"{part}."
+        tensors = {k: v for k, v in weights.tensors.items() if k.startswith(prefix)}
+        load_tensors(self.actor, self.critic, tensors)
+
+
+@dataclass
+class FinishedEpisode:
+    """An episode whose last batch went out, waiting for the critics to score it with."""
+
+    rollout: Trajectory
+    episode: int
+    policy_version: int  # the newest version that acted in it
+    env_steps: int  # the actor's count at its last step
+    last_batch: int  # the seq of its last batch
+    ended_at: float  # time.monotonic() at its end
+
 
 class LearnerFeed:
     """What the learner sends this actor, handed from zenoh's threads to the roll-out loop."""
@@ -96,22 +128,32 @@ class LearnerFeed:
     def __init__(self, stopping: threading.Event):
         self.stopping = stopping
         self._cond = threading.Condition()
-        self.weights: Weights | None = None
+        self.weights: Weights | None = None  # the newest with the policy
+        self.critics: Weights | None = None  # the newest with the critics
         self.grant = 0
         self.learner_step = 0
+        self.consumed = -1  # -1: the learner does not say; then episodes are scored at once
         self.done = False
 
     def on_weights(self, msg: Weights) -> None:
+        parts = tensor_parts(msg.tensors)
         with self._cond:
-            if self.weights is None or msg.policy_version > self.weights.policy_version:
+            newest = self.weights is None or msg.policy_version > self.weights.policy_version
+            if "actor" in parts and newest:
                 self.weights = msg
                 self._cond.notify_all()
+            # Critics alone come at the version of the policy they go with, after it.
+            if "critic" in parts and (
+                self.critics is None or msg.policy_version >= self.critics.policy_version
+            ):
+                self.critics = msg
 
     def on_credit(self, msg: Credit) -> None:
         with self._cond:
             # Cumulative: a late or repeated credit never takes back what was granted.
             self.grant = max(self.grant, msg.grant)
             self.learner_step = max(self.learner_step, msg.env_step)
+            self.consumed = max(self.consumed, msg.consumed)
             self._cond.notify_all()
 
     def on_status(self, msg: LearnerStatus) -> None:
@@ -157,6 +199,8 @@ class RolloutWorker:
         self.rng = np.random.default_rng(seed)
         self.policy = PolicyCopy(self.env.observation_space.high, config)
         self.version = -1
+        self.critics: Weights | None = None  # the critics loaded into the policy copy
+        self.finished: list[FinishedEpisode] = []  # episodes not scored yet
         self.steps = 0
         self.episode = 0
         self.cutter = BatchCutter(actor_id, batch_steps)
@@ -178,22 +222,21 @@ class RolloutWorker:
         if not self.feed.wait_until(lambda: self.feed.weights is not None):
             return
         obs, _ = self.env.reset(seed=self.seed)
-        while True:
-            rollout = self.roll_out(obs)
-            if rollout is None:
-                return
-            self.send(rollout)
-            obs, _ = self.env.reset()
+        try:
+            while True:
+                rollout = self.roll_out(obs)
+                if rollout is None:
+                    return
+                self.finish_episode(rollout)
+                obs, _ = self.env.reset()
+        finally:
+            self.score_finished(wait=False)  # the run is over: score what is left as it is
 
     def swap_weights(self) -> None:
         weights = self.feed.weights
         if weights is None or weights.policy_version == self.version:
             return
-        try:
-            load_tensors(self.policy.actor, self.policy.critic, weights.tensors)
-        except (KeyError, RuntimeError) as err:
-            # Weights of other networks: refuse them, keep acting with the ones we have.
-            self.runtime.rejected.reject(weights.KIND, "bad_shape", str(err)[:200])
+        if not self._load(weights, "actor"):
             return
         self.version = weights.policy_version
         self.metrics.policy_version.set(self.version)
@@ -211,6 +254,7 @@ class RolloutWorker:
             # after every update: waiting for the episode's end made early episodes run
             # on a policy hundreds of updates old.
             self.swap_weights()
+            self.score_finished()
             action = self.act(obs)
             obs, reward, terminated, truncated, _ = self.env.step(action)
             self.cutter.record(action, reward, obs)
@@ -238,6 +282,7 @@ class RolloutWorker:
             if ready is not None:
                 self.metrics.grant.set(self.feed.grant)
                 return ready
+            self.score_finished()  # one that waited too long for its critics
             if self.last_batch is not None and time.monotonic() >= next_resend:
                 next_resend = time.monotonic() + RESEND_EVERY
                 self.batches_out.send(self.last_batch)
@@ -247,22 +292,74 @@ class RolloutWorker:
             return self.rng.uniform(-1.0, 1.0, size=2).astype(np.float32)
         return self.policy.act(obs)
 
-    def send(self, rollout: Trajectory) -> None:
-        """The finished episode's summary (its steps went out as batches)."""
-        policy = self.policy
-        u = episode_uncertainty(
-            rollout, policy.actor, policy.critic, self.config.sac, self.seed, self.episode
-        )
-        last_batch = self.cutter.seq - 1
-        self.summaries_out.send(
-            episode_summary(
-                self.actor_id, self.episode, self.version, rollout, u, self.steps, last_batch
+    def finish_episode(self, rollout: Trajectory) -> None:
+        """Queue the finished episode (its steps went out as batches) to be scored."""
+        self.finished.append(
+            FinishedEpisode(
+                rollout,
+                self.episode,
+                self.version,
+                self.steps,
+                self.cutter.seq - 1,
+                time.monotonic(),
             )
         )
+        self.episode += 1
         self.metrics.episodes.inc()
+        self.score_finished()
+
+    def score_finished(self, wait: bool = True) -> None:
+        """Score and send the finished episodes the learner has trained on (all of them if
+        it does not say what it trained on, those older than ``SCORE_WAIT``, or every
+        one without ``wait``), with the newest critics it sent."""
+        now = time.monotonic()
+        consumed = self.feed.consumed
+        while self.finished:
+            episode = self.finished[0]
+            trained = consumed < 0 or consumed >= episode.env_steps
+            if wait and not trained and now - episode.ended_at < SCORE_WAIT:
+                return
+            if not trained:
+                self.metrics.scored_stale.inc()
+            self.finished.pop(0)
+            self.send_summary(episode)
+
+    def send_summary(self, finished: FinishedEpisode) -> None:
+        critics = self.feed.critics
+        if critics is not None and critics is not self.critics and self._load(critics, "critic"):
+            self.critics = critics
+        policy = self.policy
+        u = episode_uncertainty(
+            finished.rollout,
+            policy.actor,
+            policy.critic,
+            self.config.sac,
+            self.seed,
+            finished.episode,
+        )
+        self.summaries_out.send(
+            episode_summary(
+                self.actor_id,
+                finished.episode,
+                finished.policy_version,
+                finished.rollout,
+                u,
+                finished.env_steps,
+                finished.last_batch,
+            )
+        )
         self.metrics.uncertainty.set(u)
         self.metrics.grant.set(self.feed.grant)
-        self.episode += 1
+
+    def _load(self, weights: Weights, part: str) -> bool:
+        """Load ``part`` of ``weights``; refuse weights of other networks (and say so)."""
+        try:
+            self.policy.load(weights, part)
+        except (KeyError, RuntimeError) as err:
+            # Weights of other networks: refuse them, keep the ones we have.
+            self.runtime.rejected.reject(weights.KIND, "bad_shape", str(err)[:200])
+            return False
+        return True
 
 
 def run_actor(options: ServiceOptions, config: TrainConfig, actor_id: str, seed: int) -> None:

@@ -58,7 +58,7 @@ from services.learner.flow import (
     DEFAULT_WINDOW,
     FlowControl,
 )
-from services.learner.weights import sac_tensors
+from services.learner.weights import PARTS, sac_tensors
 from services.messages import (
     TLX_SCALES,
     Credit,
@@ -159,7 +159,7 @@ class LearnerService:
         self.version = -1
         self.weights: Weights | None = None  # the last version published, for re-sends
         self.published_at_update = 0
-        self.sent_grants: dict[str, int] = {}
+        self.sent_grants: dict[str, tuple[int, int]] = {}  # (grant, consumed) last sent
         self._next_status = self._next_credit = self._next_weights_retry = 0.0
         self._demo_lock = threading.Lock()
         self._closed = False
@@ -361,8 +361,13 @@ class LearnerService:
         self.current = arrival
 
     def finish_batch(self) -> None:
+        """The current batch's updates are done: it counts as consumed, and if it ended an
+        episode its actor gets the critics to score that episode with (before the credit
+        that says so, which :meth:`serve_bus` sends next)."""
         if self.current is not None:
             self.flow.consumed(self.current.batch.actor_id, self.current.count)
+            if self.current.batch.episode_end:
+                self.publish_critics()
             self.current = None
 
     def target_updates(self, env_steps: int) -> int:
@@ -402,7 +407,7 @@ class LearnerService:
             if self.learner.update() is None:
                 self.skipped += 1  # a buffer smaller than a batch: owed, but impossible
             if self.learner.sac.updates - self.published_at_update >= self.publish_every:
-                self.publish_weights()
+                self.publish_weights(("actor",))  # the critics go out at episode ends
             if time.perf_counter() > deadline:
                 break
         self.metrics.updates.inc(self.learner.sac.updates - before)
@@ -442,10 +447,16 @@ class LearnerService:
         if resend:
             self._next_credit = now + CREDIT_EVERY
         for actor_id, grant in grants.items():
-            if resend or self.sent_grants.get(actor_id) != grant:
-                self.sent_grants[actor_id] = grant
+            consumed = self.flow.accounts[actor_id].consumed
+            if resend or self.sent_grants.get(actor_id) != (grant, consumed):
+                self.sent_grants[actor_id] = (grant, consumed)
                 self.credit(actor_id).send(
-                    Credit(actor_id=actor_id, grant=grant, env_step=self.learner.env_steps)
+                    Credit(
+                        actor_id=actor_id,
+                        grant=grant,
+                        env_step=self.learner.env_steps,
+                        consumed=consumed,
+                    )
                 )
 
     def credit(self, actor_id: str) -> Any:
@@ -457,15 +468,30 @@ class LearnerService:
             )
         return self.credit_out[actor_id]
 
-    def publish_weights(self, republish: bool = False) -> None:
-        """The current weights as the next version, or (``republish``) the last version again."""
+    def publish_weights(self, parts: tuple[str, ...] = PARTS, republish: bool = False) -> None:
+        """The current weights' ``parts`` as the next version, or (``republish``) the last
+        version again, with whichever parts it had."""
         if not republish or self.weights is None:
             self.version += 1
             self.published_at_update = self.learner.sac.updates
-            tensors = sac_tensors(self.learner.sac)
+            tensors = sac_tensors(self.learner.sac, parts)
             self.weights = Weights(policy_version=self.version, tensors=tensors)
             self.metrics.weight_version.set(self.version)
         self.weights_out.send(self.weights)
+
+    def publish_critics(self) -> None:
+        """The critics as they are now, for scoring an episode just trained on.
+
+        After every update only the policy goes out (a third of the bytes); the
+        critics are only needed to score finished episodes. They belong to the last
+        version published, or, if updates came since it, go out with the policy as
+        a new version.
+        """
+        if self.learner.sac.updates > self.published_at_update:
+            self.publish_weights()
+        else:
+            tensors = sac_tensors(self.learner.sac, ("critic",))
+            self.weights_out.send(Weights(policy_version=self.version, tensors=tensors))
 
     def publish_status(self, done: bool = False) -> None:
         self._next_status = time.monotonic() + STATUS_EVERY
