@@ -500,7 +500,7 @@ def test_the_policy_goes_out_after_every_update_and_the_critics_at_episode_ends(
     """Every update's weights carry the policy alone; once the learner has trained on an
     episode's last batch it sends the critics, and then the credit that says so."""
     end = BATCH + 3
-    with played_actor(tmp_path, "critics-test") as actor:
+    with played_actor(tmp_path, "critics-test", "--train-ahead", "0") as actor:
         for step in range(1, end):
             actor.step(step)
         assert actor.step(end, episode_end=True).consumed == end

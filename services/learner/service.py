@@ -19,8 +19,10 @@ trained on. With ``train_ahead`` the learner does not sit idle while an actor
 takes the step it was just granted: it runs that step's update before the step
 arrives, on the buffer without it, so the actor's next action still comes from
 weights that count every update inline would have done. Between chunks of
-updates it serves the bus: credit (see :mod:`services.learner.flow`), weights
-every ``publish_every`` updates and status a few times a second.
+updates it serves the bus: credit (see :mod:`services.learner.flow`), the policy
+every ``publish_every`` updates, the critics once an episode's last batch is
+trained on (its actor scores the episode with them) and status a few times a
+second.
 
 People. A demo from a teaching station carries the person's time in its meta, which
 :meth:`Learner.store_demo` also writes to ``human_demos.csv``; the station's NASA-TLX
