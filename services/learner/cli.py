@@ -50,7 +50,7 @@ def learner_command(
         int,
         typer.Option(
             help="Updates the learner may run for env steps an actor was granted and has "
-            "not yet sent (0: none, each update waits for its step)."
+            "not yet sent, on the buffer without them (0: each update waits for its step)."
         ),
     ] = DEFAULT_TRAIN_AHEAD,
     task_load_wait: Annotated[

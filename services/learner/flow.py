@@ -55,11 +55,18 @@ from dataclasses import dataclass
 # time (lockstep 1.73x), but three seeds of it converged at 37 000, 70 000 and not
 # by 75 000, behind lockstep and inline (docs/results.md, issue 4), so lockstep
 # stays the default.
+#
+# Training ahead moves the lag from the policy to the data: the learner runs the
+# update owed for the step an actor was just granted while the actor takes it, on the
+# buffer without that one step, so the actor still acts on weights with every update
+# inline would have done. In lockstep with one update ahead, one actor ran at 0.83x
+# inline's steps/s over 3000 steps (0.47x without), and five 1e5-step seeds converged
+# at 22 000-36 000 env steps (median 25 000; lockstep 19 000, inline 22 000), so it is
+# the default.
 DEFAULT_PUBLISH_EVERY = 1
 DEFAULT_WINDOW = 1
-# Updates the learner may run for steps an actor has been granted and not yet sent:
-# the update a step is owed runs while the actor takes it, on the buffer without it.
-DEFAULT_TRAIN_AHEAD = 0
+# Updates the learner may run for steps an actor has been granted and not yet sent.
+DEFAULT_TRAIN_AHEAD = 1
 
 
 @dataclass
