@@ -77,6 +77,30 @@ class PlayedLearner:
         self.grant = grant
         self.credit_out.send(Credit(actor_id=ACTOR, grant=grant, env_step=0))
 
+    def start(self, weights: Weights, credit: Credit, log: Path) -> None:
+        """Resend ``weights`` and ``credit`` until the actor acts on that version: its
+        subscribers come up after its liveliness token, so a first send may reach no one."""
+
+        def started() -> bool:
+            self.weights_out.send(weights)
+            self.grant = credit.grant
+            self.credit_out.send(credit)
+            try:
+                version = metric(self.actor_port, "early_actor_policy_version")
+            except OSError:  # its metrics server is not up yet
+                return False
+            return version == weights.policy_version
+
+        try:
+            wait_for(
+                f"the actor to take weights v{weights.policy_version}",
+                started,
+                START_TIMEOUT,
+                every=0.3,
+            )
+        except AssertionError:
+            pytest.fail(f"the actor did not start; its log:\n{log.read_text()[-3000:]}")
+
     def actor_steps(self) -> float:
         """The actor's env steps now; every reading is checked against the credit given."""
         steps = metric(self.actor_port, "early_actor_env_steps_total")
@@ -175,20 +199,7 @@ def test_the_actor_stays_within_credit_and_reports_what_it_did(
     sacs = {3: fresh_sac(1), 4: fresh_sac(2)}
     weights = {v: Weights(policy_version=v, tensors=sac_tensors(s)) for v, s in sacs.items()}
 
-    # Its subscribers come up after its liveliness token, so resend until it acts on v3.
-    def started() -> bool:
-        played.weights_out.send(weights[3])
-        played.give(50)
-        try:
-            return metric(played.actor_port, "early_actor_policy_version") == 3
-        except OSError:  # its metrics server is not up yet
-            return False
-
-    try:
-        wait_for("the actor to take weights v3", started, START_TIMEOUT, every=0.3)
-    except AssertionError:
-        pytest.fail(f"the actor did not start; its log:\n{log.read_text()[-3000:]}")
-
+    played.start(weights[3], Credit(actor_id=ACTOR, grant=50, env_step=0), log)
     played.wait_steps(50)
     time.sleep(1.0)  # out of credit, it must stay put
     assert played.actor_steps() == 50
@@ -265,19 +276,7 @@ def test_a_finished_episode_is_scored_with_the_critics_that_trained_on_it(
     acting, trained = fresh_sac(1), fresh_sac(2)
     full = Weights(policy_version=3, tensors=sac_tensors(acting))
     critics = Weights(policy_version=3, tensors=sac_tensors(trained, ("critic",)))
-
-    def started() -> bool:
-        played.weights_out.send(full)
-        played.credit_out.send(Credit(actor_id=ACTOR, grant=500, env_step=0, consumed=0))
-        try:
-            return metric(played.actor_port, "early_actor_policy_version") == 3
-        except OSError:  # its metrics server is not up yet
-            return False
-
-    try:
-        wait_for("the actor to take weights v3", started, START_TIMEOUT, every=0.3)
-    except AssertionError:
-        pytest.fail(f"the actor did not start; its log:\n{log.read_text()[-3000:]}")
+    played.start(full, Credit(actor_id=ACTOR, grant=500, env_step=0, consumed=0), log)
     first_end = played.batches.wait_for(lambda b: b.episode_end, 30.0)
     time.sleep(0.5)
     assert not played.summaries.snapshot(), "scored before the learner trained on it"

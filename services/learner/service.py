@@ -140,7 +140,7 @@ class LearnerService:
         publish_every: int,
         window: int,
         task_load_wait: float = 0.0,
-        train_ahead: int = 0,
+        train_ahead: int = DEFAULT_TRAIN_AHEAD,
     ):
         self.runtime = runtime
         self.task_load_wait = task_load_wait
