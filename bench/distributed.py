@@ -25,6 +25,8 @@ import sys
 import time
 from pathlib import Path
 
+from learner_settings import learner_settings
+
 
 def train(run_dir: Path, steps: int, extra: list[str]) -> float:
     """Run one training job; return its wall time (whole command)."""
@@ -90,18 +92,11 @@ def main() -> None:
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     results: dict[str, dict] = {}
-    windows = [w for w in args.windows.split(",") if w] or [None]
-    aheads = [a for a in args.train_ahead.split(",") if a] or [None]
     configs = [("inline", ["--inline"])]
-    for window in windows:
-        for ahead in aheads:
-            for k in args.actors.split(","):
-                name, extra = f"{k} actor(s)", ["--actors", k]
-                if window is not None:
-                    name, extra = f"{name} w{window}", [*extra, "--window", window]
-                if ahead is not None:
-                    name, extra = f"{name} a{ahead}", [*extra, "--train-ahead", ahead]
-                configs.append((name, extra))
+    for tags, settings in learner_settings(args.windows, args.train_ahead):
+        for k in args.actors.split(","):
+            name = " ".join([f"{k} actor(s)", *tags])
+            configs.append((name, ["--actors", k, *settings]))
     for name, extra in configs:
         run_dir = args.out / name.replace(" ", "-").replace("(", "").replace(")", "")
         if run_dir.exists():

@@ -39,6 +39,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from learner_settings import learner_settings
 
 BATCH = 128
 
@@ -148,17 +149,9 @@ def main() -> None:
     sb3_cmd += ["--seed", str(args.seed), "--eval-every", str(args.eval_every)]
     sb3_cmd += ["--eval-episodes", str(args.eval_episodes)]
 
-    windows = [w.strip() for w in args.windows.split(",") if w.strip()] or [None]
-    aheads = [a.strip() for a in args.train_ahead.split(",") if a.strip()] or [None]
     variants = [("inline", ["--inline"])]
-    for window in windows:
-        for ahead in aheads:
-            name, extra = "distributed", ["--actors", "1"]
-            if window is not None:
-                name, extra = f"{name}-w{window}", [*extra, "--window", window]
-            if ahead is not None:
-                name, extra = f"{name}-a{ahead}", [*extra, "--train-ahead", ahead]
-            variants.append((name, extra))
+    for tags, settings in learner_settings(args.windows, args.train_ahead):
+        variants.append(("-".join(["distributed", *tags]), ["--actors", "1", *settings]))
     yardsticks = [] if args.no_sb3 else ["sb3"]
     whole: dict[str, list[float]] = {y: [] for y in yardsticks} | {n: [] for n, _ in variants}
     own: dict[str, list[float]] = {name: [] for name in whole}

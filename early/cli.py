@@ -260,19 +260,17 @@ def train(
     if teach_rate <= 0:
         _fail(f"--teach-rate must be positive, got {teach_rate}")
     learner_args: list[str] = []
-    for flag, value in (("--window", window), ("--publish-every", publish_every)):
+    for flag, value, least in (
+        ("--window", window, 1),
+        ("--publish-every", publish_every, 1),
+        ("--train-ahead", train_ahead, 0),
+    ):
         if value is not None:
-            if value < 1:
-                _fail(f"{flag} must be at least 1, got {value}")
+            if value < least:
+                _fail(f"{flag} must be at least {least}, got {value}")
             if not distributed:
                 _fail(f"{flag} is an option of the distributed services (no --inline)")
             learner_args += [flag, str(value)]
-    if train_ahead is not None:
-        if train_ahead < 0:
-            _fail(f"--train-ahead must be 0 or more, got {train_ahead}")
-        if not distributed:
-            _fail("--train-ahead is an option of the distributed services (no --inline)")
-        learner_args += ["--train-ahead", str(train_ahead)]
     with TrainProgress() as progress:
         if distributed:
             options = {

@@ -163,6 +163,8 @@ def test_a_compiled_run_trains_and_records_its_setting(tmp_path: Path):
         (["--steps", "0"], "steps must be at least 1"),
         (["--window", "16"], "--window is an option of the distributed services"),
         (["--publish-every", "0"], "--publish-every must be at least 1"),
+        (["--train-ahead", "-1"], "--train-ahead must be at least 0"),
+        (["--train-ahead", "1"], "--train-ahead is an option of the distributed services"),
         (["--n-step", "0"], "n_step must be at least 1"),
         (["--method", "gail", "--n-step", "3"], "gail does not use it"),
         (["--method", "bc", "--compile"], "compile is a setting of the SAC learner"),

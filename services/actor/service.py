@@ -82,7 +82,8 @@ class ActorMetrics:
         )
         self.scored_stale = Counter(
             "early_actor_episodes_scored_without_fresh_critics",
-            f"Episodes scored after {SCORE_WAIT:g} s without the critics that trained on them",
+            f"Episodes scored without the critics that trained on them (after {SCORE_WAIT:g} s, "
+            "or left when the run ended)",
             registry=registry,
         )
         self.policy_version.set(-1)
@@ -105,9 +106,7 @@ class PolicyCopy:
     def load(self, weights: Weights, part: str) -> None:
         """``part`` (``actor`` or ``critic``) of ``weights`` into this copy; ``KeyError``/
         ``RuntimeError`` if it does not fit, with nothing changed."""
-        prefix = f"{part}."
-        tensors = {k: v for k, v in weights.tensors.items() if k.startswith(prefix)}
-        load_tensors(self.actor, self.critic, tensors)
+        load_tensors(self.actor, self.critic, weights.tensors, (part,))
 
 
 @dataclass

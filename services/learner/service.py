@@ -380,9 +380,12 @@ class LearnerService:
         eligible = max(0, env_steps - self.config.sac.batch_size + 1)
         return math.floor(self.utd * eligible + 1e-9)
 
+    def updates_done(self) -> int:
+        """Updates run, and those owed that could not run (skipped)."""
+        return self.learner.sac.updates + self.skipped
+
     def owed(self) -> int:
-        done = self.learner.sac.updates + self.skipped
-        return self.target_updates(self.learner.env_steps) - done
+        return self.target_updates(self.learner.env_steps) - self.updates_done()
 
     def owed_ahead(self) -> int:
         """Updates the learner may run before their steps arrive (``train_ahead``).
@@ -397,7 +400,7 @@ class LearnerService:
             return 0
         ahead = min(self.train_ahead, self.flow.outstanding)
         steps = min(self.learner.env_steps + ahead, self.config.steps)
-        return self.target_updates(steps) - self.learner.sac.updates - self.skipped
+        return self.target_updates(steps) - self.updates_done()
 
     def train(self, seconds: float, owed: Callable[[], int] | None = None) -> None:
         """Updates ``owed`` (default: for the steps received), for at most ``seconds``;

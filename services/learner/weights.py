@@ -43,18 +43,26 @@ def tensor_parts(tensors: dict[str, np.ndarray]) -> set[str]:
     return {key.partition(".")[0] for key in tensors}
 
 
-def load_tensors(actor: nn.Module, critic: nn.Module, tensors: dict[str, np.ndarray]) -> None:
-    """Load the parts :func:`sac_tensors` gave into an actor's copies; ``KeyError``/
-    ``RuntimeError`` on a mismatch (a learner with other network sizes), before
-    anything is changed. A part that came is loaded whole; one that did not is left."""
+def load_tensors(
+    actor: nn.Module,
+    critic: nn.Module,
+    tensors: dict[str, np.ndarray],
+    parts: Iterable[str] = PARTS,
+) -> None:
+    """Load the ``parts`` of what :func:`sac_tensors` gave into an actor's copies;
+    ``KeyError``/``RuntimeError`` on a mismatch (a learner with other network sizes),
+    before anything is changed. A part that came is loaded whole; one that did not
+    is left; ``KeyError`` if none of ``parts`` came."""
+    wanted = set(parts)
     received: dict[str, dict[str, np.ndarray]] = {}
     for key, value in tensors.items():
         part, _, name = key.partition(".")
         if part not in PARTS or not name:
             raise KeyError(f"unexpected weights tensor {key!r}")
-        received.setdefault(part, {})[name] = value
+        if part in wanted:
+            received.setdefault(part, {})[name] = value
     if not received:
-        raise KeyError("a weights message with no tensors")
+        raise KeyError(f"a weights message with no tensors of {', '.join(sorted(wanted))}")
     # The live tensors themselves (keep_vars), copied into in place: an actor loads
     # weights after every update, and load_state_dict's per-module walk cost more
     # than the copies.
