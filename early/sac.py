@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -20,9 +20,18 @@ import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
-from torch.optim.adam import adam as functional_adam
 
-LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+from early.sac_update import (
+    LOG_STD_MAX,
+    LOG_STD_MIN,
+    ActorParams,
+    AdamSettings,
+    AdamState,
+    AdamStates,
+    CriticParams,
+    UpdateSettings,
+    sac_update,
+)
 
 
 @dataclass
@@ -52,10 +61,10 @@ class SACConfig:
     # off-policy steps is not corrected for the policy having changed, and the entropy
     # bonus of the steps in between is left out.
     n_step: int = 1
-    # Compile the two losses and their gradients with torch.compile (inductor's C++
-    # backend): fewer, fused kernels per update, the same numbers as eager (the noise
-    # is drawn by eager's generator). It costs a compile of a minute or so at the first
-    # update, so it pays on long runs (docs/performance.md).
+    # Compile the whole update with torch.compile (inductor's C++ backend): the work
+    # between the matmuls fused into a few loops, the same numbers as eager (the noise
+    # is drawn by eager's generator). It costs a compile of 10-80 s at the first update,
+    # so it pays on long runs (docs/performance.md).
     compile: bool = False
 
 
@@ -190,59 +199,28 @@ def build_networks(
 def _init_adam_state(optimizer: torch.optim.Adam) -> None:
     """Create Adam's per-parameter state now, as its first ``step()`` would.
 
-    :func:`_adam_step` uses it in place, and ``state_dict()`` has the usual layout.
+    The update steps it in place (:func:`early.sac_update.adam_step`), and
+    ``state_dict()`` has the usual layout.
     """
     for group in optimizer.param_groups:
         for p in group["params"]:
-            optimizer.state[p] = {
-                "step": torch.tensor(0.0),
-                "exp_avg": torch.zeros_like(p, memory_format=torch.preserve_format),
-                "exp_avg_sq": torch.zeros_like(p, memory_format=torch.preserve_format),
-            }
+            if not optimizer.state[p]:
+                optimizer.state[p] = {
+                    "step": torch.tensor(0.0),
+                    "exp_avg": torch.zeros_like(p, memory_format=torch.preserve_format),
+                    "exp_avg_sq": torch.zeros_like(p, memory_format=torch.preserve_format),
+                }
 
 
-def _adam_step(optimizer: torch.optim.Adam, grads: Sequence[torch.Tensor]) -> None:
-    """``optimizer.step()`` with these gradients, as one fused kernel.
-
-    The maths of ``torch.optim.Adam`` through its functional form: the optimiser's
-    own hyper-parameters and state, without ``step()``'s per-call bookkeeping, which
-    on small networks costs more than the arithmetic.
-    """
-    (group,) = optimizer.param_groups
-    params = group["params"]
-    if not all(optimizer.state[p] for p in params):
-        # A state dict saved before the first step (e.g. by an older version) has none.
-        _init_adam_state(optimizer)
-    states = [optimizer.state[p] for p in params]
-    functional_adam(
-        params,
-        list(grads),
-        [s["exp_avg"] for s in states],
-        [s["exp_avg_sq"] for s in states],
-        [],
-        [s["step"] for s in states],
-        fused=True,
-        amsgrad=False,
-        beta1=group["betas"][0],
-        beta2=group["betas"][1],
-        lr=group["lr"],
-        weight_decay=group["weight_decay"],
-        eps=group["eps"],
-        maximize=False,
-    )
-
-
-def _compiled(*functions: Callable) -> list[Callable]:
-    """``torch.compile`` of each function, drawing random numbers as eager torch does.
+def _compiled(update: Callable) -> Callable:
+    """``torch.compile`` of the update, drawing random numbers as eager torch does.
 
     Inductor would otherwise generate its own (different) noise, so a compiled run
     would not repeat an eager run of the same seed; with eager's generator the two
-    give the same losses to float tolerance (tests/test_fast_path.py).
+    give the same losses to float tolerance (tests/test_fast_path.py). The C++
+    wrapper calls the fused loops and the matmuls without a Python line between them.
     """
-    import torch._inductor.config
-
-    torch._inductor.config.fallback_random = True
-    return [torch.compile(function) for function in functions]
+    return torch.compile(update, options={"fallback_random": True, "cpp_wrapper": True})
 
 
 class SAC:
@@ -265,77 +243,73 @@ class SAC:
         self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=lr, fused=True)
         for optimizer in (self.actor_optimizer, self.critic_optimizer, self.alpha_optimizer):
             _init_adam_state(optimizer)
-        self._critic_params = list(self.critic.parameters())
-        self._target_params = list(self.critic_target.parameters())
-        self._actor_params = list(self.actor.parameters())
-        self._critic_loss, self._actor_loss = self.critic_loss, self.actor_loss
-        if config.compile:
-            self._critic_loss, self._actor_loss = _compiled(self.critic_loss, self.actor_loss)
+        self._update = _compiled(sac_update) if config.compile else sac_update
+        self._bind_update()
         self.updates = 0
+
+    def _bind_update(self) -> None:
+        """Gather the tensors the update steps in place (again after a state load, which
+        replaces the optimisers' state tensors)."""
+        for optimizer in (self.actor_optimizer, self.critic_optimizer, self.alpha_optimizer):
+            _init_adam_state(optimizer)  # a state saved before the first step has none
+        adam = AdamSettings.of(self.critic_optimizer)
+        if any(AdamSettings.of(o) != adam for o in (self.actor_optimizer, self.alpha_optimizer)):
+            raise ValueError("the actor's, critics' and temperature's Adam must share settings")
+        self._settings = UpdateSettings(
+            reward_scale=self.config.reward_scale,
+            tau=self.config.tau,
+            target_entropy=self.target_entropy,
+            autotune_entropy=self.config.autotune_entropy,
+            layer_norm=self.critic.layer_norm,
+            adam=adam,
+        )
+        self._actor_params = ActorParams.of(self.actor)
+        self._critic_params = CriticParams.of(self.critic)
+        self._target_params = CriticParams.of(self.critic_target)
+        self._adam_states = AdamStates(
+            actor=AdamState.of(self.actor_optimizer),
+            critic=AdamState.of(self.critic_optimizer),
+            alpha=AdamState.of(self.alpha_optimizer),
+        )
 
     @property
     def alpha(self) -> torch.Tensor:
         return self.log_alpha.detach().exp()
 
+    @torch.no_grad()
     def update(self, batch: Batch) -> Losses:
         """One gradient step on the critics, the actor and (if tuned) the temperature.
 
-        The maths is textbook SAC (tests/test_fast_path.py checks it against a plain
-        version with ``loss.backward()`` and ``optimizer.step()``); the speed comes from
-        taking gradients with ``torch.autograd.grad`` (only the ones needed, no
-        ``.grad`` to zero) and stepping Adam with one fused kernel per network.
+        The maths is textbook SAC, written out with its gradients in
+        :func:`early.sac_update.sac_update` (tests/test_fast_path.py checks it against
+        a plain version with ``loss.backward()`` and ``optimizer.step()``).
         """
-        alpha = self.alpha
-
-        # Critic: regress both Qs on the soft Bellman target of the slow target critics.
-        critic_loss, mean_q = self._critic_loss(batch, alpha)
-        critic_grads = torch.autograd.grad(critic_loss, self._critic_params)
-        _adam_step(self.critic_optimizer, critic_grads)
-
-        # Actor: maximise min-Q minus alpha * log-prob. Only the actor's gradients are
-        # asked for, so the critics' weights get none and need no freezing.
-        actor_loss, log_prob = self._actor_loss(batch, alpha)
-        actor_grads = torch.autograd.grad(actor_loss, self._actor_params)
-        _adam_step(self.actor_optimizer, actor_grads)
-
-        # Temperature: move the policy's entropy towards the target entropy. The loss
-        # -mean(log_alpha * (log_prob + H)) has the gradient -mean(log_prob + H).
-        if self.config.autotune_entropy:
-            alpha_grad = (log_prob + self.target_entropy).mean().neg()
-            _adam_step(self.alpha_optimizer, (alpha_grad,))
-
-        # Targets trail the critics slowly: theta_target <- tau theta + (1 - tau) theta_target.
-        with torch.no_grad():
-            torch._foreach_lerp_(self._target_params, self._critic_params, self.config.tau)
+        states = self._adam_states
+        corrections = None
+        if self.config.compile:
+            corrections = torch.stack(
+                [
+                    states.critic.bias_corrections(self._settings.adam),
+                    states.actor.bias_corrections(self._settings.adam),
+                    states.alpha.bias_corrections(self._settings.adam),
+                ]
+            ).float()
+        values = self._update(
+            self._settings,
+            self._actor_params,
+            self.actor.obs_scale,
+            self._critic_params,
+            self._target_params,
+            self.critic.input_scale,
+            self.log_alpha,
+            states,
+            corrections,
+            batch,
+        )
         self.updates += 1
         # One read of the four scalars instead of four.
-        critic, actor, alpha_value, mean_q = torch.stack(
-            [critic_loss.detach(), actor_loss.detach(), alpha, mean_q]
-        ).tolist()
-        return Losses(critic=critic, actor=actor, alpha=alpha_value, mean_q=mean_q)
-
-    def critic_loss(self, batch: Batch, alpha: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Both critics' squared error on the soft Bellman target, and their mean Q.
-
-        The target comes from the slow target critics and the current policy at the
-        next observation; ``batch.discount`` is 0 after a terminal step.
-        """
-        with torch.no_grad():
-            next_action, next_log_prob = self.actor.sample(batch.next_observations)
-            next_q = self.critic_target.min_q(batch.next_observations, next_action)
-            soft_next_value = next_q - alpha * next_log_prob
-            rewards = self.config.reward_scale * batch.rewards
-            target = rewards + batch.discount * soft_next_value
-        q = self.critic(batch.observations, batch.actions)
-        # The mean squared error of each critic, summed over the two.
-        loss = (q - target).square().mean(dim=1).sum()
-        return loss, q.detach().mean()
-
-    def actor_loss(self, batch: Batch, alpha: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``mean(alpha * log_prob - min Q)`` of fresh actions, and their log-probabilities."""
-        action, log_prob = self.actor.sample(batch.observations)
-        loss = (alpha * log_prob - self.critic.min_q(batch.observations, action)).mean()
-        return loss, log_prob.detach()
+        critic, actor, alpha, mean_q = values.tolist()
+        return Losses(critic=critic, actor=actor, alpha=alpha, mean_q=mean_q)
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
@@ -371,3 +345,4 @@ class SAC:
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
         self.updates = int(state["updates"])
+        self._bind_update()

@@ -74,10 +74,11 @@ class ReferenceSAC:
         for p in self.critic.parameters():
             p.requires_grad = True
 
-        alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
-        self.alpha_opt.zero_grad()
-        alpha_loss.backward()
-        self.alpha_opt.step()
+        if c.autotune_entropy:
+            alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
+            self.alpha_opt.zero_grad()
+            alpha_loss.backward()
+            self.alpha_opt.step()
 
         with torch.no_grad():
             for p, p_target in zip(
@@ -174,9 +175,18 @@ def assert_same(fast_losses, ref_losses, fast_params, ref_params) -> None:
         SACConfig(),
         SACConfig(critic_layer_norm=False),
         SACConfig(reward_scale=0.01, tau=0.05),
+        SACConfig(autotune_entropy=False, alpha=0.05),
         SACConfig(compile=True),
+        SACConfig(compile=True, critic_layer_norm=False, autotune_entropy=False),
     ],
-    ids=["default", "no-layer-norm", "scaled-rewards", "compiled"],
+    ids=[
+        "default",
+        "no-layer-norm",
+        "scaled-rewards",
+        "fixed-temperature",
+        "compiled",
+        "compiled-no-layer-norm-fixed-temperature",
+    ],
 )
 def test_fast_update_matches_plain_reference(config: SACConfig):
     fast_losses, ref_losses, fast_params, ref_params = run_both(config)

@@ -1,0 +1,409 @@
+"""One SAC update written out as tensor maths: forward passes, their gradients, Adam.
+
+:meth:`early.sac.SAC.update` calls :func:`sac_update`. Autograd would record about
+850 ops per update on these small networks and replay them backwards; here each
+backward pass is the few matmuls and elementwise ops it needs, written next to its
+forward pass, and nothing is recorded. The same function runs eagerly, or whole
+under ``torch.compile``, where inductor fuses everything between the matmuls (layer
+norms, ReLUs, the policy's squashing, Adam, the target update) into a few loops::
+
+    values = sac_update(settings, ActorParams.of(actor), actor.obs_scale,
+                        CriticParams.of(critic), CriticParams.of(critic_target),
+                        critic.input_scale, log_alpha, adam_states, None, batch)
+    critic_loss, actor_loss, alpha, mean_q = values.tolist()
+
+``tests/test_fast_path.py`` checks it against textbook SAC written with
+``loss.backward()`` and ``torch.optim.Adam``: the same losses and parameters to
+float tolerance, so the hand-written gradients are the gradients.
+
+Shapes: B is the batch, H the hidden width, the twin critics are stacked on a
+leading axis of 2 (:class:`early.sac.TwinQ`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, NamedTuple
+
+import torch
+from torch.nn import functional as F
+
+if TYPE_CHECKING:
+    from early.sac import Actor, Batch, TwinQ
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+_LOG_STD_HALF_RANGE = 0.5 * (LOG_STD_MAX - LOG_STD_MIN)
+_LOG_2 = math.log(2.0)
+_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+_LAYER_NORM_EPS = 1e-5  # F.layer_norm's default
+
+_relu_backward = torch.ops.aten.threshold_backward
+_layer_norm_backward = torch.ops.aten.native_layer_norm_backward
+
+
+# --- The policy ---------------------------------------------------------------------
+
+
+class ActorParams(NamedTuple):
+    """The policy's tensors in ``Actor.parameters()`` order (nn.Linear's (out, in) weights)."""
+
+    w1: torch.Tensor
+    b1: torch.Tensor
+    w2: torch.Tensor
+    b2: torch.Tensor
+    w_mean: torch.Tensor
+    b_mean: torch.Tensor
+    w_log_std: torch.Tensor
+    b_log_std: torch.Tensor
+
+    @classmethod
+    def of(cls, actor: Actor) -> ActorParams:
+        params = cls(
+            actor.body[0].weight,
+            actor.body[0].bias,
+            actor.body[2].weight,
+            actor.body[2].bias,
+            actor.mean.weight,
+            actor.mean.bias,
+            actor.log_std.weight,
+            actor.log_std.bias,
+        )
+        # Adam steps the gradients in this order: it must be the optimiser's.
+        assert all(a is b for a, b in zip(params, actor.parameters(), strict=True))
+        return params
+
+
+class ActorPass(NamedTuple):
+    """A reparameterised action, its log-probability, and what its gradient needs."""
+
+    action: torch.Tensor  # (B, A), tanh(pre_tanh)
+    log_prob: torch.Tensor  # (B,)
+    inputs: torch.Tensor  # (B, obs_dim), scaled observations
+    h1: torch.Tensor  # (B, H), after ReLU
+    h2: torch.Tensor  # (B, H), after ReLU
+    squashed_log_std: torch.Tensor  # (B, A), tanh of the log-std head
+    std: torch.Tensor  # (B, A)
+    noise: torch.Tensor  # (B, A)
+
+
+def actor_forward(p: ActorParams, obs_scale: torch.Tensor, obs: torch.Tensor) -> ActorPass:
+    """``Actor.sample`` (the same maths and the same draw of noise), keeping its activations."""
+    inputs = obs * obs_scale
+    h1 = torch.relu(torch.addmm(p.b1, inputs, p.w1.t()))
+    h2 = torch.relu(torch.addmm(p.b2, h1, p.w2.t()))
+    mean = torch.addmm(p.b_mean, h2, p.w_mean.t())
+    squashed = torch.tanh(torch.addmm(p.b_log_std, h2, p.w_log_std.t()))
+    log_std = LOG_STD_MIN + _LOG_STD_HALF_RANGE * (squashed + 1.0)
+    std = log_std.exp()
+    noise = torch.randn_like(mean)
+    pre_tanh = mean + std * noise
+    action = torch.tanh(pre_tanh)
+    log_prob = (-0.5 * noise.square() - log_std - _HALF_LOG_2PI).sum(-1)
+    # log|d tanh(u)/du| = 2 (log 2 - u - softplus(-2u)), the numerically stable form.
+    log_prob = log_prob - (2.0 * (_LOG_2 - pre_tanh - F.softplus(-2.0 * pre_tanh))).sum(-1)
+    return ActorPass(action, log_prob, inputs, h1, h2, squashed, std, noise)
+
+
+def actor_backward(
+    p: ActorParams, saved: ActorPass, d_action: torch.Tensor, d_log_prob: torch.Tensor
+) -> ActorParams:
+    """Gradients of a loss w.r.t. the policy's tensors, given its gradient w.r.t. the action
+    (``(B, A)``) and w.r.t. each log-probability (one value, the same for every row).
+
+    With ``u = mean + std * noise`` and ``a = tanh(u)``: ``d log_prob / du = 2a`` (the
+    tanh correction's derivative) and ``d log_prob / d log_std = -1`` at fixed noise.
+    """
+    a = saved.action
+    d_pre_tanh = d_action * (1.0 - a.square()) + (2.0 * d_log_prob) * a
+    d_log_std = d_pre_tanh * saved.noise * saved.std - d_log_prob
+    d_head = d_log_std * (_LOG_STD_HALF_RANGE * (1.0 - saved.squashed_log_std.square()))
+    d_h2 = _relu_backward(d_pre_tanh @ p.w_mean + d_head @ p.w_log_std, saved.h2, 0)
+    d_h1 = _relu_backward(d_h2 @ p.w2, saved.h1, 0)
+    return ActorParams(
+        d_h1.t() @ saved.inputs,
+        d_h1.sum(0),
+        d_h2.t() @ saved.h1,
+        d_h2.sum(0),
+        d_pre_tanh.t() @ saved.h2,
+        d_pre_tanh.sum(0),
+        d_head.t() @ saved.h2,
+        d_head.sum(0),
+    )
+
+
+# --- The twin critics ---------------------------------------------------------------
+
+
+class CriticParams(NamedTuple):
+    """The twin critics' stacked tensors in ``TwinQ.parameters()`` order: weights (2, in, out)
+    then biases (2, 1, out)."""
+
+    w1: torch.Tensor
+    w2: torch.Tensor
+    w3: torch.Tensor
+    b1: torch.Tensor
+    b2: torch.Tensor
+    b3: torch.Tensor
+
+    @classmethod
+    def of(cls, critic: TwinQ) -> CriticParams:
+        params = cls(*critic.weights, *critic.biases)
+        assert all(a is b for a, b in zip(params, critic.parameters(), strict=True))
+        return params
+
+
+Stats = tuple[torch.Tensor, torch.Tensor] | None  # a layer norm's mean and 1/std per row
+
+
+class CriticPass(NamedTuple):
+    """Both critics' values and what their gradients need."""
+
+    q: torch.Tensor  # (2, B)
+    inputs: torch.Tensor  # (2, B, obs_dim + A), scaled, the same for both critics
+    pre_norm1: torch.Tensor  # (2, B, H), the first layer before layer norm
+    norm1: Stats
+    h1: torch.Tensor  # (2, B, H), after ReLU
+    pre_norm2: torch.Tensor
+    norm2: Stats
+    h2: torch.Tensor
+
+
+def _normed(x: torch.Tensor, layer_norm: bool) -> tuple[torch.Tensor, Stats]:
+    if not layer_norm:
+        return x, None
+    out, mean, rstd = torch.native_layer_norm(x, x.shape[-1:], None, None, _LAYER_NORM_EPS)
+    return out, (mean, rstd)
+
+
+def _normed_backward(grad: torch.Tensor, x: torch.Tensor, stats: Stats) -> torch.Tensor:
+    if stats is None:
+        return grad
+    mean, rstd = stats
+    return _layer_norm_backward(
+        grad, x, x.shape[-1:], mean, rstd, None, None, [True, False, False]
+    )[0]
+
+
+def critic_forward(
+    p: CriticParams,
+    input_scale: torch.Tensor,
+    layer_norm: bool,
+    obs: torch.Tensor,
+    action: torch.Tensor,
+) -> CriticPass:
+    """``TwinQ.forward``, keeping its activations."""
+    inputs = (torch.cat([obs, action], dim=-1) * input_scale).expand(2, -1, -1)
+    pre_norm1 = torch.baddbmm(p.b1, inputs, p.w1)
+    normed1, norm1 = _normed(pre_norm1, layer_norm)
+    h1 = torch.relu(normed1)
+    pre_norm2 = torch.baddbmm(p.b2, h1, p.w2)
+    normed2, norm2 = _normed(pre_norm2, layer_norm)
+    h2 = torch.relu(normed2)
+    q = torch.baddbmm(p.b3, h2, p.w3).squeeze(-1)
+    return CriticPass(q, inputs, pre_norm1, norm1, h1, pre_norm2, norm2, h2)
+
+
+def _critic_first_layer_grad(
+    p: CriticParams, saved: CriticPass, d_q: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Back from ``d loss / dq`` (2, B) to the gradients at the two hidden layers' inputs."""
+    d_q = d_q.unsqueeze(-1)  # (2, B, 1)
+    d_h2 = d_q * p.w3.transpose(1, 2)  # an outer product: the last layer has one output
+    d_pre2 = _normed_backward(_relu_backward(d_h2, saved.h2, 0), saved.pre_norm2, saved.norm2)
+    d_h1 = torch.bmm(d_pre2, p.w2.transpose(1, 2))
+    d_pre1 = _normed_backward(_relu_backward(d_h1, saved.h1, 0), saved.pre_norm1, saved.norm1)
+    return d_q, d_pre2, d_pre1
+
+
+def critic_backward(p: CriticParams, saved: CriticPass, d_q: torch.Tensor) -> CriticParams:
+    """Gradients of a loss w.r.t. the critics' tensors, given its gradient w.r.t. ``q``."""
+    d_q, d_pre2, d_pre1 = _critic_first_layer_grad(p, saved, d_q)
+    return CriticParams(
+        torch.bmm(saved.inputs.transpose(1, 2), d_pre1),
+        torch.bmm(saved.h1.transpose(1, 2), d_pre2),
+        torch.bmm(saved.h2.transpose(1, 2), d_q),
+        d_pre1.sum(1, keepdim=True),
+        d_pre2.sum(1, keepdim=True),
+        d_q.sum(1, keepdim=True),
+    )
+
+
+def critic_input_backward(
+    p: CriticParams, input_scale: torch.Tensor, saved: CriticPass, d_q: torch.Tensor
+) -> torch.Tensor:
+    """Gradient of a loss w.r.t. the critics' unscaled input ``[obs | action]``, (B, in)."""
+    _, _, d_pre1 = _critic_first_layer_grad(p, saved, d_q)
+    return torch.bmm(d_pre1, p.w1.transpose(1, 2)).sum(0) * input_scale
+
+
+# --- Adam ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class AdamSettings:
+    lr: float
+    beta1: float
+    beta2: float
+    eps: float
+
+    @classmethod
+    def of(cls, optimizer: torch.optim.Adam) -> AdamSettings:
+        (group,) = optimizer.param_groups
+        if group["weight_decay"] or group["amsgrad"] or group["maximize"]:
+            raise ValueError("SAC's Adam has no weight decay, amsgrad or maximize")
+        beta1, beta2 = group["betas"]
+        return cls(float(group["lr"]), float(beta1), float(beta2), float(group["eps"]))
+
+
+class AdamState(NamedTuple):
+    """An optimiser's per-tensor state, in its parameters' order (``optimizer.state``)."""
+
+    exp_avgs: list[torch.Tensor]
+    exp_avg_sqs: list[torch.Tensor]
+    steps: list[torch.Tensor]
+
+    @classmethod
+    def of(cls, optimizer: torch.optim.Adam) -> AdamState:
+        (group,) = optimizer.param_groups
+        states = [optimizer.state[p] for p in group["params"]]
+        return cls(
+            [s["exp_avg"] for s in states],
+            [s["exp_avg_sq"] for s in states],
+            [s["step"] for s in states],
+        )
+
+    def bias_corrections(self, settings: AdamSettings) -> torch.Tensor:
+        """``[lr / (1 - beta1^t), sqrt(1 - beta2^t)]`` for the coming step t, in float64
+        as ``torch.optim.Adam`` computes them (float32 powers drift by 1e-4)."""
+        t = self.steps[0].item() + 1
+        return torch.tensor(
+            [settings.lr / (1 - settings.beta1**t), math.sqrt(1 - settings.beta2**t)]
+        )
+
+
+def adam_step(
+    params: list[torch.Tensor],
+    grads: list[torch.Tensor],
+    state: AdamState,
+    settings: AdamSettings,
+    corrections: torch.Tensor | None,
+) -> None:
+    """``torch.optim.Adam.step()`` with these gradients, in place.
+
+    Eagerly (``corrections`` None) it is the fused CPU kernel, one call for all the
+    tensors. Compiled, it is the same formula in plain ops, which inductor fuses
+    into the loops around it (the fused kernel cannot be traced); the bias
+    corrections come in precomputed so the loops do not compute powers per element.
+    """
+    torch._foreach_add_(state.steps, 1)
+    if corrections is None:
+        torch._fused_adam_(
+            params,
+            grads,
+            state.exp_avgs,
+            state.exp_avg_sqs,
+            [],
+            state.steps,
+            amsgrad=False,
+            lr=settings.lr,
+            beta1=settings.beta1,
+            beta2=settings.beta2,
+            weight_decay=0.0,
+            eps=settings.eps,
+            maximize=False,
+            grad_scale=None,
+            found_inf=None,
+        )
+        return
+    step_size, bias_correction2_sqrt = corrections[0], corrections[1]
+    for param, grad, exp_avg, exp_avg_sq in zip(
+        params, grads, state.exp_avgs, state.exp_avg_sqs, strict=True
+    ):
+        exp_avg.lerp_(grad, 1 - settings.beta1)
+        exp_avg_sq.mul_(settings.beta2).addcmul_(grad, grad, value=1 - settings.beta2)
+        denom = exp_avg_sq.sqrt() / bias_correction2_sqrt + settings.eps
+        param.sub_(step_size * exp_avg / denom)
+
+
+# --- The update ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class UpdateSettings:
+    """What an update needs besides tensors; fixed for a run (compiled in as constants)."""
+
+    reward_scale: float
+    tau: float
+    target_entropy: float
+    autotune_entropy: bool
+    layer_norm: bool
+    adam: AdamSettings
+
+
+class AdamStates(NamedTuple):
+    actor: AdamState
+    critic: AdamState
+    alpha: AdamState
+
+
+def sac_update(
+    settings: UpdateSettings,
+    actor: ActorParams,
+    obs_scale: torch.Tensor,
+    critic: CriticParams,
+    critic_target: CriticParams,
+    input_scale: torch.Tensor,
+    log_alpha: torch.Tensor,
+    states: AdamStates,
+    corrections: torch.Tensor | None,
+    batch: Batch,
+) -> torch.Tensor:
+    """One SAC update in place; returns ``[critic loss, actor loss, alpha, mean Q]``.
+
+    ``corrections`` is None eagerly, or the (3, 2) bias corrections of the critic's,
+    the actor's and the temperature's Adam when compiled (:func:`adam_step`).
+    """
+    n = batch.observations.shape[0]
+    alpha = log_alpha.detach().exp()
+    critic_corr, actor_corr, alpha_corr = (None,) * 3 if corrections is None else corrections
+
+    # Critic: regress both Qs on the soft Bellman target of the slow target critics and
+    # the current policy at the next observation; discount is 0 after a terminal step.
+    next_pass = actor_forward(actor, obs_scale, batch.next_observations)
+    next_obs = batch.next_observations
+    target_pass = critic_forward(
+        critic_target, input_scale, settings.layer_norm, next_obs, next_pass.action
+    )
+    next_q = target_pass.q.min(dim=0).values
+    soft_next_value = next_q - alpha * next_pass.log_prob
+    target = settings.reward_scale * batch.rewards + batch.discount * soft_next_value
+    q_pass = critic_forward(
+        critic, input_scale, settings.layer_norm, batch.observations, batch.actions
+    )
+    error = q_pass.q - target
+    # The loss sums each critic's mean squared error; its gradient w.r.t. q is 2 error / n.
+    critic_loss = error.square().mean(dim=1).sum()
+    critic_grads = critic_backward(critic, q_pass, error * (2.0 / n))
+    adam_step(list(critic), list(critic_grads), states.critic, settings.adam, critic_corr)
+
+    # Actor: maximise min-Q of fresh actions minus alpha * their log-prob, through the
+    # critics just updated. min passes its gradient to the smaller critic only.
+    pi = actor_forward(actor, obs_scale, batch.observations)
+    pi_q = critic_forward(critic, input_scale, settings.layer_norm, batch.observations, pi.action)
+    min_q, smaller = pi_q.q.min(dim=0)
+    actor_loss = (alpha * pi.log_prob - min_q).mean()
+    d_q = torch.zeros_like(pi_q.q).scatter_(0, smaller.unsqueeze(0), -1.0 / n)
+    d_action = critic_input_backward(critic, input_scale, pi_q, d_q)[:, -pi.action.shape[1] :]
+    actor_grads = actor_backward(actor, pi, d_action, alpha / n)
+    adam_step(list(actor), list(actor_grads), states.actor, settings.adam, actor_corr)
+
+    # Temperature: the loss -mean(log_alpha * (log_prob + H)) has the gradient
+    # -mean(log_prob + H).
+    if settings.autotune_entropy:
+        alpha_grad = (pi.log_prob + settings.target_entropy).mean().neg()
+        adam_step([log_alpha], [alpha_grad], states.alpha, settings.adam, alpha_corr)
+
+    # Targets trail the critics slowly: theta_target <- tau theta + (1 - tau) theta_target.
+    torch._foreach_lerp_(list(critic_target), list(critic), settings.tau)
+    return torch.stack([critic_loss, actor_loss, alpha, q_pass.q.mean()])
