@@ -138,13 +138,14 @@ def train(
         int, typer.Option(help="SAC bootstraps after this many steps' rewards (1: textbook).")
     ] = SAC_DEFAULTS.n_step,
     compile_updates: Annotated[
-        bool,
+        bool | None,
         typer.Option(
-            "--compile",
-            help="torch.compile SAC's losses: about 1.2x faster updates after a compile "
-            "of about a minute at the start (long runs).",
+            "--compile/--no-compile",
+            help="torch.compile SAC's update: about 1.7x faster updates after a compile "
+            "of 10-80 s at the first one. Default: on from 20 000 steps (SAC methods).",
+            show_default=False,
         ),
-    ] = SAC_DEFAULTS.compile,
+    ] = None,
     actors: Annotated[int, typer.Option(help="Actor processes (distributed runs).")] = 2,
     oracle_workers: Annotated[
         int, typer.Option(help="RRT* demonstrator processes (distributed runs).")
@@ -200,7 +201,7 @@ def train(
 ) -> None:
     """Train an agent and write its run directory."""
     from early.envs import TaskError, load_task
-    from early.train import DISTRIBUTED_METHODS, METHODS, TrainConfig
+    from early.train import DISTRIBUTED_METHODS, METHODS, TrainConfig, compiles_by_default
     from early.train import train as run_training
 
     try:
@@ -209,6 +210,8 @@ def train(
         _fail(str(error))
     if method not in METHODS:
         _fail(f"unknown method '{method}'; choose one of {', '.join(METHODS)}")
+    if compile_updates is None:
+        compile_updates = compiles_by_default(method, steps)
     config = TrainConfig(
         task=task,
         method=method,
@@ -239,6 +242,11 @@ def train(
         _fail(f"--actors must be at least 1, got {actors}")
     run_dir = run_dir or default_run_dir(task, method, seed)
     console.print(f"run directory: [bold]{run_dir}[/bold]")
+    if compile_updates:
+        console.print(
+            "SAC's update is compiled (torch.compile): the first update waits for a compile "
+            "of 10-80 s, a few seconds once cached (--no-compile to skip)"
+        )
     distributed = not inline and DISTRIBUTED_RUNNER is not None
     if not inline and DISTRIBUTED_RUNNER is None:
         console.print("note: the distributed services are not installed here; running inline")

@@ -187,6 +187,17 @@ UPFRONT_METHODS = tuple(name for name, method in METHODS.items() if method.upfro
 DISTRIBUTED_METHODS = tuple(name for name, method in METHODS.items() if method.distributed)
 
 
+# A compiled update is about 1.7x faster than an eager one (docs/performance.md) after a
+# compile of 10-80 s at the first update: from about this many steps it saves more than
+# it costs, so `early train` compiles SAC's update by default from here on.
+COMPILE_FROM_STEPS = 20_000
+
+
+def compiles_by_default(method: str, steps: int) -> bool:
+    """Whether `early train` compiles the update when told neither way."""
+    return METHODS[method].agent == SACAgent.build and steps >= COMPILE_FROM_STEPS
+
+
 def make_query_rule(config: TrainConfig, task: Task) -> EarlyQuery | None:
     """The method's episode query rule; ``None`` for methods that never ask per episode."""
     make = METHODS[config.method].rule

@@ -201,3 +201,13 @@ def test_a_service_refuses_a_method_the_services_do_not_run(tmp_path: Path):
     assert result.returncode == 2
     assert "early train --inline" in result.stderr
     assert not (tmp_path / "r").exists()
+
+
+def test_long_sac_runs_compile_by_default_and_others_do_not():
+    from early.train import COMPILE_FROM_STEPS, compiles_by_default
+
+    assert compiles_by_default("early", COMPILE_FROM_STEPS)
+    assert compiles_by_default("sac", 100_000)
+    assert not compiles_by_default("early", COMPILE_FROM_STEPS - 1)
+    assert not compiles_by_default("bc", 100_000)  # no SAC update to compile
+    assert not compiles_by_default("ddpg-lfd", 100_000)
