@@ -10,7 +10,7 @@ probed in the same rounds::
 
     python bench/sac_updates.py                # batch 128 and 256, 2 torch threads
     python bench/sac_updates.py --threads 1 --rounds 9
-    python bench/sac_updates.py --no-compiled  # without the torch.compile run (a minute)
+    python bench/sac_updates.py --no-compiled  # without the torch.compile run (10-80 s of compile)
 
 The last line is ``ours/sb3 at batch 128: R.RRx ...``.
 """
@@ -152,7 +152,7 @@ def main() -> None:
         "--compiled",
         action=argparse.BooleanOptionalAction,
         default=True,
-        help="also time our update with --compile (torch.compile of the losses)",
+        help="also time our update with --compile (torch.compile of the whole update)",
     )
     args = parser.parse_args()
     threads = configure_torch(args.threads)
@@ -177,7 +177,7 @@ def main() -> None:
         for name, run in runners.items():
             wall, _ = timed(lambda r=run: r(10))  # warm up: allocator, first-call dispatch
             if name == "ours-compiled":
-                print(f"batch {batch_size}: compiling our losses took {wall:.0f} s (wall)")
+                print(f"batch {batch_size}: compiling our update took {wall:.0f} s (wall)")
         # Per clock ("wall", "cpu"), per runner, the rate of each round.
         rates = {c: {name: [] for name in [*runners, "probe"]} for c in ("wall", "cpu")}
         n = args.updates

@@ -19,7 +19,6 @@ from typing import NamedTuple
 import numpy as np
 import torch
 from torch import nn
-from torch.nn import functional as F
 
 from early.sac_update import (
     LOG_STD_MAX,
@@ -30,6 +29,9 @@ from early.sac_update import (
     AdamStates,
     CriticParams,
     UpdateSettings,
+    actor_forward,
+    check_order,
+    critic_forward,
     sac_update,
 )
 
@@ -122,16 +124,12 @@ class Actor(nn.Module):
         return self.mean(h), log_std
 
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """A reparameterised action and its log-probability (tanh-corrected), shape ``(B,)``."""
-        mean, log_std = self(obs)
-        std = log_std.exp()
-        noise = torch.randn_like(mean)
-        pre_tanh = mean + std * noise
-        action = torch.tanh(pre_tanh)
-        log_prob = (-0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-        # log|d tanh(u)/du| = 2 (log 2 - u - softplus(-2u)), the numerically stable form.
-        log_prob -= (2.0 * (math.log(2.0) - pre_tanh - F.softplus(-2.0 * pre_tanh))).sum(-1)
-        return action, log_prob
+        """A reparameterised action and its log-probability (tanh-corrected), shape ``(B,)``.
+
+        The maths is :func:`early.sac_update.actor_forward`, which the update uses too.
+        """
+        drawn = actor_forward(ActorParams.of(self), self.obs_scale, obs)
+        return drawn.action, drawn.log_prob
 
     def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
         """The evaluation action: tanh of the mean."""
@@ -171,15 +169,9 @@ class TwinQ(nn.Module):
             self.biases.append(nn.Parameter(torch.empty(2, 1, fan_out).uniform_(-bound, bound)))
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        h = (torch.cat([obs, action], dim=-1) * self.input_scale).expand(2, -1, -1)
-        last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = torch.baddbmm(b, h, w)
-            if i < last:
-                if self.layer_norm:
-                    h = F.layer_norm(h, h.shape[-1:])
-                h = F.relu(h)
-        return h.squeeze(-1)
+        """Both critics' values, ``(2, B)`` (:func:`early.sac_update.critic_forward`)."""
+        params = CriticParams.of(self)
+        return critic_forward(params, self.input_scale, self.layer_norm, obs, action).q
 
     def min_q(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """``min(Q1, Q2)``, the value SAC trusts, shape ``(B,)``."""
@@ -266,6 +258,9 @@ class SAC:
         self._actor_params = ActorParams.of(self.actor)
         self._critic_params = CriticParams.of(self.critic)
         self._target_params = CriticParams.of(self.critic_target)
+        # Adam steps the gradients in the tuples' order: it must be the optimisers'.
+        check_order(self._actor_params, self.actor_optimizer)
+        check_order(self._critic_params, self.critic_optimizer)
         self._adam_states = AdamStates(
             actor=AdamState.of(self.actor_optimizer),
             critic=AdamState.of(self.critic_optimizer),

@@ -59,19 +59,17 @@ class ActorParams(NamedTuple):
 
     @classmethod
     def of(cls, actor: Actor) -> ActorParams:
-        params = cls(
-            actor.body[0].weight,
-            actor.body[0].bias,
-            actor.body[2].weight,
-            actor.body[2].bias,
-            actor.mean.weight,
-            actor.mean.bias,
-            actor.log_std.weight,
-            actor.log_std.bias,
+        body, mean, log_std = actor.body, actor.mean, actor.log_std
+        return cls(
+            body[0].weight,
+            body[0].bias,
+            body[2].weight,
+            body[2].bias,
+            mean.weight,
+            mean.bias,
+            log_std.weight,
+            log_std.bias,
         )
-        # Adam steps the gradients in this order: it must be the optimiser's.
-        assert all(a is b for a, b in zip(params, actor.parameters(), strict=True))
-        return params
 
 
 class ActorPass(NamedTuple):
@@ -148,9 +146,7 @@ class CriticParams(NamedTuple):
 
     @classmethod
     def of(cls, critic: TwinQ) -> CriticParams:
-        params = cls(*critic.weights, *critic.biases)
-        assert all(a is b for a, b in zip(params, critic.parameters(), strict=True))
-        return params
+        return cls(*critic.weights, *critic.biases)
 
 
 Stats = tuple[torch.Tensor, torch.Tensor] | None  # a layer norm's mean and 1/std per row
@@ -324,6 +320,15 @@ def adam_step(
         exp_avg_sq.mul_(settings.beta2).addcmul_(grad, grad, value=1 - settings.beta2)
         denom = exp_avg_sq.sqrt() / bias_correction2_sqrt + settings.eps
         param.sub_(step_size * exp_avg / denom)
+
+
+def check_order(params: tuple[torch.Tensor, ...], optimizer: torch.optim.Optimizer) -> None:
+    """Raise unless ``params`` are the optimiser's tensors in its order, as Adam needs."""
+    (group,) = optimizer.param_groups
+    if len(group["params"]) != len(params) or any(
+        a is not b for a, b in zip(params, group["params"], strict=False)
+    ):
+        raise ValueError("the update's tensors are not the optimiser's, in its order")
 
 
 # --- The update ---------------------------------------------------------------------
