@@ -229,12 +229,11 @@ class SAC:
         )
         self.log_alpha = torch.tensor(math.log(config.alpha), requires_grad=config.autotune_entropy)
         lr = config.learning_rate
-        # fused=True: one kernel per step for all of an optimiser's tensors (CPU fused Adam).
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=lr, fused=True)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=lr, fused=True)
-        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=lr, fused=True)
-        for optimizer in (self.actor_optimizer, self.critic_optimizer, self.alpha_optimizer):
-            _init_adam_state(optimizer)
+        # The optimisers hold Adam's settings and state (and so the checkpoints'); the
+        # update steps them itself (early/sac_update.py, adam_step).
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=lr)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=lr)
+        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=lr)
         self._update = _compiled(sac_update) if config.compile else sac_update
         self._bind_update()
         self.updates = 0
