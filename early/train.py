@@ -14,6 +14,8 @@ come from (none, up front, episode queries or I-ARLD's takeovers)::
 from __future__ import annotations
 
 import dataclasses
+import os
+import shutil
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -194,8 +196,16 @@ COMPILE_FROM_STEPS = 20_000
 
 
 def compiles_by_default(method: str, steps: int) -> bool:
-    """Whether `early train` compiles the update when told neither way."""
-    return METHODS[method].agent == SACAgent.build and steps >= COMPILE_FROM_STEPS
+    """Whether `early train` compiles the update when told neither way.
+
+    Inductor builds C++: without a compiler on the machine the run stays eager
+    rather than failing at its first update.
+    """
+    if METHODS[method].agent != SACAgent.build or steps < COMPILE_FROM_STEPS:
+        return False
+    return any(
+        shutil.which(name) for name in (os.environ.get("CXX", ""), "g++", "c++", "clang++") if name
+    )
 
 
 def make_query_rule(config: TrainConfig, task: Task) -> EarlyQuery | None:

@@ -211,3 +211,11 @@ def test_long_sac_runs_compile_by_default_and_others_do_not():
     assert not compiles_by_default("early", COMPILE_FROM_STEPS - 1)
     assert not compiles_by_default("bc", 100_000)  # no SAC update to compile
     assert not compiles_by_default("ddpg-lfd", 100_000)
+
+
+def test_without_a_cxx_compiler_long_runs_stay_eager(monkeypatch: pytest.MonkeyPatch):
+    from early.train import compiles_by_default
+
+    monkeypatch.setenv("PATH", "/nonexistent")
+    monkeypatch.delenv("CXX", raising=False)
+    assert not compiles_by_default("early", 100_000)
