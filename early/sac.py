@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from early.sac_update import (
-    LOG_STD_MAX,
+    LOG_STD_HALF_RANGE,
     LOG_STD_MIN,
     ActorParams,
     AdamSettings,
@@ -30,8 +30,10 @@ from early.sac_update import (
     CriticParams,
     UpdateSettings,
     actor_forward,
+    actor_heads,
     check_order,
     critic_forward,
+    log_std_of,
     sac_update,
 )
 
@@ -112,16 +114,15 @@ class Actor(nn.Module):
         if initial_std is not None:
             # Start the squashed log-std at log(initial_std): an exploring first policy
             # instead of one that barely moves (and so rarely meets a wall or the goal).
-            target = (math.log(initial_std) - LOG_STD_MIN) / (0.5 * (LOG_STD_MAX - LOG_STD_MIN)) - 1
+            target = (math.log(initial_std) - LOG_STD_MIN) / LOG_STD_HALF_RANGE - 1
             with torch.no_grad():
                 self.log_std.weight.mul_(0.01)
                 self.log_std.bias.fill_(math.atanh(max(-0.999, min(0.999, target))))
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        h = self.body(obs * self.obs_scale)
-        log_std = torch.tanh(self.log_std(h))
-        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1.0)
-        return self.mean(h), log_std
+        """The mean and log-std of the action before tanh (:func:`early.sac_update.actor_heads`)."""
+        heads = actor_heads(ActorParams.of(self), self.obs_scale, obs)
+        return heads.mean, log_std_of(heads.squashed_log_std)
 
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """A reparameterised action and its log-probability (tanh-corrected), shape ``(B,)``.
@@ -279,15 +280,7 @@ class SAC:
         a plain version with ``loss.backward()`` and ``optimizer.step()``).
         """
         states = self._adam_states
-        corrections = None
-        if self.config.compile:
-            corrections = torch.stack(
-                [
-                    states.critic.bias_corrections(self._settings.adam),
-                    states.actor.bias_corrections(self._settings.adam),
-                    states.alpha.bias_corrections(self._settings.adam),
-                ]
-            ).float()
+        corrections = states.bias_corrections(self._settings.adam) if self.config.compile else None
         values = self._update(
             self._settings,
             self._actor_params,

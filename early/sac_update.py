@@ -33,7 +33,7 @@ if TYPE_CHECKING:
     from early.sac import Actor, Batch, TwinQ
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
-_LOG_STD_HALF_RANGE = 0.5 * (LOG_STD_MAX - LOG_STD_MIN)
+LOG_STD_HALF_RANGE = 0.5 * (LOG_STD_MAX - LOG_STD_MIN)
 _LOG_2 = math.log(2.0)
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 _LAYER_NORM_EPS = 1e-5  # F.layer_norm's default
@@ -72,6 +72,31 @@ class ActorParams(NamedTuple):
         )
 
 
+class ActorHeads(NamedTuple):
+    """The policy's two heads on a batch of observations, and the activations below them."""
+
+    inputs: torch.Tensor  # (B, obs_dim), scaled observations
+    h1: torch.Tensor  # (B, H), after ReLU
+    h2: torch.Tensor  # (B, H), after ReLU
+    mean: torch.Tensor  # (B, A)
+    squashed_log_std: torch.Tensor  # (B, A), tanh of the log-std head
+
+
+def actor_heads(p: ActorParams, obs_scale: torch.Tensor, obs: torch.Tensor) -> ActorHeads:
+    """``Actor.forward`` before the log-std's affine map, keeping its activations."""
+    inputs = obs * obs_scale
+    h1 = torch.relu(torch.addmm(p.b1, inputs, p.w1.t()))
+    h2 = torch.relu(torch.addmm(p.b2, h1, p.w2.t()))
+    mean = torch.addmm(p.b_mean, h2, p.w_mean.t())
+    squashed = torch.tanh(torch.addmm(p.b_log_std, h2, p.w_log_std.t()))
+    return ActorHeads(inputs, h1, h2, mean, squashed)
+
+
+def log_std_of(squashed_log_std: torch.Tensor) -> torch.Tensor:
+    """The log-std head's tanh, mapped onto ``[LOG_STD_MIN, LOG_STD_MAX]``."""
+    return LOG_STD_MIN + LOG_STD_HALF_RANGE * (squashed_log_std + 1.0)
+
+
 class ActorPass(NamedTuple):
     """A reparameterised action, its log-probability, and what its gradient needs."""
 
@@ -86,21 +111,20 @@ class ActorPass(NamedTuple):
 
 
 def actor_forward(p: ActorParams, obs_scale: torch.Tensor, obs: torch.Tensor) -> ActorPass:
-    """``Actor.sample`` (the same maths and the same draw of noise), keeping its activations."""
-    inputs = obs * obs_scale
-    h1 = torch.relu(torch.addmm(p.b1, inputs, p.w1.t()))
-    h2 = torch.relu(torch.addmm(p.b2, h1, p.w2.t()))
-    mean = torch.addmm(p.b_mean, h2, p.w_mean.t())
-    squashed = torch.tanh(torch.addmm(p.b_log_std, h2, p.w_log_std.t()))
-    log_std = LOG_STD_MIN + _LOG_STD_HALF_RANGE * (squashed + 1.0)
+    """``Actor.sample``: a reparameterised action and its log-probability, keeping what
+    :func:`actor_backward` needs."""
+    heads = actor_heads(p, obs_scale, obs)
+    log_std = log_std_of(heads.squashed_log_std)
     std = log_std.exp()
-    noise = torch.randn_like(mean)
-    pre_tanh = mean + std * noise
+    noise = torch.randn_like(heads.mean)
+    pre_tanh = heads.mean + std * noise
     action = torch.tanh(pre_tanh)
     log_prob = (-0.5 * noise.square() - log_std - _HALF_LOG_2PI).sum(-1)
     # log|d tanh(u)/du| = 2 (log 2 - u - softplus(-2u)), the numerically stable form.
     log_prob = log_prob - (2.0 * (_LOG_2 - pre_tanh - F.softplus(-2.0 * pre_tanh))).sum(-1)
-    return ActorPass(action, log_prob, inputs, h1, h2, squashed, std, noise)
+    return ActorPass(
+        action, log_prob, heads.inputs, heads.h1, heads.h2, heads.squashed_log_std, std, noise
+    )
 
 
 def actor_backward(
@@ -115,7 +139,7 @@ def actor_backward(
     a = saved.action
     d_pre_tanh = d_action * (1.0 - a.square()) + (2.0 * d_log_prob) * a
     d_log_std = d_pre_tanh * saved.noise * saved.std - d_log_prob
-    d_head = d_log_std * (_LOG_STD_HALF_RANGE * (1.0 - saved.squashed_log_std.square()))
+    d_head = d_log_std * (LOG_STD_HALF_RANGE * (1.0 - saved.squashed_log_std.square()))
     d_h2 = _relu_backward(d_pre_tanh @ p.w_mean + d_head @ p.w_log_std, saved.h2, 0)
     d_h1 = _relu_backward(d_h2 @ p.w2, saved.h1, 0)
     return ActorParams(
@@ -269,14 +293,6 @@ class AdamState(NamedTuple):
             [s["step"] for s in states],
         )
 
-    def bias_corrections(self, settings: AdamSettings) -> torch.Tensor:
-        """``[lr / (1 - beta1^t), sqrt(1 - beta2^t)]`` for the coming step t, in float64
-        as ``torch.optim.Adam`` computes them (float32 powers drift by 1e-4)."""
-        t = self.steps[0].item() + 1
-        return torch.tensor(
-            [settings.lr / (1 - settings.beta1**t), math.sqrt(1 - settings.beta2**t)]
-        )
-
 
 def adam_step(
     params: list[torch.Tensor],
@@ -351,6 +367,17 @@ class AdamStates(NamedTuple):
     critic: AdamState
     alpha: AdamState
 
+    def bias_corrections(self, settings: AdamSettings) -> torch.Tensor:
+        """The ``corrections`` of :func:`sac_update`: ``[lr / (1 - beta1^t),
+        sqrt(1 - beta2^t)]`` for each optimiser's coming step t (critic's, actor's,
+        temperature's), computed in float64 as ``torch.optim.Adam`` does (float32
+        powers drift by 1e-4), then stored in float32."""
+        rows = []
+        for state in (self.critic, self.actor, self.alpha):
+            t = state.steps[0].item() + 1
+            rows.append([settings.lr / (1 - settings.beta1**t), math.sqrt(1 - settings.beta2**t)])
+        return torch.tensor(rows, dtype=torch.float32)
+
 
 def sac_update(
     settings: UpdateSettings,
@@ -366,8 +393,8 @@ def sac_update(
 ) -> torch.Tensor:
     """One SAC update in place; returns ``[critic loss, actor loss, alpha, mean Q]``.
 
-    ``corrections`` is None eagerly, or the (3, 2) bias corrections of the critic's,
-    the actor's and the temperature's Adam when compiled (:func:`adam_step`).
+    ``corrections`` is None eagerly, or, compiled, the (3, 2) bias corrections of
+    :meth:`AdamStates.bias_corrections` (:func:`adam_step`).
     """
     n = batch.observations.shape[0]
     alpha = log_alpha.detach().exp()
@@ -375,8 +402,8 @@ def sac_update(
 
     # Critic: regress both Qs on the soft Bellman target of the slow target critics and
     # the current policy at the next observation; discount is 0 after a terminal step.
-    next_pass = actor_forward(actor, obs_scale, batch.next_observations)
     next_obs = batch.next_observations
+    next_pass = actor_forward(actor, obs_scale, next_obs)
     target_pass = critic_forward(
         critic_target, input_scale, settings.layer_norm, next_obs, next_pass.action
     )
