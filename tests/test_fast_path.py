@@ -1,8 +1,10 @@
 """The fast SAC update and replay sampling against a plain reference written here.
 
-The reference is SAC as a textbook writes it: ``loss.backward()``, ``optimizer.step()``
-with a default ``torch.optim.Adam``, the critics frozen by ``requires_grad_`` for the
-actor step, the temperature through its own loss, and batches gathered field by field.
+The reference is SAC as a textbook writes it, with forward passes of its own (not
+early/sac_update.py's, which the networks' ``forward`` methods now call):
+``loss.backward()``, ``optimizer.step()`` with a default ``torch.optim.Adam``, the
+critics frozen by ``requires_grad_`` for the actor step, the temperature through its
+own loss, and batches gathered field by field.
 Starting from the same networks, seed and batches, several consecutive updates must
 give the same losses and the same parameters within float tolerance; a reference
 that differs in one detail must be told apart.
@@ -26,6 +28,30 @@ UPDATES = 6
 TOLERANCE = {"rtol": 1e-4, "atol": 1e-5}
 
 
+def reference_policy(actor: torch.nn.Module, obs: torch.Tensor):
+    """The policy's mean and log-std written here with the actor's own layers, so the
+    reference does not share early/sac_update.py's forward passes."""
+    h = actor.body(obs * actor.obs_scale)
+    log_std = -5.0 + 0.5 * (2.0 - -5.0) * (torch.tanh(actor.log_std(h)) + 1.0)
+    return actor.mean(h), log_std
+
+
+def reference_q(critic: torch.nn.Module, obs: torch.Tensor, action: torch.Tensor):
+    """Each of the twin critics as a plain MLP over its slice of the stacked weights."""
+    x = torch.cat([obs, action], dim=-1) * critic.input_scale
+    qs = []
+    for k in range(2):
+        h = x
+        for i, (w, b) in enumerate(zip(critic.weights, critic.biases, strict=True)):
+            h = h @ w[k] + b[k]
+            if i < len(critic.weights) - 1:
+                if critic.layer_norm:
+                    h = F.layer_norm(h, h.shape[-1:])
+                h = F.relu(h)
+        qs.append(h.squeeze(-1))
+    return qs
+
+
 class ReferenceSAC:
     """Plain SAC on copies of a fast SAC's networks (same initial weights)."""
 
@@ -42,7 +68,7 @@ class ReferenceSAC:
         self.target_entropy = -2.0
 
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, log_std = self.actor(obs)
+        mean, log_std = reference_policy(self.actor, obs)
         std = log_std.exp()
         pre_tanh = mean + std * torch.randn_like(mean)
         log_prob = torch.distributions.Normal(mean, std).log_prob(pre_tanh).sum(-1)
@@ -54,10 +80,10 @@ class ReferenceSAC:
         alpha = self.log_alpha.exp().item()
         with torch.no_grad():
             next_action, next_log_prob = self.sample(b.next_observations)
-            q1_next, q2_next = self.critic_target(b.next_observations, next_action)
+            q1_next, q2_next = reference_q(self.critic_target, b.next_observations, next_action)
             next_value = torch.min(q1_next, q2_next) - alpha * next_log_prob
             target = c.reward_scale * b.rewards + c.gamma * (1 - b.terminated) * next_value
-        q1, q2 = self.critic(b.observations, b.actions)
+        q1, q2 = reference_q(self.critic, b.observations, b.actions)
         critic_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
         self.critic_opt.zero_grad()
         critic_loss.backward()
@@ -66,7 +92,7 @@ class ReferenceSAC:
         for p in self.critic.parameters():
             p.requires_grad = False
         action, log_prob = self.sample(b.observations)
-        q1_pi, q2_pi = self.critic(b.observations, action)
+        q1_pi, q2_pi = reference_q(self.critic, b.observations, action)
         actor_loss = (alpha * log_prob - torch.min(q1_pi, q2_pi)).mean()
         self.actor_opt.zero_grad()
         actor_loss.backward()
