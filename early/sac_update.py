@@ -42,6 +42,36 @@ _relu_backward = torch.ops.aten.threshold_backward
 _layer_norm_backward = torch.ops.aten.native_layer_norm_backward
 
 
+# --- Matmuls ------------------------------------------------------------------------
+
+# Products over an inner size this small (the first layers' few inputs, the policy's
+# two action gradients) cost MKL's call overhead, 15-50 us each, not their arithmetic.
+_SMALL_INNER = 8
+
+
+def _matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a @ b`` for 2-D or batched 3-D operands.
+
+    Compiled, a product over an inner size of at most ``_SMALL_INNER`` is written as a
+    broadcast product summed over that axis, which inductor fuses into the loop of the
+    elementwise work around it (the layer norm after a first layer). Few rows or
+    columns with a long inner axis stay matmuls: summed that way they measured slower.
+    Eagerly the broadcast would be materialised, so every product stays a matmul.
+    """
+    if torch.compiler.is_compiling() and a.shape[-1] <= _SMALL_INNER:
+        return (a.unsqueeze(-1) * b.unsqueeze(-3)).sum(-2)
+    return a @ b
+
+
+def _affine(bias: torch.Tensor, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """``bias + x @ weight``: one addmm (baddbmm) eagerly. Compiled, the bias is added
+    in the loop that follows (a ReLU, a layer norm) instead of being copied into the
+    matmul's output before it."""
+    if torch.compiler.is_compiling():
+        return _matmul(x, weight) + bias
+    return torch.addmm(bias, x, weight) if x.dim() == 2 else torch.baddbmm(bias, x, weight)
+
+
 # --- The policy ---------------------------------------------------------------------
 
 
@@ -85,10 +115,10 @@ class ActorHeads(NamedTuple):
 def actor_heads(p: ActorParams, obs_scale: torch.Tensor, obs: torch.Tensor) -> ActorHeads:
     """``Actor.forward`` before the log-std's affine map, keeping its activations."""
     inputs = obs * obs_scale
-    h1 = torch.relu(torch.addmm(p.b1, inputs, p.w1.t()))
-    h2 = torch.relu(torch.addmm(p.b2, h1, p.w2.t()))
-    mean = torch.addmm(p.b_mean, h2, p.w_mean.t())
-    squashed = torch.tanh(torch.addmm(p.b_log_std, h2, p.w_log_std.t()))
+    h1 = torch.relu(_affine(p.b1, inputs, p.w1.t()))
+    h2 = torch.relu(_affine(p.b2, h1, p.w2.t()))
+    mean = _affine(p.b_mean, h2, p.w_mean.t())
+    squashed = torch.tanh(_affine(p.b_log_std, h2, p.w_log_std.t()))
     return ActorHeads(inputs, h1, h2, mean, squashed)
 
 
@@ -108,6 +138,10 @@ class ActorPass(NamedTuple):
     squashed_log_std: torch.Tensor  # (B, A), tanh of the log-std head
     std: torch.Tensor  # (B, A)
     noise: torch.Tensor  # (B, A)
+
+    def split(self, rows: int) -> tuple[ActorPass, ActorPass]:
+        """The pass over the first ``rows`` observations, and over the rest."""
+        return ActorPass(*(t[:rows] for t in self)), ActorPass(*(t[rows:] for t in self))
 
 
 def actor_forward(p: ActorParams, obs_scale: torch.Tensor, obs: torch.Tensor) -> ActorPass:
@@ -140,7 +174,7 @@ def actor_backward(
     d_pre_tanh = d_action * (1.0 - a.square()) + (2.0 * d_log_prob) * a
     d_log_std = d_pre_tanh * saved.noise * saved.std - d_log_prob
     d_head = d_log_std * (LOG_STD_HALF_RANGE * (1.0 - saved.squashed_log_std.square()))
-    d_h2 = _relu_backward(d_pre_tanh @ p.w_mean + d_head @ p.w_log_std, saved.h2, 0)
+    d_h2 = _relu_backward(_matmul(d_pre_tanh, p.w_mean) + _matmul(d_head, p.w_log_std), saved.h2, 0)
     d_h1 = _relu_backward(d_h2 @ p.w2, saved.h1, 0)
     return ActorParams(
         d_h1.t() @ saved.inputs,
@@ -214,13 +248,13 @@ def critic_forward(
 ) -> CriticPass:
     """``TwinQ.forward``, keeping its activations."""
     inputs = (torch.cat([obs, action], dim=-1) * input_scale).expand(2, -1, -1)
-    pre_norm1 = torch.baddbmm(p.b1, inputs, p.w1)
+    pre_norm1 = _affine(p.b1, inputs, p.w1)
     normed1, norm1 = _normed(pre_norm1, layer_norm)
     h1 = torch.relu(normed1)
-    pre_norm2 = torch.baddbmm(p.b2, h1, p.w2)
+    pre_norm2 = _affine(p.b2, h1, p.w2)
     normed2, norm2 = _normed(pre_norm2, layer_norm)
     h2 = torch.relu(normed2)
-    q = torch.baddbmm(p.b3, h2, p.w3).squeeze(-1)
+    q = _affine(p.b3, h2, p.w3).squeeze(-1)
     return CriticPass(q, inputs, pre_norm1, norm1, h1, pre_norm2, norm2, h2)
 
 
@@ -402,8 +436,12 @@ def sac_update(
 
     # Critic: regress both Qs on the soft Bellman target of the slow target critics and
     # the current policy at the next observation; discount is 0 after a terminal step.
+    # The policy acts at the next observations (for this target) and at the observations
+    # (for its own loss below) with the same weights, so one pass over both serves.
     next_obs = batch.next_observations
-    next_pass = actor_forward(actor, obs_scale, next_obs)
+    next_pass, pi = actor_forward(
+        actor, obs_scale, torch.cat([next_obs, batch.observations])
+    ).split(n)
     target_pass = critic_forward(
         critic_target, input_scale, settings.layer_norm, next_obs, next_pass.action
     )
@@ -421,7 +459,6 @@ def sac_update(
 
     # Actor: maximise min-Q of fresh actions minus alpha * their log-prob, through the
     # critics just updated. min passes its gradient to the smaller critic only.
-    pi = actor_forward(actor, obs_scale, batch.observations)
     pi_q = critic_forward(critic, input_scale, settings.layer_norm, batch.observations, pi.action)
     min_q, smaller = pi_q.q.min(dim=0)
     actor_loss = (alpha * pi.log_prob - min_q).mean()
