@@ -146,10 +146,12 @@ def train(
             show_default=False,
         ),
     ] = None,
-    actors: Annotated[int, typer.Option(help="Actor processes (distributed runs).")] = 2,
+    actors: Annotated[
+        int | None, typer.Option(help="Actor processes (distributed runs; default 2).")
+    ] = None,
     oracle_workers: Annotated[
-        int, typer.Option(help="RRT* demonstrator processes (distributed runs).")
-    ] = 1,
+        int | None, typer.Option(help="RRT* demonstrator processes (distributed runs; default 1).")
+    ] = None,
     ray: Annotated[
         bool, typer.Option("--ray", help="Actors and RRT* workers as Ray actors (local Ray).")
     ] = False,
@@ -238,15 +240,18 @@ def train(
         config.validate()
     except ValueError as error:
         _fail(str(error))
-    if actors < 1:
-        _fail(f"--actors must be at least 1, got {actors}")
-    run_dir = run_dir or default_run_dir(task, method, seed)
-    console.print(f"run directory: [bold]{run_dir}[/bold]")
-    if compile_updates:
-        console.print(
-            "SAC's update is compiled (torch.compile): the first update waits for a compile "
-            "of 10-80 s, a few seconds once cached (--no-compile to skip)"
-        )
+    # Every option is checked before the run directory is named or anything is started.
+    for flag, count in (("--actors", actors), ("--oracle-workers", oracle_workers)):
+        if count is not None and count < 1:
+            _fail(f"{flag} must be at least 1, got {count}")
+    service_options = {
+        "--actors": actors is not None,
+        "--oracle-workers": oracle_workers is not None,
+        "--ray": ray,
+        "--ray-address": ray_address is not None,
+    }
+    for flag in (flag for flag, given in service_options.items() if given and inline):
+        _fail(f"{flag} is an option of the distributed services (no --inline)")
     distributed = not inline and DISTRIBUTED_RUNNER is not None
     if not inline and DISTRIBUTED_RUNNER is None:
         console.print("note: the distributed services are not installed here; running inline")
@@ -279,11 +284,18 @@ def train(
             if not distributed:
                 _fail(f"{flag} is an option of the distributed services (no --inline)")
             learner_args += [flag, str(value)]
+    run_dir = run_dir or default_run_dir(task, method, seed)
+    console.print(f"run directory: [bold]{run_dir}[/bold]")
+    if compile_updates:
+        console.print(
+            "SAC's update is compiled (torch.compile): the first update waits for a compile "
+            "of 10-80 s, a few seconds once cached (--no-compile to skip)"
+        )
     with TrainProgress() as progress:
         if distributed:
             options = {
-                "actors": actors,
-                "oracle_workers": oracle_workers,
+                "actors": 2 if actors is None else actors,
+                "oracle_workers": 1 if oracle_workers is None else oracle_workers,
                 "ray": ray or ray_address is not None,
                 "ray_address": ray_address,
                 "demonstrator": demonstrator,

@@ -69,6 +69,8 @@ class TrainConfig:
         for name in ("steps", "eval_every", "eval_episodes", "history", "buffer_capacity"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.r_query is not None and not 0.0 <= self.r_query <= 1.0:
+            raise ValueError(f"r_query must lie in [0, 1], got {self.r_query}")
         if self.demo_budget < 0:
             raise ValueError(f"demo_budget must not be negative, got {self.demo_budget}")
         if self.sac.n_step < 1:

@@ -168,12 +168,22 @@ def test_a_compiled_run_trains_and_records_its_setting(tmp_path: Path):
         (["--n-step", "0"], "n_step must be at least 1"),
         (["--method", "gail", "--n-step", "3"], "gail does not use it"),
         (["--method", "bc", "--compile"], "compile is a setting of the SAC learner"),
+        (["--r-query", "1.5"], "r_query must lie in [0, 1], got 1.5"),
+        (["--actors", "4"], "--actors is an option of the distributed services"),
+        (["--oracle-workers", "0"], "--oracle-workers must be at least 1"),
+        (["--ray"], "--ray is an option of the distributed services"),
+        (["--demonstrator", "robot"], "unknown demonstrator 'robot'"),
+        (["--teach-rate", "0"], "--teach-rate must be positive"),
     ],
 )
 def test_bad_input_gets_a_clear_error(args: list[str], message: str, tmp_path: Path):
-    result = run_cli(["train", "--inline", "--run-dir", str(tmp_path / "r"), *args], tmp_path)
+    run_dir = tmp_path / "r"
+    result = run_cli(["train", "--inline", "--run-dir", str(run_dir), *args], tmp_path)
     assert result.returncode == 2
     assert message in result.stderr
+    # Refused before anything was named or written.
+    assert "run directory" not in result.stdout + result.stderr
+    assert not run_dir.exists()
 
 
 def test_eval_without_checkpoint_fails_clearly(tmp_path: Path):
