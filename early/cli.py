@@ -294,8 +294,6 @@ def train(
     with TrainProgress() as progress:
         if distributed:
             options = {
-                "actors": 2 if actors is None else actors,
-                "oracle_workers": 1 if oracle_workers is None else oracle_workers,
                 "ray": ray or ray_address is not None,
                 "ray_address": ray_address,
                 "demonstrator": demonstrator,
@@ -304,6 +302,10 @@ def train(
                 "teach_rate": teach_rate,
                 "learner_args": learner_args,
             }
+            # Counts not given take the services' own defaults (EmbeddedOptions).
+            for name, count in (("actors", actors), ("oracle_workers", oracle_workers)):
+                if count is not None:
+                    options[name] = count
             summary = DISTRIBUTED_RUNNER(config, run_dir, options, progress)
         else:
             summary = run_training(config, run_dir, progress)
