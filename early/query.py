@@ -24,6 +24,15 @@ from dataclasses import dataclass
 import numpy as np
 
 
+def ratio_problem(ratio: float) -> str | None:
+    """What is wrong with ``ratio`` as a query ratio (it must lie in [0, 1]), or None.
+
+    The one bound behind the rule's own check, a task file's ``r_query`` and
+    ``early train --r-query``; each prefixes it with the name its user knows.
+    """
+    return None if 0.0 <= ratio <= 1.0 else f"must lie in [0, 1], got {ratio}"
+
+
 @dataclass
 class QueryDecision:
     """What the rule saw for one roll-out (a row of ``queries.csv`` when it queried)."""
@@ -53,8 +62,8 @@ class EarlyQuery:
     ):
         if history < 1:
             raise ValueError(f"history must be at least 1, got {history}")
-        if not 0.0 <= ratio <= 1.0:
-            raise ValueError(f"ratio must lie in [0, 1], got {ratio}")
+        if problem := ratio_problem(ratio):
+            raise ValueError(f"ratio {problem}")
         if budget < 0:
             raise ValueError(f"budget must not be negative, got {budget}")
         self.history = history

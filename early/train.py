@@ -31,7 +31,7 @@ from early.baselines.i_arld import IARLDConfig, IARLDTeacher, Takeover
 from early.envs import NavEnv, Task
 from early.learner import AgentFactory, Learner, Progress, ProgressCallback
 from early.oracle import OracleConfig, RRTStarOracle
-from early.query import BernoulliQuery, CurrentQuery, EarlyQuery
+from early.query import BernoulliQuery, CurrentQuery, EarlyQuery, ratio_problem
 from early.run_dir import RunDirectory
 from early.sac import SAC, SACConfig
 from early.trajectory import Trajectory
@@ -69,8 +69,8 @@ class TrainConfig:
         for name in ("steps", "eval_every", "eval_episodes", "history", "buffer_capacity"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if self.r_query is not None and not 0.0 <= self.r_query <= 1.0:
-            raise ValueError(f"r_query must lie in [0, 1], got {self.r_query}")
+        if self.r_query is not None and (problem := ratio_problem(self.r_query)):
+            raise ValueError(f"r_query {problem}")
         if self.demo_budget < 0:
             raise ValueError(f"demo_budget must not be negative, got {self.demo_budget}")
         if self.sac.n_step < 1:

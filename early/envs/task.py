@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from early.query import ratio_problem
+
 BUILTIN_TASKS = ("nav-1", "nav-2", "nav-3")
 
 
@@ -168,8 +170,8 @@ def parse_task(data: dict[str, Any], where: str = "task") -> Task:
     if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
         raise TaskError(f"{where}.max_steps: expected a positive integer, got {max_steps!r}")
     r_query = _number(_field(data, "r_query", where), f"{where}.r_query")
-    if not 0.0 <= r_query <= 1.0:
-        raise TaskError(f"{where}.r_query: must lie in [0, 1], got {r_query}")
+    if problem := ratio_problem(r_query):
+        raise TaskError(f"{where}.r_query: {problem}")
     raw_walls = _field(data, "walls", where)
     if not isinstance(raw_walls, list):
         raise TaskError(f"{where}.walls: expected a list of segments [[x1, y1], [x2, y2]]")
