@@ -1,0 +1,135 @@
+"""What publishing the policy after every update costs the learner, inside its update loop.
+
+The distributed learner does what the inline loop does plus one thing per update:
+it publishes the policy (``sac_tensors`` then ``Publisher.send`` of a ``Weights``)
+for the actors to act with. Timed alone this is about 0.15 ms; this benchmark
+times it where it runs, between compiled updates, with a real subscriber in a
+second process that decodes every message and loads it into an actor's networks,
+as an actor does. Rounds of updates alone and of updates each followed by a
+publish alternate in this one process, so a busy machine slows both alike::
+
+    python bench/publish_cost.py
+    python bench/publish_cost.py --rounds 12 --batch 256 --no-compile
+
+The last line is ``publishing: +X.XXX ms per update (R.RRx an update alone) ...``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from sac_updates import nav_transitions
+
+from early.replay import DualReplay
+from early.sac import SAC, SACConfig, build_networks
+from early.torch_setup import configure_torch
+from services.bus import (
+    BusConfig,
+    Keys,
+    RejectCounter,
+    loopback_endpoint,
+    open_session,
+    publisher,
+    subscribe,
+)
+from services.learner.weights import load_tensors, sac_tensors
+from services.messages import Weights
+
+KEYS = Keys("bench-publish")
+UPDATES = 200  # per round
+
+
+def child(endpoint: str) -> None:
+    """The actor's side: decode each policy and load it into a copy of the networks."""
+    configure_torch(1)
+    session = open_session(BusConfig.spoke(endpoint))
+    actor, critic = build_networks(4, 2, np.full(4, 20.0), SACConfig())
+    loaded = [0]
+
+    def on_weights(msg: Weights) -> None:
+        load_tensors(actor, critic, msg.tensors, ("actor",))
+        loaded[0] += 1
+
+    subscribe(session, KEYS.weights, Weights, on_weights, RejectCounter("bench"))
+    threading.Event().wait(3600)  # killed by the parent
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--rounds", type=int, default=8, help="rounds of each kind")
+    parser.add_argument("--batch", type=int, default=128)
+    parser.add_argument("--no-compile", action="store_true", help="time the eager update")
+    parser.add_argument("--role", default="parent", help=argparse.SUPPRESS)
+    parser.add_argument("--endpoint", default="", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.role == "child":
+        child(args.endpoint)
+        return
+    configure_torch(1)  # as the learner runs beside its actor on this 2-core machine
+    torch.manual_seed(0)
+    config = SACConfig(batch_size=args.batch, compile=not args.no_compile)
+    sac = SAC(4, 2, np.full(4, 20.0), config)
+    replay = DualReplay(4, 2, 1_000_000)
+    obs, actions, rewards, next_obs, terminated = nav_transitions(20_000)
+    replay.add_agent(obs, actions, rewards, next_obs, terminated.astype(np.float32))
+    generator = torch.Generator().manual_seed(0)
+
+    endpoint = loopback_endpoint()
+    session = open_session(BusConfig.hub(endpoint))
+    weights_out = publisher(session, KEYS.weights, reliable=True)
+    proc = subprocess.Popen([sys.executable, __file__, "--role", "child", "--endpoint", endpoint])
+    try:
+        if not weights_out.wait_matching(60):
+            raise TimeoutError("the subscriber process did not come up")
+        version = [0]
+
+        def updates(n: int) -> None:
+            for _ in range(n):
+                sac.update(replay.sample(args.batch, generator))
+
+        def updates_and_publish(n: int) -> None:
+            for _ in range(n):
+                sac.update(replay.sample(args.batch, generator))
+                version[0] += 1
+                tensors = sac_tensors(sac, ("actor",))
+                weights_out.send(Weights(policy_version=version[0], tensors=tensors))
+
+        print(f"warming up ({'eager' if args.no_compile else 'compiling the update'}) ...")
+        updates_and_publish(300)
+        kinds: dict[str, Callable[[int], None]] = {
+            "updates alone": updates,
+            "updates, each then publishing the policy": updates_and_publish,
+        }
+        times: dict[str, list[float]] = {name: [] for name in kinds}
+        for r in range(args.rounds):
+            for name, run in kinds.items():
+                start = time.perf_counter()
+                run(UPDATES)
+                times[name].append((time.perf_counter() - start) / UPDATES * 1e3)
+            print(f"round {r}: " + ", ".join(f"{n} {t[-1]:.3f} ms" for n, t in times.items()))
+    finally:
+        proc.kill()
+        proc.wait()
+        session.close()
+    alone, published = (times[name] for name in kinds)
+    extra = statistics.median(p - a for p, a in zip(published, alone, strict=True))
+    ratio = statistics.median(p / a for p, a in zip(published, alone, strict=True))
+    for name, t in times.items():
+        print(f"{name}: median {statistics.median(t):.3f} ms per update")
+    print(
+        f"publishing: +{extra:.3f} ms per update ({ratio:.2f}x an update alone; "
+        f"batch {args.batch}, {'eager' if args.no_compile else 'compiled'}, "
+        f"median over {args.rounds} rounds)"
+    )
+
+
+if __name__ == "__main__":
+    main()
