@@ -318,12 +318,11 @@ def test_in_lockstep_the_step_a_credit_allows_goes_out_before_the_episode_is_sco
     full = Weights(policy_version=0, tensors=sac_tensors(sac))
     played.start(full, Credit(actor_id=ACTOR, grant=1, env_step=0, consumed=0), log)
     step = 1
-    while True:  # as a lockstep learner: a step of credit once the step before is trained on
+    while True:  # one step of credit at a time, each once the step before has come
         batch = played.batches.wait_for(lambda b, s=step: b.env_steps == s, 10.0)
         if batch.episode_end:
             break
-        credit = Credit(actor_id=ACTOR, grant=step + 1, env_step=step, consumed=step)
-        played.credit_out.send(credit)
+        played.credit_out.send(Credit(actor_id=ACTOR, grant=step + 1, env_step=step))
         step += 1
     ends = step
     assert not played.summaries.snapshot(), "scored before the learner trained on it"
