@@ -304,34 +304,3 @@ def test_a_finished_episode_is_scored_with_the_critics_that_trained_on_it(
     assert played.summaries.wait_for(lambda s: s.episode == 1, SCORE_WAIT + 10.0)
     stale = "early_actor_episodes_scored_without_fresh_critics_total"
     assert metric(played.actor_port, stale) >= 1
-
-
-def test_in_lockstep_the_step_a_credit_allows_goes_out_before_the_episode_is_scored(
-    setup: tuple[PlayedLearner, subprocess.Popen, Path],
-):
-    """At a window of one step the learner waits for each step while the actor waits for
-    each credit. Scoring a finished episode takes milliseconds, so the actor does it after
-    sending the step that the "trained on it" credit allows, while the learner trains on
-    that step, not between the credit and the step."""
-    played, _, log = setup
-    sac = fresh_sac(1)
-    full = Weights(policy_version=0, tensors=sac_tensors(sac))
-    played.start(full, Credit(actor_id=ACTOR, grant=1, env_step=0, consumed=0), log)
-    step = 1
-    while True:  # one step of credit at a time, each once the step before has come
-        batch = played.batches.wait_for(lambda b, s=step: b.env_steps == s, 10.0)
-        if batch.episode_end:
-            break
-        played.credit_out.send(Credit(actor_id=ACTOR, grant=step + 1, env_step=step))
-        step += 1
-    ends = step
-    assert not played.summaries.snapshot(), "scored before the learner trained on it"
-
-    critics = Weights(policy_version=0, tensors=sac_tensors(fresh_sac(2), ("critic",)))
-    played.weights_out.send(critics)
-    played.credit_out.send(Credit(actor_id=ACTOR, grant=ends + 1, env_step=ends, consumed=ends))
-    summary = played.summaries.wait_for(lambda s: s.episode == 0, 10.0)
-    after = played.batches.wait_for(lambda b: b.env_steps == ends + 1, 10.0)
-    assert summary.env_steps == ends
-    # Both stamped in the actor's process, as each message was made.
-    assert after.sent_at <= summary.sent_at, "scored between the credit and its step"

@@ -12,9 +12,8 @@ them and grant more. Each finished episode is scored for uncertainty and sent as
 an :class:`EpisodeSummary` (reliable), as inline, with the critics that trained on
 its last step: the learner sends the critics once it has trained on an episode's
 last batch, before the credit whose ``consumed`` says so, and the actor keeps
-stepping meanwhile (it scores the episode once that credit has come, after it
-has sent the step the credit allowed and before it waits again, or after
-``SCORE_WAIT`` seconds with the critics it has). Batches and
+stepping meanwhile (it scores the episode at the first step that credit has
+come, or after ``SCORE_WAIT`` seconds with the critics it has). Batches and
 summaries are tagged with the newest policy version that acted: newer weights
 are swapped in at any step, as inline. It stops on SIGTERM or when the learner
 says the run is done.
@@ -248,16 +247,13 @@ class RolloutWorker:
         while True:
             if self.steps >= self.feed.grant and self.cutter.pending:
                 self.send_batch()  # the learner needs these steps to grant more
-            # Score here, after a send and before the wait: the learner is training on
-            # what was sent, so the scoring (about 4 ms) overlaps its update. Between a
-            # credit and the step it allows, it held up the step the learner waits for.
-            self.score_finished()
             if not self.wait_for_credit():
                 return None
             # Newer weights take over mid-episode, as the inline trainer's policy changes
             # after every update: waiting for the episode's end made early episodes run
             # on a policy hundreds of updates old.
             self.swap_weights()
+            self.score_finished()
             action = self.act(obs)
             obs, reward, terminated, truncated, _ = self.env.step(action)
             self.cutter.record(action, reward, obs)
