@@ -17,6 +17,7 @@ The last line is ``publishing: +X.XXX ms per update (R.RRx an update alone) ...`
 from __future__ import annotations
 
 import argparse
+import itertools
 import statistics
 import subprocess
 import sys
@@ -25,11 +26,9 @@ import time
 from collections.abc import Callable
 
 import numpy as np
-import torch
-from sac_updates import nav_transitions
+from sac_updates import nav_transitions, our_agent
 
-from early.replay import DualReplay
-from early.sac import SAC, SACConfig, build_networks
+from early.sac import SACConfig, build_networks
 from early.torch_setup import configure_torch
 from services.bus import (
     BusConfig,
@@ -52,11 +51,9 @@ def child(endpoint: str) -> None:
     configure_torch(1)
     session = open_session(BusConfig.spoke(endpoint))
     actor, critic = build_networks(4, 2, np.full(4, 20.0), SACConfig())
-    loaded = [0]
 
     def on_weights(msg: Weights) -> None:
         load_tensors(actor, critic, msg.tensors, ("actor",))
-        loaded[0] += 1
 
     subscribe(session, KEYS.weights, Weights, on_weights, RejectCounter("bench"))
     threading.Event().wait(3600)  # killed by the parent
@@ -74,13 +71,8 @@ def main() -> None:
         child(args.endpoint)
         return
     configure_torch(1)  # as the learner runs beside its actor on this 2-core machine
-    torch.manual_seed(0)
-    config = SACConfig(batch_size=args.batch, compile=not args.no_compile)
-    sac = SAC(4, 2, np.full(4, 20.0), config)
-    replay = DualReplay(4, 2, 1_000_000)
-    obs, actions, rewards, next_obs, terminated = nav_transitions(20_000)
-    replay.add_agent(obs, actions, rewards, next_obs, terminated.astype(np.float32))
-    generator = torch.Generator().manual_seed(0)
+    data = nav_transitions(20_000)
+    sac, sample = our_agent(args.batch, data, compile=not args.no_compile)
 
     endpoint = loopback_endpoint()
     session = open_session(BusConfig.hub(endpoint))
@@ -89,18 +81,17 @@ def main() -> None:
     try:
         if not weights_out.wait_matching(60):
             raise TimeoutError("the subscriber process did not come up")
-        version = [0]
+        versions = itertools.count(1)
 
         def updates(n: int) -> None:
             for _ in range(n):
-                sac.update(replay.sample(args.batch, generator))
+                sac.update(sample())
 
         def updates_and_publish(n: int) -> None:
             for _ in range(n):
-                sac.update(replay.sample(args.batch, generator))
-                version[0] += 1
+                sac.update(sample())
                 tensors = sac_tensors(sac, ("actor",))
-                weights_out.send(Weights(policy_version=version[0], tensors=tensors))
+                weights_out.send(Weights(policy_version=next(versions), tensors=tensors))
 
         print(f"warming up ({'eager' if args.no_compile else 'compiling the update'}) ...")
         updates_and_publish(300)

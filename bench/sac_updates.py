@@ -31,7 +31,7 @@ from sb3_yardstick import sb3_sac
 import early  # noqa: F401  (registers the early/Nav*-v0 environments)
 from early.envs import BatchedNavEnv, load_task
 from early.replay import DualReplay
-from early.sac import SAC, SACConfig
+from early.sac import SAC, Batch, SACConfig
 from early.torch_setup import configure_torch
 
 TRANSITIONS = 20_000
@@ -57,10 +57,11 @@ def nav_transitions(n: int, seed: int = 0) -> tuple[np.ndarray, ...]:
     return tuple(np.concatenate(column)[:n] for column in zip(*parts, strict=True))
 
 
-def ours(
-    batch_size: int, data: tuple[np.ndarray, ...], layer_norm: bool, compile: bool = False
-) -> Callable[[int], None]:
-    """``run(n)`` does n of our updates, sampling like the learner does."""
+def our_agent(
+    batch_size: int, data: tuple[np.ndarray, ...], layer_norm: bool = True, compile: bool = False
+) -> tuple[SAC, Callable[[], Batch]]:
+    """Our SAC, seeded, and ``sample()``: its next batch of ``data`` in a 1e6 replay,
+    drawn as the learner draws them."""
     torch.manual_seed(0)
     config = SACConfig(batch_size=batch_size, critic_layer_norm=layer_norm, compile=compile)
     sac = SAC(4, 2, np.full(4, 20.0), config)
@@ -68,10 +69,18 @@ def ours(
     obs, actions, rewards, next_obs, terminated = data
     replay.add_agent(obs, actions, rewards, next_obs, terminated.astype(np.float32))
     generator = torch.Generator().manual_seed(0)
+    return sac, lambda: replay.sample(batch_size, generator)
+
+
+def ours(
+    batch_size: int, data: tuple[np.ndarray, ...], layer_norm: bool, compile: bool = False
+) -> Callable[[int], None]:
+    """``run(n)`` does n of our updates, sampling like the learner does."""
+    sac, sample = our_agent(batch_size, data, layer_norm, compile)
 
     def run(n: int) -> None:
         for _ in range(n):
-            sac.update(replay.sample(batch_size, generator))
+            sac.update(sample())
 
     return run
 
