@@ -348,6 +348,10 @@ class Credit(Message):
     # An actor scores a finished episode once this reaches the episode's end, with the
     # critics the learner sent before this credit: those that trained on all of it.
     consumed: int = -1
+    # The version of those critics (-1: not said). They travel on another key, and each
+    # subscriber has its own thread, so this credit can be handled before they are: the
+    # actor waits until it holds critics of at least this version.
+    critics: int = -1
     sent_at: float = field(default_factory=now)
     version: int = SCHEMA_VERSION
 

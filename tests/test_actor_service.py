@@ -270,20 +270,26 @@ def test_a_finished_episode_is_scored_with_the_critics_that_trained_on_it(
 ):
     """A learner that says what it trained on (``Credit.consumed``) sends the critics for a
     finished episode once it has trained on the episode's last batch, before the credit
-    that says so. The actor waits for that credit to score the episode, with those
-    critics; one that never comes is scored after ``SCORE_WAIT`` with what it has."""
+    that says so and names their version. The actor waits for that credit and those
+    critics to score the episode, even when the credit is handled first (each key has
+    its own callback thread, and the critics take longer to decode); an episode whose
+    credit never comes is scored after ``SCORE_WAIT`` with what it has."""
     played, _, log = setup
     acting, trained = fresh_sac(1), fresh_sac(2)
     full = Weights(policy_version=3, tensors=sac_tensors(acting))
-    critics = Weights(policy_version=3, tensors=sac_tensors(trained, ("critic",)))
+    critics = Weights(policy_version=4, tensors=sac_tensors(trained, ("critic",)))
     played.start(full, Credit(actor_id=ACTOR, grant=500, env_step=0, consumed=0), log)
     first_end = played.batches.wait_for(lambda b: b.episode_end, 30.0)
     time.sleep(0.5)
     assert not played.summaries.snapshot(), "scored before the learner trained on it"
 
-    played.weights_out.send(critics)
     ends = first_end.env_steps
-    played.credit_out.send(Credit(actor_id=ACTOR, grant=500, env_step=ends, consumed=ends))
+    played.credit_out.send(
+        Credit(actor_id=ACTOR, grant=500, env_step=ends, consumed=ends, critics=4)
+    )
+    time.sleep(0.5)  # the race, lost on purpose: the credit is in, the critics are not
+    assert not played.summaries.snapshot(), "scored without the critics the credit named"
+    played.weights_out.send(critics)
     summary = played.summaries.wait_for(lambda s: s.episode == 0, 10.0)
     batches = list({b.seq: b for b in played.batches.snapshot()}.values())
     trajectory = join_batches(sorted(batches, key=lambda b: b.seq))[0]
@@ -304,3 +310,35 @@ def test_a_finished_episode_is_scored_with_the_critics_that_trained_on_it(
     assert played.summaries.wait_for(lambda s: s.episode == 1, SCORE_WAIT + 10.0)
     stale = "early_actor_episodes_scored_without_fresh_critics_total"
     assert metric(played.actor_port, stale) >= 1
+
+
+def test_in_lockstep_the_step_a_credit_allows_goes_out_before_the_episode_is_scored(
+    setup: tuple[PlayedLearner, subprocess.Popen, Path],
+):
+    """At a window of one step the learner waits for each step while the actor waits for
+    each credit. Scoring a finished episode takes milliseconds, so the actor does it after
+    sending the step that the "trained on it" credit allows, while the learner trains on
+    that step, not between the credit and the step."""
+    played, _, log = setup
+    full = Weights(policy_version=0, tensors=sac_tensors(fresh_sac(1)))
+    played.start(full, Credit(actor_id=ACTOR, grant=1, env_step=0, consumed=0), log)
+    step = 1
+    while True:  # one step of credit at a time, each once the step before has come
+        batch = played.batches.wait_for(lambda b, s=step: b.env_steps == s, 10.0)
+        if batch.episode_end:
+            break
+        played.credit_out.send(Credit(actor_id=ACTOR, grant=step + 1, env_step=step))
+        step += 1
+    ends = step
+    assert not played.summaries.snapshot(), "scored before the learner trained on it"
+
+    critics = Weights(policy_version=1, tensors=sac_tensors(fresh_sac(2), ("critic",)))
+    played.weights_out.send(critics)
+    played.credit_out.send(
+        Credit(actor_id=ACTOR, grant=ends + 1, env_step=ends, consumed=ends, critics=1)
+    )
+    summary = played.summaries.wait_for(lambda s: s.episode == 0, 10.0)
+    after = played.batches.wait_for(lambda b: b.env_steps == ends + 1, 10.0)
+    assert summary.env_steps == ends
+    # Both stamped in the actor's process, as each message was made.
+    assert after.sent_at <= summary.sent_at, "scored between the credit and its step"

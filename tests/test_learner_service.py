@@ -498,16 +498,19 @@ def test_the_policy_goes_out_after_every_update_and_the_critics_at_episode_ends(
     tmp_path: Path,
 ):
     """Every update's weights carry the policy alone; once the learner has trained on an
-    episode's last batch it sends the critics, and then the credit that says so."""
+    episode's last batch it sends the critics, and then the credit that says so and
+    names their version (the actor may handle that credit first)."""
     end = BATCH + 3
     with played_actor(tmp_path, "critics-test", "--train-ahead", "0") as actor:
         for step in range(1, end):
-            actor.step(step)
-        assert actor.step(end, episode_end=True).consumed == end
+            assert actor.step(step).critics == -1  # no episode trained on yet
+        credit = actor.step(end, episode_end=True)
+        assert credit.consumed == end
         critics = actor.weights.wait_for(
             lambda w: w.policy_version > 0 and "critic" in tensor_parts(w.tensors), 10.0
         )
         sent = actor.weights.snapshot()
+    assert credit.critics == critics.policy_version
     assert critics.policy_version == end - BATCH + 1  # the updates inline did by then
     assert tensor_parts(critics.tensors) == {"critic"}
     policies = [w for w in sent if w.policy_version > 0 and w is not critics]

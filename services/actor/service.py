@@ -11,9 +11,11 @@ and before it waits for credit it sends what it has, so the learner can train on
 them and grant more. Each finished episode is scored for uncertainty and sent as
 an :class:`EpisodeSummary` (reliable), as inline, with the critics that trained on
 its last step: the learner sends the critics once it has trained on an episode's
-last batch, before the credit whose ``consumed`` says so, and the actor keeps
-stepping meanwhile (it scores the episode at the first step that credit has
-come, or after ``SCORE_WAIT`` seconds with the critics it has). Batches and
+last batch, before the credit whose ``consumed`` says so (and whose ``critics``
+names their version), and the actor keeps stepping meanwhile: it scores the
+episode once it holds both that credit and those critics, after it has sent the
+step the credit allowed and before it waits again, or after ``SCORE_WAIT``
+seconds with the critics it has. Batches and
 summaries are tagged with the newest policy version that acted: newer weights
 are swapped in at any step, as inline. It stops on SIGTERM or when the learner
 says the run is done.
@@ -132,6 +134,7 @@ class LearnerFeed:
         self.grant = 0
         self.learner_step = 0
         self.consumed = -1  # -1: the learner does not say; then episodes are scored at once
+        self.critics_needed = -1  # the version of the critics that trained on ``consumed``
         self.done = False
 
     def on_weights(self, msg: Weights) -> None:
@@ -146,6 +149,7 @@ class LearnerFeed:
                 self.critics is None or msg.policy_version >= self.critics.policy_version
             ):
                 self.critics = msg
+                self._cond.notify_all()
 
     def on_credit(self, msg: Credit) -> None:
         with self._cond:
@@ -153,7 +157,20 @@ class LearnerFeed:
             self.grant = max(self.grant, msg.grant)
             self.learner_step = max(self.learner_step, msg.env_step)
             self.consumed = max(self.consumed, msg.consumed)
+            self.critics_needed = max(self.critics_needed, msg.critics)
             self._cond.notify_all()
+
+    def trained_on(self) -> int:
+        """The actor's step count up to which the learner has trained and its critics
+        for scoring have come; -1 if the learner does not say what it trained on."""
+        with self._cond:
+            if self.consumed < 0:
+                return -1
+            needed = self.critics_needed
+            if needed >= 0 and (self.critics is None or self.critics.policy_version < needed):
+                # The credit overtook the critics (another subscriber's thread): wait.
+                return 0
+            return self.consumed
 
     def on_status(self, msg: LearnerStatus) -> None:
         if msg.done:
@@ -247,13 +264,16 @@ class RolloutWorker:
         while True:
             if self.steps >= self.feed.grant and self.cutter.pending:
                 self.send_batch()  # the learner needs these steps to grant more
+            # Score here, after a send and before the wait: the learner is training on
+            # what was sent, so the scoring (about 4 ms) overlaps its update. Between a
+            # credit and the step it allows, it held up the step the learner waits for.
+            self.score_finished()
             if not self.wait_for_credit():
                 return None
             # Newer weights take over mid-episode, as the inline trainer's policy changes
             # after every update: waiting for the episode's end made early episodes run
             # on a policy hundreds of updates old.
             self.swap_weights()
-            self.score_finished()
             action = self.act(obs)
             obs, reward, terminated, truncated, _ = self.env.step(action)
             self.cutter.record(action, reward, obs)
@@ -312,7 +332,7 @@ class RolloutWorker:
         it does not say what it trained on, those older than ``SCORE_WAIT``, or every
         one without ``wait``), with the newest critics it sent."""
         now = time.monotonic()
-        consumed = self.feed.consumed
+        consumed = self.feed.trained_on()
         while self.finished:
             episode = self.finished[0]
             trained = consumed < 0 or consumed >= episode.env_steps

@@ -161,7 +161,9 @@ class LearnerService:
         self.version = -1
         self.weights: Weights | None = None  # the last version published, for re-sends
         self.published_at_update = 0
-        self.sent_grants: dict[str, tuple[int, int]] = {}  # (grant, consumed) last sent
+        self.sent_grants: dict[str, tuple[int, int, int]] = {}  # the last Credit's numbers
+        # Per actor, the version of the critics sent for its last episode trained on.
+        self.scoring_critics: dict[str, int] = {}
         self._next_status = self._next_credit = self._next_weights_retry = 0.0
         self._demo_lock = threading.Lock()
         self._closed = False
@@ -339,6 +341,7 @@ class LearnerService:
                 log.info("actor %s left", ident)
                 self.flow.leave(ident)
                 self.sent_grants.pop(ident, None)
+                self.scoring_critics.pop(ident, None)
                 publisher_ = self.credit_out.pop(ident, None)
                 if publisher_ is not None:
                     publisher_.close()
@@ -367,9 +370,10 @@ class LearnerService:
         episode its actor gets the critics to score that episode with (before the credit
         that says so, which :meth:`serve_bus` sends next)."""
         if self.current is not None:
-            self.flow.consumed(self.current.batch.actor_id, self.current.count)
+            actor_id = self.current.batch.actor_id
+            self.flow.consumed(actor_id, self.current.count)
             if self.current.batch.episode_end:
-                self.publish_critics()
+                self.scoring_critics[actor_id] = self.publish_critics()
             self.current = None
 
     def target_updates(self, env_steps: int) -> int:
@@ -453,14 +457,16 @@ class LearnerService:
             self._next_credit = now + CREDIT_EVERY
         for actor_id, grant in grants.items():
             consumed = self.flow.accounts[actor_id].consumed
-            if resend or self.sent_grants.get(actor_id) != (grant, consumed):
-                self.sent_grants[actor_id] = (grant, consumed)
+            critics = self.scoring_critics.get(actor_id, -1)
+            if resend or self.sent_grants.get(actor_id) != (grant, consumed, critics):
+                self.sent_grants[actor_id] = (grant, consumed, critics)
                 self.credit(actor_id).send(
                     Credit(
                         actor_id=actor_id,
                         grant=grant,
                         env_step=self.learner.env_steps,
                         consumed=consumed,
+                        critics=critics,
                     )
                 )
 
@@ -484,19 +490,20 @@ class LearnerService:
             self.metrics.weight_version.set(self.version)
         self.weights_out.send(self.weights)
 
-    def publish_critics(self) -> None:
-        """The critics as they are now, for scoring an episode just trained on.
+    def publish_critics(self) -> int:
+        """The critics as they are now, for scoring an episode just trained on; their version.
 
         After every update only the policy goes out (a third of the bytes); the
         critics are only needed to score finished episodes. They belong to the last
         version published, or, if updates came since it, go out with the policy as
-        a new version.
+        a new version. So a version names one set of critics.
         """
         if self.learner.sac.updates > self.published_at_update:
             self.publish_weights()
         else:
             tensors = sac_tensors(self.learner.sac, ("critic",))
             self.weights_out.send(Weights(policy_version=self.version, tensors=tensors))
+        return self.version
 
     def publish_status(self, done: bool = False) -> None:
         self._next_status = time.monotonic() + STATUS_EVERY
