@@ -1,17 +1,24 @@
 """What publishing the policy after every update costs the learner, inside its update loop.
 
 The distributed learner does what the inline loop does plus one thing per update:
-it publishes the policy (``sac_tensors`` then ``Publisher.send`` of a ``Weights``)
-for the actors to act with. Timed alone this is about 0.15 ms; this benchmark
-times it where it runs, between compiled updates, with a real subscriber in a
-second process that decodes every message and loads it into an actor's networks,
-as an actor does. Rounds of updates alone and of updates each followed by a
-publish alternate in this one process, so a busy machine slows both alike::
+it publishes the policy for the actors to act with. This benchmark times that
+where it runs, between compiled updates, with a real subscriber in a second
+process that decodes every message and loads it into an actor's networks, as an
+actor does, two ways:
+
+- ``encode``: ``sac_tensors`` then ``Publisher.send`` of a ``Weights`` (the
+  learner's way until session 12; about 0.15 ms timed alone);
+- ``wire``: a :class:`~services.learner.weights.WeightsWire` payload, the same
+  bytes, put as the learner now does.
+
+Rounds of updates alone and of updates each followed by a publish of each kind
+alternate in this one process, so a busy machine slows all alike::
 
     python bench/publish_cost.py
     python bench/publish_cost.py --rounds 12 --batch 256 --no-compile
 
-The last line is ``publishing: +X.XXX ms per update (R.RRx an update alone) ...``.
+The last line is ``publishing: +X.XXX ms per update with the wire, +Y.YYY with
+encode (R.RRx less) ...``.
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ import time
 from collections.abc import Callable
 
 import numpy as np
+import zenoh
 from sac_updates import nav_transitions, our_agent
 
 from early.sac import SACConfig, build_networks
@@ -39,7 +47,7 @@ from services.bus import (
     publisher,
     subscribe,
 )
-from services.learner.weights import load_tensors, sac_tensors
+from services.learner.weights import WeightsWire, load_tensors, sac_tensors
 from services.messages import Weights
 
 KEYS = Keys("bench-publish")
@@ -87,17 +95,26 @@ def main() -> None:
             for _ in range(n):
                 sac.update(sample())
 
-        def updates_and_publish(n: int) -> None:
+        def updates_and_encode(n: int) -> None:
             for _ in range(n):
                 sac.update(sample())
                 tensors = sac_tensors(sac, ("actor",))
                 weights_out.send(Weights(policy_version=next(versions), tensors=tensors))
 
+        wire = WeightsWire(sac, ("actor",))
+
+        def updates_and_wire(n: int) -> None:
+            for _ in range(n):
+                sac.update(sample())
+                weights_out.put(zenoh.ZBytes(wire.payload(next(versions))))  # as the learner
+
         print(f"warming up ({'eager' if args.no_compile else 'compiling the update'}) ...")
-        updates_and_publish(300)
+        updates_and_encode(150)
+        updates_and_wire(150)
         kinds: dict[str, Callable[[int], None]] = {
             "updates alone": updates,
-            "updates, each then publishing the policy": updates_and_publish,
+            "updates, each then publishing by encode": updates_and_encode,
+            "updates, each then publishing by the wire": updates_and_wire,
         }
         times: dict[str, list[float]] = {name: [] for name in kinds}
         for r in range(args.rounds):
@@ -110,15 +127,19 @@ def main() -> None:
         proc.kill()
         proc.wait()
         session.close()
-    alone, published = (times[name] for name in kinds)
-    extra = statistics.median(p - a for p, a in zip(published, alone, strict=True))
-    ratio = statistics.median(p / a for p, a in zip(published, alone, strict=True))
+    alone, encoded, wired = (times[name] for name in kinds)
     for name, t in times.items():
         print(f"{name}: median {statistics.median(t):.3f} ms per update")
+    extra = {
+        kind: statistics.median(p - a for p, a in zip(run, alone, strict=True))
+        for kind, run in (("encode", encoded), ("wire", wired))
+    }
+    ratio = statistics.median(w / a for w, a in zip(wired, alone, strict=True))
     print(
-        f"publishing: +{extra:.3f} ms per update ({ratio:.2f}x an update alone; "
-        f"batch {args.batch}, {'eager' if args.no_compile else 'compiled'}, "
-        f"median over {args.rounds} rounds)"
+        f"publishing: +{extra['wire']:.3f} ms per update with the wire "
+        f"({ratio:.2f}x an update alone), +{extra['encode']:.3f} with encode "
+        f"({extra['encode'] / max(extra['wire'], 1e-9):.2f}x less; batch {args.batch}, "
+        f"{'eager' if args.no_compile else 'compiled'}, median over {args.rounds} rounds)"
     )
 
 

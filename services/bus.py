@@ -390,8 +390,9 @@ class Publisher:
         self._pub.put(payload)
         return len(payload)
 
-    def put(self, payload: bytes) -> None:
-        """Publish bytes already encoded (a resend, or a test's malformed payload)."""
+    def put(self, payload: bytes | bytearray | zenoh.ZBytes) -> None:
+        """Publish bytes already encoded (a resend, a :class:`~services.learner.weights.
+        WeightsWire` payload, or a test's malformed payload); zenoh copies a bytearray."""
         self._pub.put(payload)
 
     @property

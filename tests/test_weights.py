@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from early.sac import SAC, SACConfig, build_networks
-from services.learner.weights import load_tensors, sac_tensors, tensor_parts
+from services.learner.weights import WeightsWire, load_tensors, sac_tensors, tensor_parts
 from services.messages import BadMessage, Weights, decode, encode
 
 OBS_HIGH = np.full(4, 20.0)
@@ -97,3 +97,35 @@ def test_a_message_of_one_part_loads_that_part_and_leaves_the_other() -> None:
         load_tensors(actor, critic, partial)
     with pytest.raises(KeyError, match="no tensors"):
         load_tensors(actor, critic, {})
+
+
+@pytest.mark.parametrize("parts", [("actor",), ("critic",), ("actor", "critic")])
+def test_the_learners_wire_writes_the_bytes_encode_gives(parts: tuple[str, ...]) -> None:
+    """``WeightsWire`` keeps one buffer and copies the live tensors into it: its bytes are
+    encode's, at every width of the version number and after the networks change."""
+    sac = trained_sac()
+    wire = WeightsWire(sac, parts)
+    for version in (0, 127, 128, 255, 256, 65_535, 65_536, 1 << 32, 3):
+        sent_at = 1000.0 + version
+        want = encode(
+            Weights(policy_version=version, tensors=sac_tensors(sac, parts), sent_at=sent_at)
+        )
+        assert bytes(wire.payload(version, sent_at=sent_at)) == want, version
+        with torch.no_grad():  # as an update does, in place
+            for parameter in [*sac.actor.parameters(), *sac.critic.parameters()]:
+                parameter.mul_(0.5)
+    received = decode(bytes(wire.payload(7)), Weights)
+    assert tensor_parts(received.tensors) == set(parts)
+
+
+def test_the_learners_wire_refuses_weights_a_receiver_would() -> None:
+    sac = trained_sac()
+    wire = WeightsWire(sac, ("actor",))
+    wire.payload(1)
+    with torch.no_grad():
+        sac.actor.body[2].weight[3, 4] = float("inf")
+    with pytest.raises(BadMessage, match=r"not_finite.*actor\.body\.2\.weight"):
+        wire.payload(2)
+    sac.actor.body[2] = torch.nn.Linear(256, 128)  # other networks than it was laid out for
+    with pytest.raises(ValueError, match="tensors changed"):
+        wire.payload(3)

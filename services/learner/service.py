@@ -46,6 +46,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zenoh
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from early.learner import Learner
@@ -60,7 +61,7 @@ from services.learner.flow import (
     DEFAULT_WINDOW,
     FlowControl,
 )
-from services.learner.weights import PARTS, sac_tensors
+from services.learner.weights import PARTS, WeightsWire
 from services.messages import (
     TLX_SCALES,
     Credit,
@@ -70,7 +71,6 @@ from services.messages import (
     LearnerStatus,
     TaskLoad,
     TransitionBatch,
-    Weights,
 )
 from services.service import ServiceOptions, ServiceRuntime
 
@@ -159,7 +159,8 @@ class LearnerService:
         self.current: Arrival | None = None  # the batch being trained on
         self.skipped = 0  # updates owed that could not run (no batch in the buffer)
         self.version = -1
-        self.weights: Weights | None = None  # the last version published, for re-sends
+        self.weights: zenoh.ZBytes | None = None  # the last version published, for re-sends
+        self.wires: dict[tuple[str, ...], WeightsWire] = {}  # by the parts they carry
         self.published_at_update = 0
         self.sent_grants: dict[str, tuple[int, int, int]] = {}  # the last Credit's numbers
         # Per actor, the version of the critics sent for its last episode trained on.
@@ -485,10 +486,16 @@ class LearnerService:
         if not republish or self.weights is None:
             self.version += 1
             self.published_at_update = self.learner.sac.updates
-            tensors = sac_tensors(self.learner.sac, parts)
-            self.weights = Weights(policy_version=self.version, tensors=tensors)
+            # As ZBytes: zenoh copies the buffer once, and a re-send copies nothing.
+            self.weights = zenoh.ZBytes(self.wire(parts).payload(self.version))
             self.metrics.weight_version.set(self.version)
-        self.weights_out.send(self.weights)
+        self.weights_out.put(self.weights)
+
+    def wire(self, parts: tuple[str, ...]) -> WeightsWire:
+        """The writer of ``Weights`` messages carrying ``parts``, made on first use."""
+        if parts not in self.wires:
+            self.wires[parts] = WeightsWire(self.learner.sac, parts)
+        return self.wires[parts]
 
     def publish_critics(self) -> int:
         """The critics as they are now, for scoring an episode just trained on; their version.
@@ -501,8 +508,7 @@ class LearnerService:
         if self.learner.sac.updates > self.published_at_update:
             self.publish_weights()
         else:
-            tensors = sac_tensors(self.learner.sac, ("critic",))
-            self.weights_out.send(Weights(policy_version=self.version, tensors=tensors))
+            self.weights_out.put(self.wire(("critic",)).payload(self.version))
         return self.version
 
     def publish_status(self, done: bool = False) -> None:
