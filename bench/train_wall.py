@@ -1,7 +1,11 @@
 """Wall time of a nav-1 training run: EARLY distributed and inline, against a plain SB3 loop.
 
-Three commands, one after another in this one call (``--repeats`` alternates them
-again), each timed whole (start-up included) and by the run's own clock:
+Three commands, one after another in this one call, each timed whole (start-up
+included) and by the run's own clock. ``--repeats`` runs them again, each round
+in the reverse order of the one before (SB3, inline, distributed, then
+distributed, inline, SB3), so that a machine that drifts over the call slows
+both sides of a ratio alike; the figures are medians over rounds of each
+round's own ratio:
 
 - ``early train --actors 1``: the embedded distributed system (learner, broker,
   one RRT* worker, one actor as processes on loopback zenoh);
@@ -157,45 +161,51 @@ def main() -> None:
     own: dict[str, list[float]] = {name: [] for name in whole}
     cpu: dict[str, list[float]] = {name: [] for name in whole}
     updates: dict[str, int] = {}
+    order = [*yardsticks, *(name for name, _ in variants)]
+    settings = dict(variants)
     for r in range(args.repeats):
-        if yardsticks:
-            log = out / f"sb3-{r}.log"
-            wall, seconds = run(sb3_cmd, env, log)
-            whole["sb3"].append(wall)
-            cpu["sb3"].append(seconds)
-            result = json.loads(log.read_text().strip().splitlines()[-1])
-            own["sb3"].append(result["wall_seconds"])
-            updates["sb3"] = result["updates"]
-        for name, extra in variants:
-            run_dir = out / f"{name}-{r}"
-            command = [*early_cmd, *extra, "--run-dir", str(run_dir)]
-            wall, seconds = run(command, env, out / f"{name}-{r}.log")
+        for name in order if r % 2 == 0 else order[::-1]:
+            if name == "sb3":
+                log = out / f"sb3-{r}.log"
+                wall, seconds = run(sb3_cmd, env, log)
+                result = json.loads(log.read_text().strip().splitlines()[-1])
+            else:
+                run_dir = out / f"{name}-{r}"
+                command = [*early_cmd, *settings[name], "--run-dir", str(run_dir)]
+                wall, seconds = run(command, env, out / f"{name}-{r}.log")
+                result = json.loads((run_dir / "summary.json").read_text())
             whole[name].append(wall)
             cpu[name].append(seconds)
-            summary = json.loads((run_dir / "summary.json").read_text())
-            own[name].append(summary["wall_seconds"])
-            updates[name] = summary["updates"]
+            own[name].append(result["wall_seconds"])
+            updates[name] = result["updates"]
         print(f"round {r}: " + ", ".join(f"{k} {v[-1]:.0f} s" for k, v in whole.items()))
 
-    med = {name: statistics.median(v) for name, v in whole.items()}
-    med_own = {name: statistics.median(v) for name, v in own.items()}
-    med_cpu = {name: statistics.median(v) for name, v in cpu.items()}
     for name in whole:
+        median_own = statistics.median(own[name])
         print(
-            f"{name}: {med[name]:.1f} s whole command, {med_own[name]:.1f} s by the run's "
-            f"clock, {med_cpu[name]:.1f} CPU s, {updates[name]} updates "
-            f"({updates[name] / med_own[name]:.0f} updates/s)"
+            f"{name}: {statistics.median(whole[name]):.1f} s whole command, {median_own:.1f} s "
+            f"by the run's clock, {statistics.median(cpu[name]):.1f} CPU s, {updates[name]} "
+            f"updates ({updates[name] / median_own:.0f} updates/s)"
         )
     print(f"runs in {out}")
     others = yardsticks + [name for name, _ in variants if name != "inline"]
 
-    def ratios(of: dict[str, float]) -> str:
-        return " and ".join(f"{of[name] / of['inline']:.2f}x" for name in others)
+    def ratio(of: dict[str, list[float]], name: str) -> float:
+        """The median over rounds of each round's ``name``/inline."""
+        return statistics.median(a / b for a, b in zip(of[name], of["inline"], strict=True))
 
+    def ratios(of: dict[str, list[float]]) -> str:
+        return " and ".join(f"{ratio(of, name):.2f}x" for name in others)
+
+    if args.repeats > 1:
+        for name in others:
+            rounds = zip(whole[name], whole["inline"], strict=True)
+            each = ", ".join(f"{a / b:.2f}x" for a, b in rounds)
+            print(f"{name}/inline by round: {each}")
     print(
-        ", ".join(f"{name}/inline {med[name] / med['inline']:.2f}x" for name in others)
-        + f" (whole commands, {args.steps} steps; by the runs' clocks {ratios(med_own)}; "
-        f"CPU seconds {ratios(med_cpu)})"
+        ", ".join(f"{name}/inline {ratio(whole, name):.2f}x" for name in others)
+        + f" (whole commands, {args.steps} steps; by the runs' clocks {ratios(own)}; "
+        f"CPU seconds {ratios(cpu)}; medians over {args.repeats} rounds of each round's ratio)"
     )
 
 

@@ -217,6 +217,7 @@ class RolloutWorker:
         self.version = -1
         self.critics: Weights | None = None  # the critics loaded into the policy copy
         self.finished: list[FinishedEpisode] = []  # episodes not scored yet
+        self.scored_stale = 0  # episodes scored without the critics that trained on them
         self.steps = 0
         self.episode = 0
         self.cutter = BatchCutter(actor_id, batch_steps)
@@ -339,6 +340,7 @@ class RolloutWorker:
             if wait and not trained and now - episode.ended_at < SCORE_WAIT:
                 return
             if not trained:
+                self.scored_stale += 1
                 self.metrics.scored_stale.inc()
             self.finished.pop(0)
             self.send_summary(episode)
@@ -390,4 +392,11 @@ def run_actor(options: ServiceOptions, config: TrainConfig, actor_id: str, seed:
         worker = RolloutWorker(runtime, config, actor_id, seed)
         log.info("actor %s (seed %d) up; metrics at %s", actor_id, seed, runtime.metrics_url)
         worker.run()
-        log.info("actor %s: %d episodes, %d env steps", actor_id, worker.episode, worker.steps)
+        log.info(
+            "actor %s: %d episodes, %d env steps, %d scored without the critics that "
+            "trained on them",
+            actor_id,
+            worker.episode,
+            worker.steps,
+            worker.scored_stale,
+        )
