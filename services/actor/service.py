@@ -217,7 +217,6 @@ class RolloutWorker:
         self.version = -1
         self.critics: Weights | None = None  # the critics loaded into the policy copy
         self.finished: list[FinishedEpisode] = []  # episodes not scored yet
-        self.scored_stale = 0  # episodes scored without the critics that trained on them
         self.steps = 0
         self.episode = 0
         self.cutter = BatchCutter(actor_id, batch_steps)
@@ -340,7 +339,6 @@ class RolloutWorker:
             if wait and not trained and now - episode.ended_at < SCORE_WAIT:
                 return
             if not trained:
-                self.scored_stale += 1
                 self.metrics.scored_stale.inc()
             self.finished.pop(0)
             self.send_summary(episode)
@@ -398,5 +396,7 @@ def run_actor(options: ServiceOptions, config: TrainConfig, actor_id: str, seed:
             actor_id,
             worker.episode,
             worker.steps,
-            worker.scored_stale,
+            runtime.registry.get_sample_value(
+                "early_actor_episodes_scored_without_fresh_critics_total"
+            ),
         )

@@ -32,20 +32,24 @@ PARTS = ("actor", "critic")
 BIN_HEADER_BYTES = {0xC4: 2, 0xC5: 3, 0xC6: 5}
 
 
-def module_tensors(modules: dict[str, nn.Module]) -> dict[str, np.ndarray]:
-    """Every entry of every module's state dict (buffers too), prefixed by its part name."""
+def live_tensors(sac: SAC, parts: Iterable[str] = PARTS) -> dict[str, torch.Tensor]:
+    """``parts`` of ``sac`` an actor uses, the policy (``actor``), the online twin critics
+    (``critic``) or both: every entry of their state dicts (buffers too), the live
+    tensors themselves, named ``<part>.<name>``."""
+    modules = {"actor": sac.actor, "critic": sac.critic}
     return {
-        f"{part}.{name}": value.detach().cpu().numpy().astype(np.float32)
-        for part, module in modules.items()
-        for name, value in module.state_dict().items()
+        f"{part}.{name}": value
+        for part in parts
+        for name, value in modules[part].state_dict(keep_vars=True).items()
     }
 
 
 def sac_tensors(sac: SAC, parts: Iterable[str] = PARTS) -> dict[str, np.ndarray]:
-    """``parts`` of ``sac`` an actor uses: the policy (``actor``), the online twin critics
-    (``critic``) or both."""
-    modules = {"actor": sac.actor, "critic": sac.critic}
-    return module_tensors({part: modules[part] for part in parts})
+    """:func:`live_tensors` copied out as float32 arrays, for a ``Weights`` message."""
+    return {
+        name: value.detach().cpu().numpy().astype(np.float32)
+        for name, value in live_tensors(sac, parts).items()
+    }
 
 
 def tensor_parts(tensors: dict[str, np.ndarray]) -> set[str]:
@@ -126,7 +130,7 @@ class WeightsWire:
         version = msgpack.packb(policy_version)
         if len(version) != self._width:
             self._lay_out(len(version))
-        live = self._live_tensors()
+        live = live_tensors(self.sac, self.parts)
         if [(n, v.numel()) for n, v in self._slots] != [(n, t.numel()) for n, t in live.items()]:
             raise ValueError("the networks' tensors changed since the layout was made")
         buffer = self._buffer
@@ -144,17 +148,9 @@ class WeightsWire:
                     raise BadMessage("not_finite", f"tensors[{name}] has NaN or inf")
         return buffer
 
-    def _live_tensors(self) -> dict[str, torch.Tensor]:
-        modules = {"actor": self.sac.actor, "critic": self.sac.critic}
-        return {
-            f"{part}.{name}": value
-            for part in self.parts
-            for name, value in modules[part].state_dict(keep_vars=True).items()
-        }
-
     def _lay_out(self, width: int) -> None:
         """The message's bytes with placeholder data, and where each value goes in them."""
-        live = self._live_tensors()
+        live = live_tensors(self.sac, self.parts)
         for name, value in live.items():
             if value.dtype != torch.float32:
                 raise TypeError(f"{name} is {value.dtype}; weights on the wire are float32")
