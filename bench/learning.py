@@ -48,7 +48,8 @@ def run_one(
         summary = json.loads(summary_path.read_text())
         if summary.get("status") == "completed" and summary.get("env_steps") == steps:
             return summary
-    env = {**os.environ, "EARLY_TORCH_THREADS": str(threads)}
+    # Runs share the cores: none keeps one to itself (services/cpu_plan.py).
+    env = {**os.environ, "EARLY_TORCH_THREADS": str(threads), "EARLY_CPU_PLAN": "none"}
     command = [
         sys.executable,
         "-m",

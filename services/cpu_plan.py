@@ -13,6 +13,12 @@ cache. A plan keeps the training thread on one core and everything else off it::
     plan = CpuPlan.from_env()          # in the learner, once its threads are up
     plan.pin_training_thread()         # this thread: plan.training; every other: plan.others
 
+Two runs that each kept a core for training would share it, so one run at a
+time holds the plan: :func:`claim` takes a machine-wide lock for the run's
+lifetime (the kernel drops it when the launcher exits, however it exits), and a
+second run started meanwhile runs without one. Grids of parallel runs set
+``EARLY_CPU_PLAN=none`` for all of theirs.
+
 Linux only (``os.sched_setaffinity`` on thread ids); elsewhere there is no plan.
 """
 
@@ -20,11 +26,14 @@ from __future__ import annotations
 
 import contextlib
 import os
+import tempfile
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import IO
 
 ENV_VAR = "EARLY_CPU_PLAN"
+LOCK_PATH = Path(tempfile.gettempdir()) / "early-cpu-plan.lock"
 
 
 @dataclass(frozen=True)
@@ -94,6 +103,25 @@ class CpuPlan:
         me = _this_thread()
         for thread in _threads():
             _set(thread, self.training if thread == me else self.others)
+
+
+def claim(path: Path = LOCK_PATH) -> IO[bytes] | None:
+    """The machine's plan lock, held while the returned file stays open; None if taken.
+
+    Another user's lock file (not ours to open) counts as taken.
+    """
+    import fcntl  # Linux, as the plan itself
+
+    try:
+        lock = path.open("ab")
+    except OSError:
+        return None
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        lock.close()
+        return None
+    return lock
 
 
 def _cores(text: str) -> frozenset[int]:

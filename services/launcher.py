@@ -39,6 +39,7 @@ from early.train import TrainConfig
 from services.bus import BusConfig, Keys, RejectCounter, free_port, open_session, subscribe
 from services.cpu_plan import ENV_VAR as CPU_PLAN_VAR
 from services.cpu_plan import CpuPlan
+from services.cpu_plan import claim as claim_cpu_plan
 from services.messages import LearnerStatus
 
 if TYPE_CHECKING:
@@ -281,8 +282,12 @@ def run_embedded(
     env.setdefault("EARLY_TORCH_THREADS", str(threads))
     cores = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
     plan = cpu_plan_for(options, cores, env)
+    plan_lock = claim_cpu_plan() if plan is not None else None
+    if plan is not None and plan_lock is None:
+        print("note: another run holds the CPU plan; this one runs without", file=sys.stderr)
+        plan = None
+    env = plan.to_env(env) if plan is not None else {**env, CPU_PLAN_VAR: "none"}
     if plan is not None:
-        env = plan.to_env(env)
         plan.keep_off_training()  # the hub's threads too, started below
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     hub = open_session(BusConfig.hub(endpoint))
@@ -347,4 +352,6 @@ def run_embedded(
         hub.close()
         if plan is not None:
             CpuPlan.allow(cores)
+        if plan_lock is not None:
+            plan_lock.close()
     return json.loads((run_dir / "summary.json").read_text())

@@ -6,10 +6,11 @@ import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 
-from services.cpu_plan import ENV_VAR, CpuPlan
+from services.cpu_plan import ENV_VAR, CpuPlan, claim
 from support import thread_cores
 
 CORES = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
@@ -70,3 +71,25 @@ def test_the_training_thread_gets_its_core_and_every_other_thread_leaves_it():
     finally:
         child.communicate("\n", timeout=20)
     assert child.returncode == 0
+
+
+def test_one_run_at_a_time_holds_the_plan(tmp_path: Path):
+    lock = tmp_path / "plan.lock"
+    # flock locks belong to the open file: ask from a process of its own.
+    probe = [
+        sys.executable,
+        "-c",
+        "import pathlib, sys; from services.cpu_plan import claim; "
+        "print(claim(pathlib.Path(sys.argv[1])) is None)",
+        str(lock),
+    ]
+
+    def taken() -> bool:
+        result = subprocess.run(probe, capture_output=True, text=True, check=True)
+        return result.stdout.strip() == "True"
+
+    first = claim(lock)
+    assert first is not None
+    assert taken()
+    first.close()
+    assert not taken()
