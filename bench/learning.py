@@ -48,8 +48,7 @@ def run_one(
         summary = json.loads(summary_path.read_text())
         if summary.get("status") == "completed" and summary.get("env_steps") == steps:
             return summary
-    # Runs share the cores: none keeps one to itself (services/cpu_plan.py).
-    env = {**os.environ, "EARLY_TORCH_THREADS": str(threads), "EARLY_CPU_PLAN": "none"}
+    env = {**os.environ, "EARLY_TORCH_THREADS": str(threads)}
     command = [
         sys.executable,
         "-m",

@@ -25,7 +25,6 @@ do the same number of updates::
     python bench/train_wall.py --steps 5000 --threads 1
     python bench/train_wall.py --threads 1 --windows 1,2   # the actor in lockstep, and 2 ahead
     python bench/train_wall.py --threads 1 --train-ahead 0,1 --no-sb3   # the learner ahead
-    python bench/train_wall.py --threads 1 --pin-learner on,off --no-sb3 --repeats 2
 
 The last line is ``sb3/inline R.RRx, distributed/inline R.RRx ...``.
 """
@@ -125,13 +124,6 @@ def main() -> None:
         help="distributed runs at these learner --train-ahead values, e.g. 0,1 (each window)",
     )
     parser.add_argument(
-        "--pin-learner",
-        default="",
-        choices=["", "on", "off", "on,off", "off,on"],
-        help="distributed runs with the learner's training thread on a core of its own "
-        "(on), without (off), or both (on,off); default: the embedded default",
-    )
-    parser.add_argument(
         "--no-sb3",
         action="store_true",
         help="leave out the SB3 loop (20 minutes at 1e5 steps) when only distributed/inline "
@@ -162,12 +154,8 @@ def main() -> None:
     sb3_cmd += ["--eval-episodes", str(args.eval_episodes)]
 
     variants = [("inline", ["--inline"])]
-    pins = [p.strip() for p in args.pin_learner.split(",") if p.strip()] or [""]
     for tags, settings in learner_settings(args.windows, args.train_ahead):
-        for pin in pins:
-            name = "-".join(["distributed", *tags, *([f"pin-{pin}"] if pin else [])])
-            flag = {"": [], "on": ["--pin-learner"], "off": ["--no-pin-learner"]}[pin]
-            variants.append((name, ["--actors", "1", *settings, *flag]))
+        variants.append(("-".join(["distributed", *tags]), ["--actors", "1", *settings]))
     yardsticks = [] if args.no_sb3 else ["sb3"]
     whole: dict[str, list[float]] = {y: [] for y in yardsticks} | {n: [] for n, _ in variants}
     own: dict[str, list[float]] = {name: [] for name in whole}

@@ -200,15 +200,6 @@ def train(
             "learner's)."
         ),
     ] = None,
-    pin_learner: Annotated[
-        bool | None,
-        typer.Option(
-            "--pin-learner/--no-pin-learner",
-            help="Keep the learner's training thread on a core of its own and the other "
-            "services off it, when it trains on one torch thread (distributed; default: on).",
-            show_default=False,
-        ),
-    ] = None,
 ) -> None:
     """Train an agent and write its run directory."""
     from early.envs import TaskError, load_task
@@ -258,7 +249,6 @@ def train(
         "--oracle-workers": oracle_workers is not None,
         "--ray": ray,
         "--ray-address": ray_address is not None,
-        "--pin-learner/--no-pin-learner": pin_learner is not None,
     }
     for flag in (flag for flag, given in service_options.items() if given and inline):
         _fail(f"{flag} is an option of the distributed services (no --inline)")
@@ -313,13 +303,9 @@ def train(
                 "learner_args": learner_args,
             }
             # Counts not given take the services' own defaults (EmbeddedOptions).
-            for name, given in (
-                ("actors", actors),
-                ("oracle_workers", oracle_workers),
-                ("pin_learner", pin_learner),
-            ):
-                if given is not None:
-                    options[name] = given
+            for name, count in (("actors", actors), ("oracle_workers", oracle_workers)):
+                if count is not None:
+                    options[name] = count
             summary = DISTRIBUTED_RUNNER(config, run_dir, options, progress)
         else:
             summary = run_training(config, run_dir, progress)

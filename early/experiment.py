@@ -48,8 +48,6 @@ __all__ = [
 
 RUN_MARKER = "experiment.json"  # in each run dir: the `early train` options it was started with
 INTERRUPT_GRACE_SECONDS = 30.0  # an interrupted run gets this long to write its summary
-# The embedded run's CPU plan (services/cpu_plan.py): "none" when runs share the cores.
-CPU_PLAN_VAR = "EARLY_CPU_PLAN"
 
 
 class ExperimentError(ValueError):
@@ -240,8 +238,6 @@ class LocalRunner:
 
     def start(self, run: GridRun, args: list[str], run_dir: Path) -> None:
         env = {**os.environ, "EARLY_TORCH_THREADS": str(self.threads)}
-        if self.slots > 1:
-            env[CPU_PLAN_VAR] = "none"  # parallel runs would all keep the same core
         with (run_dir / "train.log").open("wb") as log:
             # Own session: a Ctrl-C at the terminal reaches only the experiment, which
             # then interrupts each run once (a second SIGINT could break its clean exit).
@@ -287,8 +283,7 @@ def _train_on_worker(args: list[str], threads: int) -> tuple[int, bytes]:
     with tempfile.TemporaryDirectory(prefix="early-run-") as scratch:
         run_dir = Path(scratch) / "run"
         run_dir.mkdir()
-        # Other tasks share the node: no run keeps a core to itself (services/cpu_plan.py).
-        env = {**os.environ, "EARLY_TORCH_THREADS": str(threads), CPU_PLAN_VAR: "none"}
+        env = {**os.environ, "EARLY_TORCH_THREADS": str(threads)}
         with (run_dir / "train.log").open("wb") as log:
             code = subprocess.run(
                 _train_command(args, run_dir), stdout=log, stderr=subprocess.STDOUT, env=env

@@ -37,9 +37,6 @@ from typing import IO, TYPE_CHECKING, Any
 from early.learner import Progress
 from early.train import TrainConfig
 from services.bus import BusConfig, Keys, RejectCounter, free_port, open_session, subscribe
-from services.cpu_plan import ENV_VAR as CPU_PLAN_VAR
-from services.cpu_plan import CpuPlan
-from services.cpu_plan import claim as claim_cpu_plan
 from services.messages import LearnerStatus
 
 if TYPE_CHECKING:
@@ -64,9 +61,6 @@ class EmbeddedOptions:
     teach_rate: float = 10.0  # env steps per second while a person drives
     human_timeout: float = 600.0  # seconds a person has per request (mixed: before the oracle)
     task_load_wait: float = 600.0  # seconds a finished run waits for an open session's form
-    # The learner's training thread on a core of its own when it trains on one torch
-    # thread (2-3 cores) and the services are local processes (services/cpu_plan.py).
-    pin_learner: bool = True
 
     @property
     def people(self) -> bool:
@@ -227,18 +221,6 @@ def _write_json(path: Path, data: Any) -> None:
     tmp.replace(path)
 
 
-def cpu_plan_for(options: EmbeddedOptions, cores: set[int], env: dict[str, str]) -> CpuPlan | None:
-    """The run's CPU plan: ``$EARLY_CPU_PLAN`` if set ("none": no plan), else one for ``cores``.
-
-    Ray's workers are not started with the plan, so a Ray run has none.
-    """
-    if env.get(CPU_PLAN_VAR, "").strip():
-        return CpuPlan.from_env(env)
-    if not options.pin_learner or options.ray:
-        return None
-    return CpuPlan.for_cores(cores, int(env["EARLY_TORCH_THREADS"] or 0))
-
-
 def stop_all(services: list[ServiceProcess], timeout: float) -> None:
     """SIGTERM every live service, then SIGKILL what is left after ``timeout`` seconds."""
     for service in services:
@@ -277,18 +259,6 @@ def run_embedded(
     config_path = run_dir / "train_config.json"
     config_path.write_text(json.dumps(config.to_dict(), indent=2) + "\n")
     run = run_name_for(run_dir)
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    threads = max(1, (os.cpu_count() or 1) // 2)
-    env.setdefault("EARLY_TORCH_THREADS", str(threads))
-    cores = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
-    plan = cpu_plan_for(options, cores, env)
-    plan_lock = claim_cpu_plan() if plan is not None else None
-    if plan is not None and plan_lock is None:
-        print("note: another run holds the CPU plan; this one runs without", file=sys.stderr)
-        plan = None
-    env = plan.to_env(env) if plan is not None else {**env, CPU_PLAN_VAR: "none"}
-    if plan is not None:
-        plan.keep_off_training()  # the hub's threads too, started below
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     hub = open_session(BusConfig.hub(endpoint))
     done = threading.Event()
@@ -312,6 +282,9 @@ def run_embedded(
         hub, Keys(run).status, LearnerStatus, on_status, RejectCounter("launcher")
     )
     services = plan_services(config_path, run_dir, run, endpoint, options)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    threads = max(1, (os.cpu_count() or 1) // 2)
+    env.setdefault("EARLY_TORCH_THREADS", str(threads))
     if options.people:
         # To the station by its environment, never its command line (visible to every user).
         env.setdefault("EARLY_TEACHING_TOKEN", secrets.token_urlsafe(32))
@@ -350,8 +323,4 @@ def run_embedded(
         discovery_path(run_dir).unlink(missing_ok=True)
         subscriber.undeclare()
         hub.close()
-        if plan is not None:
-            CpuPlan.allow(cores)
-        if plan_lock is not None:
-            plan_lock.close()
     return json.loads((run_dir / "summary.json").read_text())

@@ -28,7 +28,6 @@ import zenoh
 from prometheus_client import CollectorRegistry, start_http_server
 
 from services.bus import BusConfig, Keys, RejectCounter, declare_alive, open_session
-from services.cpu_plan import CpuPlan
 
 log = logging.getLogger(__name__)
 
@@ -85,17 +84,12 @@ class ServiceRuntime:
         self.metrics_port: int | None = None
         self._token: object | None = None
         self._http: object | None = None
-        # Set by the embedded launcher on a small machine (services/cpu_plan.py).
-        self.cpu_plan = CpuPlan.from_env()
 
     @property
     def metrics_url(self) -> str:
         return f"http://{self.options.metrics_host}:{self.metrics_port}/metrics"
 
     def __enter__(self) -> ServiceRuntime:
-        if self.cpu_plan is not None:
-            # Before any thread starts: the metrics server's and zenoh's inherit it.
-            self.cpu_plan.keep_off_training()
         server, _thread = start_http_server(
             self.options.metrics_port, addr=self.options.metrics_host, registry=self.registry
         )

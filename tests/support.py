@@ -133,26 +133,3 @@ def _logs(log: Path | Callable[[], str] | None) -> str:
     else:
         text = log()
     return f"\n{text}" if text else ""
-
-
-def thread_cores(pid: int) -> dict[int, set[int]]:
-    """Each thread of process ``pid`` and the cores it may run on, read from /proc."""
-    found = {}
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        try:
-            status = (task / "status").read_text()
-        except FileNotFoundError:  # the thread ended meanwhile
-            continue
-        for line in status.splitlines():
-            if line.startswith("Cpus_allowed_list:"):
-                found[int(task.name)] = _core_list(line.split(":", 1)[1].strip())
-    return found
-
-
-def _core_list(text: str) -> set[int]:
-    """``0-2,5`` as ``{0, 1, 2, 5}``."""
-    cores: set[int] = set()
-    for part in text.split(","):
-        low, _, high = part.partition("-")
-        cores.update(range(int(low), int(high or low) + 1))
-    return cores

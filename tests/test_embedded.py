@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from early.demo_store import DemoStore
-from support import thread_cores, wait_for
+from support import wait_for
 
 EARLY = [sys.executable, "-m", "services"]
 
@@ -190,23 +190,6 @@ def test_ctrl_c_stops_every_service(tmp_path: Path):
     process = start_training(run_dir, tmp_path, "--actors", "1")
     wait_for("the run to start", lambda: learner_env_steps(run_dir) >= 100, 120, every=0.2)
     pids = [s["pid"] for s in services(run_dir)]
-    cores = sorted(os.sched_getaffinity(0))
-    if len(cores) >= 2:
-        # The CPU plan: the learner's training thread (its main thread) alone on the last
-        # core, every other thread of the run off it, once the learner re-applies the plan
-        # after its first evaluation (zenoh starts some threads late).
-        learner = next(s["pid"] for s in services(run_dir) if s["role"] == "learner")
-
-        def off_the_training_core() -> list[tuple[int, int, set[int]]]:
-            wrong = []
-            for pid in [process.pid, *pids]:
-                for thread, allowed in thread_cores(pid).items():
-                    wanted = {cores[-1]} if thread == learner else set(cores[:-1])
-                    if allowed != wanted:
-                        wrong.append((pid, thread, allowed))
-            return wrong
-
-        wait_for("the plan to hold", lambda: not off_the_training_core(), 60, every=0.5)
     process.send_signal(signal.SIGINT)
     process.communicate(timeout=150)  # every service saves and exits; slow on a loaded machine
     for pid in pids:

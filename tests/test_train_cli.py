@@ -172,7 +172,6 @@ def test_a_compiled_run_trains_and_records_its_setting(tmp_path: Path):
         (["--actors", "4"], "--actors is an option of the distributed services"),
         (["--oracle-workers", "0"], "--oracle-workers must be at least 1"),
         (["--ray"], "--ray is an option of the distributed services"),
-        (["--no-pin-learner"], "--pin-learner/--no-pin-learner is an option of the distributed"),
         (["--demonstrator", "robot"], "unknown demonstrator 'robot'"),
         (["--teach-rate", "0"], "--teach-rate must be positive"),
     ],

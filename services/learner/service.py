@@ -272,9 +272,6 @@ class LearnerService:
 
     def run(self) -> dict[str, Any]:
         self.publish_weights()  # version 0: actors start with it
-        self.keep_to_cpu_plan()
-        if self.runtime.cpu_plan is not None:
-            log.info("CPU plan: %s", self.runtime.cpu_plan.describe())
         status = "completed"
         while True:
             if self.runtime.stopping.is_set():
@@ -532,18 +529,7 @@ class LearnerService:
             )
         )
 
-    def keep_to_cpu_plan(self) -> None:
-        """This thread on the plan's training core, every other thread off it.
-
-        Again after each evaluation: zenoh starts some threads of its own lazily
-        (its shared-memory watchdogs), from this thread, and they would inherit
-        the training core.
-        """
-        if self.runtime.cpu_plan is not None:
-            self.runtime.cpu_plan.pin_training_thread()
-
     def on_evaluated(self) -> None:
-        self.keep_to_cpu_plan()
         rate = self.learner.last_success_rate
         log.info(
             "env step %d: success rate %.3f, %d updates, %d demos",
