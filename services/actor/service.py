@@ -58,6 +58,8 @@ RESEND_EVERY = 1.0
 # Seconds a finished episode waits for the critics that trained on it before it is
 # scored with the critics the actor has (a learner that restarted, or a lost batch).
 SCORE_WAIT = 10.0
+# The counter of episodes scored after SCORE_WAIT without their critics; the last log line reads it.
+SCORED_STALE = "early_actor_episodes_scored_without_fresh_critics"
 
 
 class ActorMetrics:
@@ -83,7 +85,7 @@ class ActorMetrics:
             "early_actor_credit_grant", "Env steps granted so far", registry=registry
         )
         self.scored_stale = Counter(
-            "early_actor_episodes_scored_without_fresh_critics",
+            SCORED_STALE,
             f"Episodes scored without the critics that trained on them (after {SCORE_WAIT:g} s, "
             "or left when the run ended)",
             registry=registry,
@@ -396,7 +398,5 @@ def run_actor(options: ServiceOptions, config: TrainConfig, actor_id: str, seed:
             actor_id,
             worker.episode,
             worker.steps,
-            runtime.registry.get_sample_value(
-                "early_actor_episodes_scored_without_fresh_critics_total"
-            ),
+            runtime.registry.get_sample_value(f"{SCORED_STALE}_total"),
         )
