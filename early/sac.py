@@ -33,6 +33,7 @@ from early.sac_update import (
     actor_heads,
     check_order,
     critic_forward,
+    draw_action,
     log_std_of,
     sac_update,
 )
@@ -132,9 +133,17 @@ class Actor(nn.Module):
         drawn = actor_forward(ActorParams.of(self), self.obs_scale, obs)
         return drawn.action, drawn.log_prob
 
+    def draw(self, obs: torch.Tensor) -> torch.Tensor:
+        """The action :meth:`sample` gives for the same noise, without its log-probability.
+
+        What acting needs: a roll-out draws one action per env step, and the
+        log-probability was about 40 % of that draw's time (docs/performance.md).
+        """
+        return draw_action(ActorParams.of(self), self.obs_scale, obs).action
+
     def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
         """The evaluation action: tanh of the mean."""
-        return torch.tanh(self(obs)[0])
+        return torch.tanh(actor_heads(ActorParams.of(self), self.obs_scale, obs).mean)
 
 
 class TwinQ(nn.Module):
@@ -305,7 +314,7 @@ class SAC:
         single = obs_t.ndim == 1
         if single:
             obs_t = obs_t[None]
-        action = self.actor.deterministic(obs_t) if deterministic else self.actor.sample(obs_t)[0]
+        action = self.actor.deterministic(obs_t) if deterministic else self.actor.draw(obs_t)
         action = action.numpy()
         return action[0] if single else action
 

@@ -144,15 +144,33 @@ class ActorPass(NamedTuple):
         return ActorPass(*(t[:rows] for t in self)), ActorPass(*(t[rows:] for t in self))
 
 
-def actor_forward(p: ActorParams, obs_scale: torch.Tensor, obs: torch.Tensor) -> ActorPass:
-    """``Actor.sample``: a reparameterised action and its log-probability, keeping what
-    :func:`actor_backward` needs."""
+class ActorDraw(NamedTuple):
+    """A reparameterised action, ``tanh(mean + std * noise)``, and the values it came from."""
+
+    heads: ActorHeads
+    log_std: torch.Tensor  # (B, A)
+    std: torch.Tensor  # (B, A)
+    noise: torch.Tensor  # (B, A), standard normal
+    pre_tanh: torch.Tensor  # (B, A)
+    action: torch.Tensor  # (B, A)
+
+
+def draw_action(p: ActorParams, obs_scale: torch.Tensor, obs: torch.Tensor) -> ActorDraw:
+    """``Actor.draw``: a sampled action, without its log-probability. Acting needs no
+    more, and this is the first half of :func:`actor_forward`, so the two draw the
+    same action from the same noise."""
     heads = actor_heads(p, obs_scale, obs)
     log_std = log_std_of(heads.squashed_log_std)
     std = log_std.exp()
     noise = torch.randn_like(heads.mean)
     pre_tanh = heads.mean + std * noise
-    action = torch.tanh(pre_tanh)
+    return ActorDraw(heads, log_std, std, noise, pre_tanh, torch.tanh(pre_tanh))
+
+
+def actor_forward(p: ActorParams, obs_scale: torch.Tensor, obs: torch.Tensor) -> ActorPass:
+    """``Actor.sample``: a reparameterised action and its log-probability, keeping what
+    :func:`actor_backward` needs."""
+    heads, log_std, std, noise, pre_tanh, action = draw_action(p, obs_scale, obs)
     log_prob = (-0.5 * noise.square() - log_std - _HALF_LOG_2PI).sum(-1)
     # log|d tanh(u)/du| = 2 (log 2 - u - softplus(-2u)), the numerically stable form.
     log_prob = log_prob - (2.0 * (_LOG_2 - pre_tanh - F.softplus(-2.0 * pre_tanh))).sum(-1)

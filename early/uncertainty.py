@@ -31,7 +31,7 @@ def td_errors(
     obs = torch.as_tensor(trajectory.observations, dtype=torch.float32)
     actions = torch.as_tensor(trajectory.actions, dtype=torch.float32)
     rewards = reward_scale * torch.as_tensor(trajectory.rewards, dtype=torch.float32)
-    final_action, _ = actor.sample(obs[-1:])
+    final_action = actor.draw(obs[-1:])
     # a_{t+1} for t = 0..T-1: the next action taken, then the policy's at the final state.
     next_actions = torch.cat([actions[1:], final_action])
     q_now = critic.min_q(obs[:-1], actions)

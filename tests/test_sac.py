@@ -92,6 +92,24 @@ def test_actions_are_squashed_and_log_prob_matches_torch_distributions():
     np.testing.assert_allclose(det, torch.tanh(mean).detach().numpy(), rtol=1e-6)
 
 
+def test_draw_is_the_action_sample_gives_for_the_same_noise():
+    """Acting skips the log-probability, and nothing else: the same bits, seed for seed."""
+    torch.manual_seed(0)
+    sac = SAC(4, 2, np.full(4, 20.0), SACConfig())
+    obs = torch.rand(64, 4) * 20
+    with torch.no_grad():
+        torch.manual_seed(3)
+        sampled, _ = sac.actor.sample(obs)
+        torch.manual_seed(3)
+        drawn = sac.actor.draw(obs)
+    assert torch.equal(drawn, sampled)
+    with torch.no_grad():  # one observation, as a roll-out acts
+        torch.manual_seed(4)
+        one, _ = sac.actor.sample(obs[:1])
+    torch.manual_seed(4)
+    assert np.array_equal(sac.act(obs[0].numpy()), one[0].numpy())
+
+
 def test_target_critic_trails_by_tau():
     torch.manual_seed(0)
     sac = SAC(4, 2, np.full(4, 20.0), SACConfig(tau=0.01))

@@ -21,8 +21,8 @@ class LinearQ:
 class FixedPolicy:
     """Always proposes the action (0.5, 0): the bootstrap action after truncation."""
 
-    def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return torch.tensor([[0.5, 0.0]]).expand(len(obs), 2), torch.zeros(len(obs))
+    def draw(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tensor([[0.5, 0.0]]).expand(len(obs), 2)
 
 
 def three_steps(terminated: bool) -> Trajectory:

@@ -104,8 +104,7 @@ class PolicyCopy:
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
         """A stochastic action for one observation, as :meth:`early.sac.SAC.act` draws it."""
-        action, _ = self.actor.sample(torch.as_tensor(obs, dtype=torch.float32)[None])
-        return action[0].numpy()
+        return self.actor.draw(torch.as_tensor(obs, dtype=torch.float32)[None])[0].numpy()
 
     def load(self, weights: Weights, part: str) -> None:
         """``part`` (``actor`` or ``critic``) of ``weights`` into this copy; ``KeyError``/
