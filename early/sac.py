@@ -137,7 +137,7 @@ class Actor(nn.Module):
         """The action :meth:`sample` gives for the same noise, without its log-probability.
 
         What acting needs: a roll-out draws one action per env step, and the
-        log-probability was about 40 % of that draw's time (docs/performance.md).
+        log-probability was about a third of that draw's time (bench/act.py).
         """
         return draw_action(ActorParams.of(self), self.obs_scale, obs).action
 
