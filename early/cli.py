@@ -12,6 +12,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeRemainingColumn
 
+from early.interrupts import sigterm_as_interrupt
 from early.learner import Progress as LearnerProgress
 from early.sac import SACConfig
 
@@ -291,7 +292,9 @@ def train(
             "SAC's update is compiled (torch.compile): the first update waits for a compile "
             "of 10-80 s, a few seconds once cached (--no-compile to skip)"
         )
-    with TrainProgress() as progress:
+    # A SIGTERM (kill, a batch scheduler) stops the run as Ctrl-C does: services stopped,
+    # an "interrupted" summary written.
+    with sigterm_as_interrupt(), TrainProgress() as progress:
         if distributed:
             options = {
                 "ray": ray or ray_address is not None,

@@ -25,13 +25,13 @@ import subprocess
 import sys
 import tarfile
 import tempfile
-import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+from early.interrupts import sigterm_as_interrupt
 from early.report import ReportConfig, ReportFiles, write_report
 
 __all__ = [
@@ -412,10 +412,6 @@ def _last_env_step(run_dir: Path) -> int | None:
     return int(first) if first.isdigit() else None
 
 
-def _raise_interrupt(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt
-
-
 def run_experiment(
     config: ExperimentConfig,
     runner: Runner | None = None,
@@ -463,39 +459,33 @@ def run_experiment(
             on_status(Status(len(grid), done, len(failed), running, config.steps, list(ended)))
         ended.clear()
 
-    previous = signal.getsignal(signal.SIGTERM)
-    in_main_thread = threading.current_thread() is threading.main_thread()  # signals need it
-    if in_main_thread:
-        signal.signal(signal.SIGTERM, _raise_interrupt)  # a SIGTERM stops cleanly, like Ctrl-C
     pending = list(todo)
-    try:
-        while pending or (runner is not None and runner.running()):
-            while pending and len(runner.running()) < runner.slots:
-                run = pending.pop(0)
-                run_dir = runs_dir / run.name
-                if run_dir.exists():
-                    shutil.rmtree(run_dir)  # half-finished: start again from nothing
-                run_dir.mkdir(parents=True)
-                args = config.train_args_of(run)
-                (run_dir / RUN_MARKER).write_text(json.dumps({"train_args": args}) + "\n")
-                runner.start(run, args, run_dir)
-            for run, code in runner.finished():
-                state = run_state(runs_dir / run.name, config.train_args_of(run))
-                ok = code == 0 and state == "complete"
-                (completed if ok else failed).append(run)
-                ended.append(EndedRun(run.name, ok, _outcome(runs_dir / run.name)))
+    with sigterm_as_interrupt():  # a SIGTERM stops cleanly, like Ctrl-C
+        try:
+            while pending or (runner is not None and runner.running()):
+                while pending and len(runner.running()) < runner.slots:
+                    run = pending.pop(0)
+                    run_dir = runs_dir / run.name
+                    if run_dir.exists():
+                        shutil.rmtree(run_dir)  # half-finished: start again from nothing
+                    run_dir.mkdir(parents=True)
+                    args = config.train_args_of(run)
+                    (run_dir / RUN_MARKER).write_text(json.dumps({"train_args": args}) + "\n")
+                    runner.start(run, args, run_dir)
+                for run, code in runner.finished():
+                    state = run_state(runs_dir / run.name, config.train_args_of(run))
+                    ok = code == 0 and state == "complete"
+                    (completed if ok else failed).append(run)
+                    ended.append(EndedRun(run.name, ok, _outcome(runs_dir / run.name)))
+                report_status()
+                time.sleep(0.5)
             report_status()
-            time.sleep(0.5)
-        report_status()
-    except KeyboardInterrupt:
-        if runner is not None:
-            runner.stop()
-        raise ExperimentInterrupted(
-            f"{len(skipped) + len(completed)} of {len(grid)} runs complete in {runs_dir}"
-        ) from None
-    finally:
-        if in_main_thread:
-            signal.signal(signal.SIGTERM, previous)
+        except KeyboardInterrupt:
+            if runner is not None:
+                runner.stop()
+            raise ExperimentInterrupted(
+                f"{len(skipped) + len(completed)} of {len(grid)} runs complete in {runs_dir}"
+            ) from None
 
     finished = [
         runs_dir / r.name

@@ -185,15 +185,25 @@ def test_embedded_run_survives_a_killed_actor_and_is_scraped_by_prometheus(
         assert not alive(service["pid"]), service["name"]
 
 
-def test_ctrl_c_stops_every_service(tmp_path: Path):
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_ctrl_c_or_sigterm_stops_every_service(signum: int, tmp_path: Path):
+    """Ctrl-C, and the SIGTERM of a ``kill`` or a batch scheduler, stop the whole run.
+
+    SIGTERM goes to the launcher alone (Ctrl-C reaches the terminal's whole process
+    group), so it is the launcher that must stop its services.
+    """
     run_dir = tmp_path / "runs" / "interrupted"
     process = start_training(run_dir, tmp_path, "--actors", "1")
     wait_for("the run to start", lambda: learner_env_steps(run_dir) >= 100, 120, every=0.2)
     pids = [s["pid"] for s in services(run_dir)]
-    process.send_signal(signal.SIGINT)
+    process.send_signal(signum)
     process.communicate(timeout=150)  # every service saves and exits; slow on a loaded machine
-    for pid in pids:
-        wait_for(f"service {pid} to exit", lambda pid=pid: not alive(pid), 20, every=0.2)
+    try:
+        for pid in pids:
+            wait_for(f"service {pid} to exit", lambda pid=pid: not alive(pid), 20, every=0.2)
+    finally:  # a failure here must not leave the services running
+        for pid in filter(alive, pids):
+            os.kill(pid, signal.SIGKILL)
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["status"] == "interrupted"
 

@@ -5,8 +5,10 @@ from __future__ import annotations
 import csv
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -128,6 +130,29 @@ def test_same_seed_gives_the_same_metrics(early_run: Path, tmp_path: Path):
 
     assert strip(again / "metrics.csv") == strip(early_run / "metrics.csv")
     assert (again / "queries.csv").read_text() == (early_run / "queries.csv").read_text()
+
+
+def test_sigterm_stops_an_inline_run_with_its_summary(tmp_path: Path):
+    """``kill`` (or a batch scheduler's stop) ends the run as Ctrl-C does, summary written."""
+    run_dir = tmp_path / "killed"
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache"), "EARLY_TORCH_THREADS": "1"}
+    args = ["train", "--inline", "--task", "nav-1", "--steps", "100000", "--eval-every", "200"]
+    args += ["--eval-episodes", "20", "--no-compile", "--run-dir", str(run_dir)]
+    process = subprocess.Popen(
+        EARLY + args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
+    )
+    metrics = run_dir / "metrics.csv"
+    deadline = time.monotonic() + 180
+    while not (metrics.is_file() and len(metrics.read_text().splitlines()) > 1):
+        assert process.poll() is None, process.communicate()[0]
+        assert time.monotonic() < deadline, "no evaluation within 180 s"
+        time.sleep(0.2)
+    process.send_signal(signal.SIGTERM)
+    output, _ = process.communicate(timeout=60)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "interrupted", output
+    assert 0 < summary["env_steps"] < 100_000
+    assert (run_dir / "policy.pt").is_file()
 
 
 def test_sac_method_asks_for_no_demos(tmp_path: Path):
