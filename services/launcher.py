@@ -38,6 +38,7 @@ from early.learner import Progress
 from early.train import TrainConfig
 from services.bus import BusConfig, Keys, RejectCounter, free_port, open_session, subscribe
 from services.messages import LearnerStatus
+from services.service import LAUNCHER_PID_ENV
 
 if TYPE_CHECKING:
     from services.ray_pool import RayPool
@@ -282,7 +283,8 @@ def run_embedded(
         hub, Keys(run).status, LearnerStatus, on_status, RejectCounter("launcher")
     )
     services = plan_services(config_path, run_dir, run, endpoint, options)
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    # The services stop by themselves if this process dies without stopping them.
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", LAUNCHER_PID_ENV: str(os.getpid())}
     threads = max(1, (os.cpu_count() or 1) // 2)
     env.setdefault("EARLY_TORCH_THREADS", str(threads))
     if options.people:

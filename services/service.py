@@ -11,12 +11,15 @@ gives each one the same start and stop::
 
 ``SIGTERM`` and ``SIGINT`` set :attr:`ServiceRuntime.stopping`; leaving the
 ``with`` block closes the session (which withdraws the liveliness token) and
-stops the metrics server.
+stops the metrics server. A service that an embedded run's launcher started
+(``$EARLY_LAUNCHER_PID``) also stops once that launcher is gone, however it went
+(SIGKILL, the OOM killer), instead of running on with nobody to stop it.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import threading
 import time
@@ -30,6 +33,10 @@ from prometheus_client import CollectorRegistry, start_http_server
 from services.bus import BusConfig, Keys, RejectCounter, declare_alive, open_session
 
 log = logging.getLogger(__name__)
+
+# Set by the embedded launcher for the services it starts: its pid.
+LAUNCHER_PID_ENV = "EARLY_LAUNCHER_PID"
+LAUNCHER_CHECK_EVERY = 1.0  # seconds between two looks at whether the launcher is alive
 
 
 @dataclass
@@ -102,8 +109,26 @@ class ServiceRuntime:
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, self._on_signal)
             signal.signal(signal.SIGINT, self._on_signal)
+        launcher = os.environ.get(LAUNCHER_PID_ENV)
+        if launcher:
+            threading.Thread(
+                target=self._watch_launcher, args=(int(launcher),), name="launcher-watch",
+                daemon=True,
+            ).start()  # fmt: skip
         log.info("%s %s up; metrics at %s", self.role, self.ident, self.metrics_url)
         return self
+
+    def _watch_launcher(self, launcher: int) -> None:
+        """Stop once the process that started this one is no longer its parent.
+
+        An orphan is adopted by another process, so its parent pid changes. Once a
+        second is often enough to notice, and too rare to cost the main loop anything.
+        """
+        while not self.stopping.wait(LAUNCHER_CHECK_EVERY):
+            if os.getppid() != launcher:
+                log.warning("%s %s: the launcher (pid %d) is gone, stopping",
+                            self.role, self.ident, launcher)  # fmt: skip
+                self.stopping.set()
 
     def _on_signal(self, signum: int, frame: FrameType | None) -> None:
         log.info("%s %s: signal %d, stopping", self.role, self.ident, signum)

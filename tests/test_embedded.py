@@ -208,6 +208,25 @@ def test_ctrl_c_or_sigterm_stops_every_service(signum: int, tmp_path: Path):
     assert summary["status"] == "interrupted"
 
 
+def test_services_stop_when_their_launcher_is_killed(tmp_path: Path):
+    """A SIGKILL (or the OOM killer) gives the launcher no chance to stop its services:
+    they notice it is gone and stop themselves, the learner with its summary."""
+    run_dir = tmp_path / "runs" / "orphaned"
+    process = start_training(run_dir, tmp_path, "--actors", "1")
+    wait_for("the run to start", lambda: learner_env_steps(run_dir) >= 100, 120, every=0.2)
+    pids = [s["pid"] for s in services(run_dir)]
+    process.send_signal(signal.SIGKILL)
+    process.communicate(timeout=30)
+    try:
+        for pid in pids:
+            wait_for(f"service {pid} to exit", lambda pid=pid: not alive(pid), 60, every=0.2)
+    finally:  # a failure here must not leave the services running
+        for pid in filter(alive, pids):
+            os.kill(pid, signal.SIGKILL)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "interrupted"
+
+
 def test_ray_actors_are_restarted_when_killed(tmp_path: Path):
     run_dir = tmp_path / "runs" / "ray"
     process = start_training(run_dir, tmp_path, "--actors", "1", "--ray")
