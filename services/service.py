@@ -111,10 +111,10 @@ class ServiceRuntime:
             signal.signal(signal.SIGINT, self._on_signal)
         launcher = os.environ.get(LAUNCHER_PID_ENV)
         if launcher:
-            threading.Thread(
-                target=self._watch_launcher, args=(int(launcher),), name="launcher-watch",
-                daemon=True,
-            ).start()  # fmt: skip
+            watch = threading.Thread(
+                target=self._watch_launcher, args=(int(launcher),), daemon=True
+            )
+            watch.start()
         log.info("%s %s up; metrics at %s", self.role, self.ident, self.metrics_url)
         return self
 
@@ -126,8 +126,7 @@ class ServiceRuntime:
         """
         while not self.stopping.wait(LAUNCHER_CHECK_EVERY):
             if os.getppid() != launcher:
-                log.warning("%s %s: the launcher (pid %d) is gone, stopping",
-                            self.role, self.ident, launcher)  # fmt: skip
+                log.warning("%s %s: launcher %d is gone, stopping", self.role, self.ident, launcher)
                 self.stopping.set()
 
     def _on_signal(self, signum: int, frame: FrameType | None) -> None:
