@@ -185,6 +185,24 @@ def test_embedded_run_survives_a_killed_actor_and_is_scraped_by_prometheus(
         assert not alive(service["pid"]), service["name"]
 
 
+def running_with_one_actor(run_dir: Path, tmp_path: Path) -> tuple[subprocess.Popen, list[int]]:
+    """An embedded run that has begun to train, and the pids of its services."""
+    process = start_training(run_dir, tmp_path, "--actors", "1")
+    wait_for("the run to start", lambda: learner_env_steps(run_dir) >= 100, 120, every=0.2)
+    return process, [s["pid"] for s in services(run_dir)]
+
+
+def assert_all_exit(pids: list[int], within: float) -> None:
+    """Each of ``pids`` exits within ``within`` seconds; the ones left are killed, so a
+    failure here leaves nothing running."""
+    try:
+        for pid in pids:
+            wait_for(f"service {pid} to exit", lambda pid=pid: not alive(pid), within, every=0.2)
+    finally:
+        for pid in filter(alive, pids):
+            os.kill(pid, signal.SIGKILL)
+
+
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
 def test_ctrl_c_or_sigterm_stops_every_service(signum: int, tmp_path: Path):
     """Ctrl-C, and the SIGTERM of a ``kill`` or a batch scheduler, stop the whole run.
@@ -193,17 +211,10 @@ def test_ctrl_c_or_sigterm_stops_every_service(signum: int, tmp_path: Path):
     group), so it is the launcher that must stop its services.
     """
     run_dir = tmp_path / "runs" / "interrupted"
-    process = start_training(run_dir, tmp_path, "--actors", "1")
-    wait_for("the run to start", lambda: learner_env_steps(run_dir) >= 100, 120, every=0.2)
-    pids = [s["pid"] for s in services(run_dir)]
+    process, pids = running_with_one_actor(run_dir, tmp_path)
     process.send_signal(signum)
     process.communicate(timeout=150)  # every service saves and exits; slow on a loaded machine
-    try:
-        for pid in pids:
-            wait_for(f"service {pid} to exit", lambda pid=pid: not alive(pid), 20, every=0.2)
-    finally:  # a failure here must not leave the services running
-        for pid in filter(alive, pids):
-            os.kill(pid, signal.SIGKILL)
+    assert_all_exit(pids, within=20)
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["status"] == "interrupted"
 
@@ -212,17 +223,10 @@ def test_services_stop_when_their_launcher_is_killed(tmp_path: Path):
     """A SIGKILL (or the OOM killer) gives the launcher no chance to stop its services:
     they notice it is gone and stop themselves, the learner with its summary."""
     run_dir = tmp_path / "runs" / "orphaned"
-    process = start_training(run_dir, tmp_path, "--actors", "1")
-    wait_for("the run to start", lambda: learner_env_steps(run_dir) >= 100, 120, every=0.2)
-    pids = [s["pid"] for s in services(run_dir)]
+    process, pids = running_with_one_actor(run_dir, tmp_path)
     process.send_signal(signal.SIGKILL)
     process.communicate(timeout=30)
-    try:
-        for pid in pids:
-            wait_for(f"service {pid} to exit", lambda pid=pid: not alive(pid), 60, every=0.2)
-    finally:  # a failure here must not leave the services running
-        for pid in filter(alive, pids):
-            os.kill(pid, signal.SIGKILL)
+    assert_all_exit(pids, within=60)
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["status"] == "interrupted"
 
