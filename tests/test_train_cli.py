@@ -8,19 +8,25 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
 from early.demo_store import DemoStore
+from support import wait_for
 
 EARLY = [sys.executable, "-m", "early"]
 
 
+def cli_env(tmp_path: Path) -> dict[str, str]:
+    """The environment every `early` process of these tests runs in: its own cache, 1 thread."""
+    return {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache"), "EARLY_TORCH_THREADS": "1"}
+
+
 def run_cli(args: list[str], tmp_path: Path, timeout: float = 300) -> subprocess.CompletedProcess:
-    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache"), "EARLY_TORCH_THREADS": "1"}
-    return subprocess.run(EARLY + args, capture_output=True, text=True, timeout=timeout, env=env)
+    return subprocess.run(
+        EARLY + args, capture_output=True, text=True, timeout=timeout, env=cli_env(tmp_path)
+    )
 
 
 def short_run(run_dir: Path, tmp_path: Path, seed: int = 0, method: str = "early"):
@@ -135,22 +141,26 @@ def test_same_seed_gives_the_same_metrics(early_run: Path, tmp_path: Path):
 def test_sigterm_stops_an_inline_run_with_its_summary(tmp_path: Path):
     """``kill`` (or a batch scheduler's stop) ends the run as Ctrl-C does, summary written."""
     run_dir = tmp_path / "killed"
-    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache"), "EARLY_TORCH_THREADS": "1"}
     args = ["train", "--inline", "--task", "nav-1", "--steps", "100000", "--eval-every", "200"]
     args += ["--eval-episodes", "20", "--no-compile", "--run-dir", str(run_dir)]
-    process = subprocess.Popen(
-        EARLY + args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
-    )
+    log = tmp_path / "train.log"
+    with log.open("w") as out:
+        process = subprocess.Popen(
+            EARLY + args, stdout=out, stderr=subprocess.STDOUT, env=cli_env(tmp_path)
+        )
     metrics = run_dir / "metrics.csv"
-    deadline = time.monotonic() + 180
-    while not (metrics.is_file() and len(metrics.read_text().splitlines()) > 1):
-        assert process.poll() is None, process.communicate()[0]
-        assert time.monotonic() < deadline, "no evaluation within 180 s"
-        time.sleep(0.2)
+    wait_for(
+        "the first evaluation",
+        lambda: metrics.is_file() and len(metrics.read_text().splitlines()) > 1,
+        180,
+        every=0.2,
+        alive={"early train": process},
+        log=log,
+    )
     process.send_signal(signal.SIGTERM)
-    output, _ = process.communicate(timeout=60)
+    process.wait(timeout=60)
     summary = json.loads((run_dir / "summary.json").read_text())
-    assert summary["status"] == "interrupted", output
+    assert summary["status"] == "interrupted", log.read_text()
     assert 0 < summary["env_steps"] < 100_000
     assert (run_dir / "policy.pt").is_file()
 
