@@ -9,6 +9,7 @@ its SAC baselines use :class:`SACAgent`; the other baselines bring their own
     agent.add_transitions(obs, actions, rewards, next_obs, terminated)
     agent.add_demo(trajectory)
     losses = agent.update(generator)         # None until a batch can be drawn
+    losses, action = agent.update_and_act(generator, obs)  # an inline step: both at once
     action = agent.act(obs, deterministic=True)
 """
 
@@ -22,7 +23,7 @@ import torch
 
 from early.envs import NavEnv, Task
 from early.replay import DualReplay
-from early.sac import SAC, Losses
+from early.sac import SAC, Batch, Losses
 from early.trajectory import Trajectory
 
 if TYPE_CHECKING:
@@ -62,6 +63,14 @@ class Agent(Protocol):
     def update(self, generator: torch.Generator) -> Losses | None:
         """One gradient step, or ``None`` while there is not enough data."""
         ...
+
+    def update_and_act(
+        self, generator: torch.Generator, obs: np.ndarray
+    ) -> tuple[Losses | None, np.ndarray]:
+        """:meth:`update`, then the roll-out action at one observation ``(4,)``: an inline
+        step. Agents that subclass :class:`Agent` get these two calls; SAC does both in
+        one (:meth:`early.sac.SAC.update_and_act`)."""
+        return self.update(generator), self.act(obs)
 
     def checkpoint(self) -> dict[str, Any]:
         """What ``policy.pt`` holds of the agent (merged with the task and env step)."""
@@ -108,10 +117,23 @@ class SACAgent:
     def add_demo(self, trajectory: Trajectory) -> None:
         self.replay.add_demo(trajectory)
 
-    def update(self, generator: torch.Generator) -> Losses | None:
+    def next_batch(self, generator: torch.Generator) -> Batch | None:
+        """The batch of the next update, or ``None`` while there is not enough data."""
         if not self.replay.ready(self.batch_size):
             return None
-        return self.sac.update(self.replay.sample(self.batch_size, generator))
+        return self.replay.sample(self.batch_size, generator)
+
+    def update(self, generator: torch.Generator) -> Losses | None:
+        batch = self.next_batch(generator)
+        return None if batch is None else self.sac.update(batch)
+
+    def update_and_act(
+        self, generator: torch.Generator, obs: np.ndarray
+    ) -> tuple[Losses | None, np.ndarray]:
+        batch = self.next_batch(generator)
+        if batch is None:
+            return None, self.act(obs)
+        return self.sac.update_and_act(batch, obs)
 
     def checkpoint(self) -> dict[str, Any]:
         # The format `early eval` reads: the SAC state and the config that shapes it.

@@ -9,6 +9,7 @@ EARLY and its SAC baselines, another agent for the other baselines
     learner = Learner(config, run, mode="inline")
     learner.add_transitions(obs, actions, rewards, next_obs, terminated)
     learner.update()                       # one SAC step, once a batch is there
+    action = learner.update_and_act(obs)   # ...and the next roll-out action (inline)
     learner.add_demo("q0001", demo, source="rrt")
     learner.maybe_evaluate()               # every config.eval_every env steps
     summary = learner.finish()
@@ -210,7 +211,16 @@ class Learner:
 
     def update(self) -> Losses | None:
         """One gradient step of the agent (for SAC: on a half-agent, half-demo batch)."""
-        losses = self.agent.update(self.sample_generator)
+        return self._took(self.agent.update(self.sample_generator))
+
+    def update_and_act(self, obs: np.ndarray) -> np.ndarray:
+        """:meth:`update`, then the agent's roll-out action at ``obs`` from the updated
+        policy: the inline loop's step, one call for SAC (:meth:`Agent.update_and_act`)."""
+        losses, action = self.agent.update_and_act(self.sample_generator, obs)
+        self._took(losses)
+        return action
+
+    def _took(self, losses: Losses | None) -> Losses | None:
         if losses is not None:
             self.losses = losses
         return losses

@@ -6,6 +6,7 @@ which is the whole algorithm::
     sac = SAC(obs_dim=4, action_dim=2, obs_high=np.full(4, 20.0), config=SACConfig())
     action = sac.act(obs)                  # stochastic, for roll-outs
     losses = sac.update(replay.sample())   # one gradient step on a Batch
+    losses, action = sac.update_and_act(replay.sample(), obs)  # a roll-out's step: both
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from early.sac_update import (
     draw_action,
     log_std_of,
     sac_update,
+    sac_update_and_draw,
 )
 
 
@@ -244,7 +246,12 @@ class SAC:
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=lr)
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=lr)
         self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=lr)
+        # Each compiles at its first call: the inline loop uses only the second, a learner
+        # service only the first.
         self._update = _compiled(sac_update) if config.compile else sac_update
+        self._update_and_draw = (
+            _compiled(sac_update_and_draw) if config.compile else sac_update_and_draw
+        )
         self._bind_update()
         self.updates = 0
 
@@ -280,17 +287,11 @@ class SAC:
     def alpha(self) -> torch.Tensor:
         return self.log_alpha.detach().exp()
 
-    @torch.no_grad()
-    def update(self, batch: Batch) -> Losses:
-        """One gradient step on the critics, the actor and (if tuned) the temperature.
-
-        The maths is textbook SAC, written out with its gradients in
-        :func:`early.sac_update.sac_update` (tests/test_fast_path.py checks it against
-        a plain version with ``loss.backward()`` and ``optimizer.step()``).
-        """
+    def _update_args(self, batch: Batch) -> tuple:
+        """The arguments of :func:`early.sac_update.sac_update` for one batch."""
         states = self._adam_states
         corrections = states.bias_corrections(self._settings.adam) if self.config.compile else None
-        values = self._update(
+        return (
             self._settings,
             self._actor_params,
             self.actor.obs_scale,
@@ -302,10 +303,34 @@ class SAC:
             corrections,
             batch,
         )
+
+    def _count(self, values: torch.Tensor) -> Losses:
         self.updates += 1
         # One read of the four scalars instead of four.
         critic, actor, alpha, mean_q = values.tolist()
         return Losses(critic=critic, actor=actor, alpha=alpha, mean_q=mean_q)
+
+    @torch.no_grad()
+    def update(self, batch: Batch) -> Losses:
+        """One gradient step on the critics, the actor and (if tuned) the temperature.
+
+        The maths is textbook SAC, written out with its gradients in
+        :func:`early.sac_update.sac_update` (tests/test_fast_path.py checks it against
+        a plain version with ``loss.backward()`` and ``optimizer.step()``).
+        """
+        return self._count(self._update(*self._update_args(batch)))
+
+    @torch.no_grad()
+    def update_and_act(self, batch: Batch, obs: np.ndarray) -> tuple[Losses, np.ndarray]:
+        """:meth:`update`, then :meth:`act` at one observation with the updated policy.
+
+        The same losses and action as the two calls (bit for bit eagerly); compiled,
+        one call does both (:func:`early.sac_update.sac_update_and_draw`), which saves
+        most of what the action costs right after an update (bench/act.py).
+        """
+        obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32))
+        values, action = self._update_and_draw(*self._update_args(batch), obs_t)
+        return self._count(values), action.numpy()
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:

@@ -494,3 +494,40 @@ def sac_update(
     # Targets trail the critics slowly: theta_target <- tau theta + (1 - tau) theta_target.
     torch._foreach_lerp_(list(critic_target), list(critic), settings.tau)
     return torch.stack([critic_loss, actor_loss, alpha, q_pass.q.mean()])
+
+
+def sac_update_and_draw(
+    settings: UpdateSettings,
+    actor: ActorParams,
+    obs_scale: torch.Tensor,
+    critic: CriticParams,
+    critic_target: CriticParams,
+    input_scale: torch.Tensor,
+    log_alpha: torch.Tensor,
+    states: AdamStates,
+    corrections: torch.Tensor | None,
+    batch: Batch,
+    obs: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`sac_update`, then the action the updated policy draws at one observation.
+
+    Returns the update's four values and the action ``(A,)`` for ``obs`` ``(obs_dim,)``:
+    a roll-out's step, whose next action needs this update's policy. Compiled, the
+    draw runs inside the update's graph, where the policy's weights are still in the
+    caches; drawn by a separate call after an update it cost about three times what
+    it costs warm (docs/performance.md). Eagerly it is the two calls, in the same
+    order on the same random generator.
+    """
+    values = sac_update(
+        settings,
+        actor,
+        obs_scale,
+        critic,
+        critic_target,
+        input_scale,
+        log_alpha,
+        states,
+        corrections,
+        batch,
+    )
+    return values, draw_action(actor, obs_scale, obs[None]).action[0]

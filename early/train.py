@@ -1,10 +1,10 @@
 """The inline trainer: the whole loop of every method in one process, top to bottom.
 
-Each environment step feeds the agent's buffer and triggers one update; each
-finished roll-out is scored for uncertainty and shown to the method's query rule
-(EARLY and its ablations), which may ask the demonstrator for a whole episode;
-every ``eval_every`` steps the deterministic policy is evaluated on the fixed test
-starts. :data:`METHODS` says, per method, which agent learns and where its demos
+Each environment step feeds the agent's buffer and triggers one update, which
+also draws the next step's action; each finished roll-out is scored for
+uncertainty and shown to the method's query rule (EARLY and its ablations), which
+may ask the demonstrator for a whole episode; every ``eval_every`` steps the
+deterministic policy is evaluated on the fixed test starts. :data:`METHODS` says, per method, which agent learns and where its demos
 come from (none, up front, episode queries or I-ARLD's takeovers)::
 
     summary = train(TrainConfig(task="nav-1", method="early", steps=100_000, seed=0),
@@ -282,6 +282,8 @@ def train(
 
     status = "completed"
     obs, _ = env.reset(seed=config.seed)
+    # The policy's next action: each step's update hands over the one after it.
+    policy_action = agent.act(obs)
     recorder = EpisodeRecorder(obs)
     takeover: Takeover | None = None  # I-ARLD: the oracle is driving
     shown = EpisodeRecorder(obs)  # ...and the steps it has shown so far
@@ -295,7 +297,7 @@ def train(
             elif learner.env_steps < config.random_steps:
                 action = action_rng.uniform(-1.0, 1.0, size=2).astype(np.float32)
             else:
-                action = agent.act(obs)
+                action = policy_action
             next_obs, reward, terminated, truncated, _ = env.step(action)
             ended = terminated or truncated
             if takeover is None:
@@ -328,7 +330,6 @@ def train(
                     )
                     takeover = None
             recorder.record(action, reward, next_obs)
-            learner.update()
             obs = next_obs
 
             if ended:
@@ -349,6 +350,9 @@ def train(
                         )
                 obs, _ = env.reset()
                 recorder = EpisodeRecorder(obs)
+            # One update, then the next step's action from the updated policy: for SAC
+            # one compiled call, which makes the action almost free (docs/performance.md).
+            policy_action = learner.update_and_act(obs)
             learner.maybe_evaluate()
     except KeyboardInterrupt:
         status = "interrupted"

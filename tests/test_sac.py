@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -108,6 +110,38 @@ def test_draw_is_the_action_sample_gives_for_the_same_noise():
         one, _ = sac.actor.sample(obs[:1])
     torch.manual_seed(4)
     assert np.array_equal(sac.act(obs[0].numpy()), one[0].numpy())
+
+
+@pytest.mark.parametrize("compile", [False, True], ids=["eager", "compiled"])
+def test_update_and_act_is_an_update_then_an_action(compile: bool):
+    """The inline loop's one call gives the losses and action of the two calls it replaces,
+    from the same state and seed (compiled, the action is drawn in the update's graph).
+
+    Its noise is drawn after the update's: drawn first, it would be the update's
+    numbers. And the action is the updated policy's: the old one's differs by far more
+    than the tolerance, as the last check shows.
+    """
+    torch.manual_seed(0)
+    sac = SAC(4, 2, np.full(4, 20.0), SACConfig(compile=compile))
+    observations = np.random.default_rng(0).uniform(0, 20, size=(4, 4)).astype(np.float32)
+    for step, obs in enumerate(observations):
+        batch = fixed_batch(seed=step)
+        before = copy.deepcopy(sac.state_dict())
+        torch.manual_seed(10 + step)
+        losses = sac.update(batch)
+        action = sac.act(obs)
+        sac.load_state_dict(before)
+        torch.manual_seed(10 + step)
+        losses_together, action_together = sac.update_and_act(batch, obs)
+        assert action_together.shape == (2,) and action_together.dtype == np.float32
+        np.testing.assert_allclose(losses_together, losses, rtol=1e-5)
+        np.testing.assert_allclose(action_together, action, rtol=1e-5, atol=1e-6)
+    assert sac.updates == len(observations)
+    sac.load_state_dict(before)
+    torch.manual_seed(10 + step)
+    _ = torch.randn(2 * len(batch.rewards), 2)  # the update's noise, without its update
+    stale = sac.act(obs)
+    assert np.abs(stale - action_together).max() > 1e-4
 
 
 def test_target_critic_trails_by_tau():

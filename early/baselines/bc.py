@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from early.agent import ACTION_DIM, OBS_DIM
+from early.agent import ACTION_DIM, OBS_DIM, Agent
 from early.envs import NavEnv, Task
 from early.replay import DualReplay
 from early.sac import Actor, Losses
@@ -40,7 +40,7 @@ class BCConfig:
     weight_decay: float = 0.0
 
 
-class BCAgent:
+class BCAgent(Agent):
     """A deterministic policy fitted to the demo transitions."""
 
     def __init__(self, actor: Actor, config: BCConfig):

@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from early.agent import ACTION_DIM, OBS_DIM
+from early.agent import ACTION_DIM, OBS_DIM, Agent
 from early.baselines.networks import ScaledMLP
 from early.envs import NavEnv, Task
 from early.n_step import NStepStreams, n_step_transitions
@@ -194,7 +194,7 @@ class PrioritisedReplay:
 # --------------------------------------------------------------------------- the agent
 
 
-class DDPGLfD:
+class DDPGLfD(Agent):
     """DDPG with demos, n-step returns, L2 regularisation and prioritised replay."""
 
     def __init__(self, obs_high: np.ndarray, config: DDPGLfDConfig, capacity: int, seed: int):

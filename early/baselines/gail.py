@@ -28,7 +28,7 @@ from early.agent import ACTION_DIM, OBS_DIM, SACAgent
 from early.baselines.networks import ScaledMLP
 from early.envs import NavEnv, Task
 from early.replay import DualReplay
-from early.sac import SAC, Batch, Losses
+from early.sac import SAC, Batch
 
 if TYPE_CHECKING:
     from early.train import TrainConfig
@@ -79,7 +79,8 @@ class GAILAgent(SACAgent):
         """``-log(1 - D(s, a))`` = ``softplus(logit)``: positive, larger where demo-like."""
         return F.softplus(self.logits(observations, actions))
 
-    def update(self, generator: torch.Generator) -> Losses | None:
+    def next_batch(self, generator: torch.Generator) -> Batch | None:
+        """Agent transitions relabelled with the discriminator's reward, after its step."""
         agent, demo = self.replay.agent, self.replay.demo
         if len(agent) < self.batch_size or len(demo) == 0:
             return None
@@ -87,8 +88,7 @@ class GAILAgent(SACAgent):
         if self.sac.updates % self.config.discriminator_every == 0:
             expert = demo.gather(torch.randint(len(demo), (self.batch_size,), generator=generator))
             self._train_discriminator(batch, expert)
-        imitation = batch._replace(rewards=self.reward(batch.observations, batch.actions))
-        return self.sac.update(imitation)
+        return batch._replace(rewards=self.reward(batch.observations, batch.actions))
 
     def _train_discriminator(self, agent: Batch, expert: Batch) -> None:
         agent_logits = self.logits(agent.observations, agent.actions)
