@@ -29,6 +29,7 @@ from early.sac_update import (
     AdamState,
     AdamStates,
     CriticParams,
+    UpdateInputs,
     UpdateSettings,
     actor_forward,
     actor_heads,
@@ -287,11 +288,11 @@ class SAC:
     def alpha(self) -> torch.Tensor:
         return self.log_alpha.detach().exp()
 
-    def _update_args(self, batch: Batch) -> tuple:
-        """The arguments of :func:`early.sac_update.sac_update` for one batch."""
+    def _inputs(self, batch: Batch) -> UpdateInputs:
+        """What :func:`early.sac_update.sac_update` takes for one batch."""
         states = self._adam_states
         corrections = states.bias_corrections(self._settings.adam) if self.config.compile else None
-        return (
+        return UpdateInputs(
             self._settings,
             self._actor_params,
             self.actor.obs_scale,
@@ -318,7 +319,7 @@ class SAC:
         :func:`early.sac_update.sac_update` (tests/test_fast_path.py checks it against
         a plain version with ``loss.backward()`` and ``optimizer.step()``).
         """
-        return self._count(self._update(*self._update_args(batch)))
+        return self._count(self._update(*self._inputs(batch)))
 
     @torch.no_grad()
     def update_and_act(self, batch: Batch, obs: np.ndarray) -> tuple[Losses, np.ndarray]:
@@ -329,7 +330,7 @@ class SAC:
         most of what the action costs right after an update (bench/act.py).
         """
         obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32))
-        values, action = self._update_and_draw(*self._update_args(batch), obs_t)
+        values, action = self._update_and_draw(self._inputs(batch), obs_t)
         return self._count(values), action.numpy()
 
     @torch.no_grad()

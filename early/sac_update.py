@@ -496,18 +496,23 @@ def sac_update(
     return torch.stack([critic_loss, actor_loss, alpha, q_pass.q.mean()])
 
 
+class UpdateInputs(NamedTuple):
+    """The arguments of :func:`sac_update`, in its order (``sac_update(*inputs)``)."""
+
+    settings: UpdateSettings
+    actor: ActorParams
+    obs_scale: torch.Tensor
+    critic: CriticParams
+    critic_target: CriticParams
+    input_scale: torch.Tensor
+    log_alpha: torch.Tensor
+    states: AdamStates
+    corrections: torch.Tensor | None
+    batch: Batch
+
+
 def sac_update_and_draw(
-    settings: UpdateSettings,
-    actor: ActorParams,
-    obs_scale: torch.Tensor,
-    critic: CriticParams,
-    critic_target: CriticParams,
-    input_scale: torch.Tensor,
-    log_alpha: torch.Tensor,
-    states: AdamStates,
-    corrections: torch.Tensor | None,
-    batch: Batch,
-    obs: torch.Tensor,
+    inputs: UpdateInputs, obs: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`sac_update`, then the action the updated policy draws at one observation.
 
@@ -518,16 +523,5 @@ def sac_update_and_draw(
     it costs warm (docs/performance.md). Eagerly it is the two calls, in the same
     order on the same random generator.
     """
-    values = sac_update(
-        settings,
-        actor,
-        obs_scale,
-        critic,
-        critic_target,
-        input_scale,
-        log_alpha,
-        states,
-        corrections,
-        batch,
-    )
-    return values, draw_action(actor, obs_scale, obs[None]).action[0]
+    values = sac_update(*inputs)
+    return values, draw_action(inputs.actor, inputs.obs_scale, obs[None]).action[0]

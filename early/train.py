@@ -4,8 +4,9 @@ Each environment step feeds the agent's buffer and triggers one update, which
 also draws the next step's action; each finished roll-out is scored for
 uncertainty and shown to the method's query rule (EARLY and its ablations), which
 may ask the demonstrator for a whole episode; every ``eval_every`` steps the
-deterministic policy is evaluated on the fixed test starts. :data:`METHODS` says, per method, which agent learns and where its demos
-come from (none, up front, episode queries or I-ARLD's takeovers)::
+deterministic policy is evaluated on the fixed test starts. :data:`METHODS` says,
+per method, which agent learns and where its demos come from (none, up front,
+episode queries or I-ARLD's takeovers)::
 
     summary = train(TrainConfig(task="nav-1", method="early", steps=100_000, seed=0),
                     run_dir=Path("runs/nav-1-early-0"))
