@@ -327,9 +327,11 @@ class SAC:
 
         The same losses and action as the two calls (bit for bit eagerly); compiled,
         one call does both (:func:`early.sac_update.sac_update_and_draw`), which saves
-        most of what the action costs right after an update (bench/act.py).
+        most of what the action costs right after an update (bench/update_and_act.py).
         """
         obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32))
+        if obs_t.ndim != 1:
+            raise ValueError(f"update_and_act acts at one observation, got shape {obs_t.shape}")
         values, action = self._update_and_draw(self._inputs(batch), obs_t)
         return self._count(values), action.numpy()
 

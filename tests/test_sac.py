@@ -137,6 +137,9 @@ def test_update_and_act_is_an_update_then_an_action(compile: bool):
         np.testing.assert_allclose(losses_together, losses, rtol=1e-5)
         np.testing.assert_allclose(action_together, action, rtol=1e-5, atol=1e-6)
     assert sac.updates == len(observations)
+    with pytest.raises(ValueError, match="one observation"):
+        sac.update_and_act(batch, observations)  # a roll-out acts at one at a time
+    assert sac.updates == len(observations)
     sac.load_state_dict(before)
     torch.manual_seed(10 + step)
     _ = torch.randn(2 * len(batch.rewards), 2)  # the update's noise, without its update
