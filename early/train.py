@@ -352,7 +352,8 @@ def train(
                 obs, _ = env.reset()
                 recorder = EpisodeRecorder(obs)
             # One update, then the next step's action from the updated policy: for SAC
-            # one compiled call, which makes the action almost free (docs/performance.md).
+            # one compiled call, which saves most of what that action cost drawn on its
+            # own after the update (docs/performance.md).
             policy_action = learner.update_and_act(obs)
             learner.maybe_evaluate()
     except KeyboardInterrupt:

@@ -115,7 +115,8 @@ def test_draw_is_the_action_sample_gives_for_the_same_noise():
 @pytest.mark.parametrize("compile", [False, True], ids=["eager", "compiled"])
 def test_update_and_act_is_an_update_then_an_action(compile: bool):
     """The inline loop's one call gives the losses and action of the two calls it replaces,
-    from the same state and seed (compiled, the action is drawn in the update's graph).
+    from the same state and seed: bit for bit eagerly, to float tolerance compiled
+    (where the action is drawn in the update's graph).
 
     Its noise is drawn after the update's: drawn first, it would be the update's
     numbers. And the action is the updated policy's: the old one's differs by far more
@@ -136,6 +137,9 @@ def test_update_and_act_is_an_update_then_an_action(compile: bool):
         assert action_together.shape == (2,) and action_together.dtype == np.float32
         np.testing.assert_allclose(losses_together, losses, rtol=1e-5)
         np.testing.assert_allclose(action_together, action, rtol=1e-5, atol=1e-6)
+        if not compile:  # eagerly the very same ops: the same bits
+            assert losses_together == losses
+            assert np.array_equal(action_together, action)
     assert sac.updates == len(observations)
     with pytest.raises(ValueError, match="one observation"):
         sac.update_and_act(batch, observations)  # a roll-out acts at one at a time
