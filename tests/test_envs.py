@@ -18,6 +18,7 @@ from gymnasium.utils.env_checker import check_env
 
 import early  # noqa: F401  (registers the gymnasium ids)
 from early.envs import BUILTIN_TASKS, NavEnv, Task, load_task
+from early.envs.dynamics import segments_touch
 from early.envs.render import AGENT, GOAL
 
 BUILTIN_IDS = ("early/Nav1-v0", "early/Nav2-v0", "early/Nav3-v0")
@@ -163,6 +164,51 @@ def test_sliding_along_the_wall_line_into_the_wall_collides() -> None:
 
 def test_sliding_along_the_wall_line_up_to_a_wall_endpoint_collides() -> None:
     assert_collided(move(14.0, 10.0, (1.0, 0.0)), 14.0, 10.0, FAR_GOAL)
+
+
+def plain_segments_touch(p: np.ndarray, q: np.ndarray, walls: np.ndarray) -> np.ndarray:
+    """The textbook test, one move and one wall at a time, every case always checked."""
+
+    def orientation(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> float:
+        return float(np.sign((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])))
+
+    def within(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> bool:
+        return bool(min(a[0], b[0]) <= c[0] <= max(a[0], b[0])) and bool(
+            min(a[1], b[1]) <= c[1] <= max(a[1], b[1])
+        )
+
+    hits = []
+    for start, end in zip(p.astype(np.float64), q.astype(np.float64), strict=True):
+        hit = False
+        for a, b in walls:
+            o1, o2 = orientation(start, end, a), orientation(start, end, b)
+            o3, o4 = orientation(a, b, start), orientation(a, b, end)
+            hit |= (o1 * o2 < 0 and o3 * o4 < 0) or (
+                (o1 == 0 and within(start, end, a))
+                or (o2 == 0 and within(start, end, b))
+                or (o3 == 0 and within(a, b, start))
+                or (o4 == 0 and within(a, b, end))
+            )
+        hits.append(hit)
+    return np.array(hits)
+
+
+@pytest.mark.parametrize("batch", [1, 7, 400])
+def test_wall_test_agrees_with_the_plain_one_on_grid_points(batch: int) -> None:
+    """Moves between points of a half-unit grid around the walls: many of them collinear
+    with a wall or ending on one, which the batched test only checks when it must."""
+    rng = np.random.default_rng(batch)
+    walls = np.concatenate(
+        [load_task("nav-1").wall_array, [[[2.0, 2.0], [6.0, 6.0]], [[14.0, 2.0], [14.0, 8.0]]]]
+    )
+    touched = 0
+    for _ in range(2000 // batch + 1):
+        p = rng.integers(0, 41, size=(batch, 2)).astype(np.float32) / 2
+        q = p + rng.integers(-2, 3, size=(batch, 2)).astype(np.float32) / 2
+        expected = plain_segments_touch(p, q, walls)
+        assert np.array_equal(segments_touch(p, q, walls), expected)
+        touched += int(expected.sum())
+    assert touched > 20  # the draw does reach the walls
 
 
 # --- border and actions ------------------------------------------------------------------------
