@@ -132,6 +132,34 @@ def test_sampled_initial_states_are_float32_inside_the_regions() -> None:
     assert np.all((states[:, 3] >= 12.0) & (states[:, 3] <= 19.0))
 
 
+def test_starts_drawn_onto_a_wall_are_drawn_again_as_one_by_one_checks_would() -> None:
+    """A start line that runs along a wall for most of its length: the sampler checks
+    its draws as a batch and redraws the bad ones, and must make the same draws as
+    checking them one at a time (the same seed must give the same starts)."""
+    from early.envs.dynamics import invalid_start_reason, valid_starts
+
+    data = valid_data()
+    data["walls"] = [[[14.0, 2.0], [14.0, 8.0]]]
+    data["start"] = {"x": [14.0, 14.0], "y": [1.0, 9.0]}
+    task = parse_task(data)
+
+    def one_by_one(rng: np.random.Generator, n: int) -> np.ndarray:
+        def draw(count: int) -> np.ndarray:
+            states = [task.start.sample(rng, count), task.goal.sample(rng, count)]
+            return np.concatenate(states, axis=1).astype(np.float32)
+
+        states = draw(n)
+        for i in range(n):
+            while invalid_start_reason(task, states[i]) is not None:
+                states[i] = draw(1)[0]
+        return states
+
+    states = task.sample_initial_states(np.random.default_rng(3), 200)
+    assert valid_starts(task, states).all()
+    assert np.array_equal(states, one_by_one(np.random.default_rng(3), 200))
+    assert np.sum((states[:, 1] < 2.0) | (states[:, 1] > 8.0)) == 200  # all off the wall
+
+
 # --- loading from a path -----------------------------------------------------------------------
 
 

@@ -101,11 +101,13 @@ class Task:
         Draws that land exactly on a wall (possible only in maps whose walls cross
         the start region) are drawn again.
         """
-        from early.envs.dynamics import invalid_start_reason
+        from early.envs.dynamics import invalid_start_reason, valid_starts
 
         states = np.concatenate([self.start.sample(rng, n), self.goal.sample(rng, n)], axis=1)
         states = states.astype(np.float32)
-        for i in range(n):
+        # All checked at once, the few bad ones redrawn in order: the same draws as
+        # checking one by one (a batched env's masked reset spent most of its time there).
+        for i in np.flatnonzero(~valid_starts(self, states)):
             while invalid_start_reason(self, states[i]) is not None:
                 fresh = np.concatenate(
                     [self.start.sample(rng, 1), self.goal.sample(rng, 1)], axis=1
