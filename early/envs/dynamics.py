@@ -47,11 +47,12 @@ def segments_touch(p: np.ndarray, q: np.ndarray, walls: np.ndarray) -> np.ndarra
     o2 = _orientation(px, py, qx, qy, bx, by)
     o3 = _orientation(ax, ay, bx, by, px, py)
     o4 = _orientation(ax, ay, bx, by, qx, qy)
-    hits = (o1 * o2 < 0) & (o3 * o4 < 0)  # proper crossings
+    move_sides, wall_sides = o1 * o2, o3 * o4
+    hits = (move_sides < 0) & (wall_sides < 0)  # proper crossings
     # A touch needs three collinear points, which is rare, and its box tests cost more
     # than everything above: a single env's step took 156 us with them always run,
     # 108 us with them run only when some orientation is zero. Same result either way.
-    if (o1 * o2 * o3 * o4 == 0).any():
+    if (move_sides * wall_sides == 0).any():
         hits |= (
             ((o1 == 0) & _within_box(px, py, qx, qy, ax, ay))
             | ((o2 == 0) & _within_box(px, py, qx, qy, bx, by))
