@@ -140,10 +140,9 @@ def test_update_and_act_is_an_update_then_an_action(compile: bool):
         if not compile:  # eagerly the very same ops: the same bits
             assert losses_together == losses
             assert np.array_equal(action_together, action)
-    assert sac.updates == len(observations)
     with pytest.raises(ValueError, match="one observation"):
         sac.update_and_act(batch, observations)  # a roll-out acts at one at a time
-    assert sac.updates == len(observations)
+    assert sac.updates == len(observations)  # one per step, none for the refused call
     sac.load_state_dict(before)
     torch.manual_seed(10 + step)
     _ = torch.randn(2 * len(batch.rewards), 2)  # the update's noise, without its update
