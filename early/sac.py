@@ -288,10 +288,11 @@ class SAC:
     def alpha(self) -> torch.Tensor:
         return self.log_alpha.detach().exp()
 
-    def _inputs(self, batch: Batch) -> UpdateInputs:
-        """What :func:`early.sac_update.sac_update` takes for one batch."""
+    def _begin_update(self, batch: Batch) -> UpdateInputs:
+        """What :func:`early.sac_update.sac_update` takes for one batch. Compiled, this
+        also counts the update's Adam steps (eagerly the update's Adam counts them)."""
         states = self._adam_states
-        corrections = states.bias_corrections(self._settings.adam) if self.config.compile else None
+        corrections = states.advance(self._settings) if self.config.compile else None
         return UpdateInputs(
             self._settings,
             self._actor_params,
@@ -319,7 +320,7 @@ class SAC:
         :func:`early.sac_update.sac_update` (tests/test_fast_path.py checks it against
         a plain version with ``loss.backward()`` and ``optimizer.step()``).
         """
-        return self._count(self._update(*self._inputs(batch)))
+        return self._count(self._update(*self._begin_update(batch)))
 
     @torch.no_grad()
     def update_and_act(self, batch: Batch, obs: np.ndarray) -> tuple[Losses, np.ndarray]:
@@ -332,7 +333,7 @@ class SAC:
         obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32))
         if obs_t.ndim != 1:
             raise ValueError(f"update_and_act acts at one observation, got shape {obs_t.shape}")
-        values, action = self._update_and_draw(self._inputs(batch), obs_t)
+        values, action = self._update_and_draw(self._begin_update(batch), obs_t)
         return self._count(values), action.numpy()
 
     @torch.no_grad()

@@ -356,12 +356,14 @@ def adam_step(
     """``torch.optim.Adam.step()`` with these gradients, in place.
 
     Eagerly (``corrections`` None) it is the fused CPU kernel, one call for all the
-    tensors. Compiled, it is the same formula in plain ops, which inductor fuses
-    into the loops around it (the fused kernel cannot be traced); the bias
-    corrections come in precomputed so the loops do not compute powers per element.
+    tensors, and it counts the step. Compiled, it is the same formula in plain ops,
+    which inductor fuses into the loops around it (the fused kernel cannot be
+    traced); the step was counted before the call (:meth:`AdamStates.advance`),
+    whose bias corrections come in precomputed so the loops do not compute powers
+    per element.
     """
-    torch._foreach_add_(state.steps, 1)
     if corrections is None:
+        torch._foreach_add_(state.steps, 1)
         torch._fused_adam_(
             params,
             grads,
@@ -419,15 +421,24 @@ class AdamStates(NamedTuple):
     critic: AdamState
     alpha: AdamState
 
-    def bias_corrections(self, settings: AdamSettings) -> torch.Tensor:
-        """The ``corrections`` of :func:`sac_update`: ``[lr / (1 - beta1^t),
-        sqrt(1 - beta2^t)]`` for each optimiser's coming step t (critic's, actor's,
-        temperature's), computed in float64 as ``torch.optim.Adam`` does (float32
-        powers drift by 1e-4), then stored in float32."""
-        rows = []
+    def advance(self, settings: UpdateSettings) -> torch.Tensor:
+        """Count the coming step of each optimiser that steps and return that step's bias
+        corrections, the ``corrections`` of a compiled :func:`sac_update`.
+
+        They are ``[lr / (1 - beta1^t), sqrt(1 - beta2^t)]`` for step t of the
+        critic's, the actor's and the temperature's Adam, computed in float64 as
+        ``torch.optim.Adam`` does (float32 powers drift by 1e-4), then stored in
+        float32. The counters are stepped here, outside the compiled graph: as 15 more
+        inputs of the graph they cost about 1-3 % of an update (docs/performance.md).
+        A fixed temperature's Adam never steps, as eagerly.
+        """
+        stepping = [self.critic, self.actor] + ([self.alpha] if settings.autotune_entropy else [])
+        torch._foreach_add_([t for state in stepping for t in state.steps], 1)
+        adam, rows = settings.adam, []
         for state in (self.critic, self.actor, self.alpha):
-            t = state.steps[0].item() + 1
-            rows.append([settings.lr / (1 - settings.beta1**t), math.sqrt(1 - settings.beta2**t)])
+            t = state.steps[0].item()
+            t = max(t, 1.0)  # a fixed temperature's counter stays at 0; its row goes unused
+            rows.append([adam.lr / (1 - adam.beta1**t), math.sqrt(1 - adam.beta2**t)])
         return torch.tensor(rows, dtype=torch.float32)
 
 
@@ -445,8 +456,8 @@ def sac_update(
 ) -> torch.Tensor:
     """One SAC update in place; returns ``[critic loss, actor loss, alpha, mean Q]``.
 
-    ``corrections`` is None eagerly, or, compiled, the (3, 2) bias corrections of
-    :meth:`AdamStates.bias_corrections` (:func:`adam_step`).
+    ``corrections`` is None eagerly, or, compiled, the (3, 2) bias corrections
+    :meth:`AdamStates.advance` returned as it counted this step (:func:`adam_step`).
     """
     n = batch.observations.shape[0]
     alpha = log_alpha.detach().exp()

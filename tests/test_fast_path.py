@@ -231,3 +231,41 @@ def test_comparison_catches_a_different_update(changed: SACConfig):
     """The check is sharp enough to fail: a reference off in one setting is told apart."""
     with pytest.raises(AssertionError):
         assert_same(*run_both(SACConfig(), reference_config=changed))
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        SACConfig(),
+        SACConfig(autotune_entropy=False),
+        SACConfig(compile=True),
+        SACConfig(compile=True, critic_layer_norm=False, autotune_entropy=False),
+    ],
+    ids=[
+        "eager",
+        "eager-fixed-temperature",
+        "compiled",
+        "compiled-no-layer-norm-fixed-temperature",
+    ],
+)
+def test_adam_counts_its_steps_as_torch_optim_does(config: SACConfig):
+    """Compiled, the update's Adam steps are counted before the graph runs
+    (``AdamStates.advance``), not inside it; the counts in the optimisers' state (and
+    so in checkpoints) are still those of ``torch.optim.Adam``: one per update, and
+    none for a fixed temperature, whose Adam never steps."""
+    torch.manual_seed(0)
+    sac = SAC(4, 2, np.full(4, 20.0), config)
+    replay, generator = filled_replay(), torch.Generator().manual_seed(1)
+    for _ in range(3):
+        sac.update(replay.sample(64, generator))
+    optimizers = {
+        "actor": sac.actor_optimizer,
+        "critic": sac.critic_optimizer,
+        "alpha": sac.alpha_optimizer,
+    }
+    counts = {
+        name: sorted({float(state["step"]) for state in optimizer.state.values()})
+        for name, optimizer in optimizers.items()
+    }
+    alpha_steps = 3.0 if config.autotune_entropy else 0.0
+    assert counts == {"actor": [3.0], "critic": [3.0], "alpha": [alpha_steps]}
