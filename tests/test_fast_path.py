@@ -195,25 +195,26 @@ def assert_same(fast_losses, ref_losses, fast_params, ref_params) -> None:
         torch.testing.assert_close(got.detach(), want.detach(), **TOLERANCE)
 
 
-@pytest.mark.parametrize(
-    "config",
-    [
-        SACConfig(),
-        SACConfig(critic_layer_norm=False),
-        SACConfig(reward_scale=0.01, tau=0.05),
-        SACConfig(autotune_entropy=False, alpha=0.05),
-        SACConfig(compile=True),
-        SACConfig(compile=True, critic_layer_norm=False, autotune_entropy=False),
-    ],
-    ids=[
-        "default",
-        "no-layer-norm",
-        "scaled-rewards",
-        "fixed-temperature",
-        "compiled",
-        "compiled-no-layer-norm-fixed-temperature",
-    ],
-)
+# The settings the fast path is checked in, by test id.
+CONFIGS = {
+    "default": SACConfig(),
+    "no-layer-norm": SACConfig(critic_layer_norm=False),
+    "scaled-rewards": SACConfig(reward_scale=0.01, tau=0.05),
+    "fixed-temperature": SACConfig(autotune_entropy=False, alpha=0.05),
+    "compiled": SACConfig(compile=True),
+    "compiled-no-layer-norm-fixed-temperature": SACConfig(
+        compile=True, critic_layer_norm=False, autotune_entropy=False
+    ),
+}
+
+
+def configs(*names: str) -> pytest.MarkDecorator:
+    """Parametrize ``config`` over these of :data:`CONFIGS` (all if none named)."""
+    names = names or tuple(CONFIGS)
+    return pytest.mark.parametrize("config", [CONFIGS[n] for n in names], ids=names)
+
+
+@configs()
 def test_fast_update_matches_plain_reference(config: SACConfig):
     fast_losses, ref_losses, fast_params, ref_params = run_both(config)
     assert_same(fast_losses, ref_losses, fast_params, ref_params)
@@ -233,21 +234,7 @@ def test_comparison_catches_a_different_update(changed: SACConfig):
         assert_same(*run_both(SACConfig(), reference_config=changed))
 
 
-@pytest.mark.parametrize(
-    "config",
-    [
-        SACConfig(),
-        SACConfig(autotune_entropy=False),
-        SACConfig(compile=True),
-        SACConfig(compile=True, critic_layer_norm=False, autotune_entropy=False),
-    ],
-    ids=[
-        "eager",
-        "eager-fixed-temperature",
-        "compiled",
-        "compiled-no-layer-norm-fixed-temperature",
-    ],
-)
+@configs("default", "fixed-temperature", "compiled", "compiled-no-layer-norm-fixed-temperature")
 def test_adam_counts_its_steps_as_torch_optim_does(config: SACConfig):
     """Compiled, the update's Adam steps are counted before the graph runs
     (``AdamStates.advance``), not inside it; the counts in the optimisers' state (and
