@@ -429,7 +429,8 @@ class AdamStates(NamedTuple):
         critic's, the actor's and the temperature's Adam, computed in float64 as
         ``torch.optim.Adam`` does (float32 powers drift by 1e-4), then stored in
         float32. The counters are stepped here, outside the compiled graph: as 15 more
-        inputs of the graph they cost about 1-3 % of an update (docs/performance.md).
+        inputs of the graph they cost 0.8-2.7 % of an update on 2 threads, nothing
+        measurable on 1 (docs/performance.md).
         A fixed temperature's Adam never steps, as eagerly.
         """
         stepping = [self.critic, self.actor] + ([self.alpha] if settings.autotune_entropy else [])
