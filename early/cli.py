@@ -204,6 +204,7 @@ def train(
 ) -> None:
     """Train an agent and write its run directory."""
     from early.envs import TaskError, load_task
+    from early.torch_setup import threads_from_environment
     from early.train import DISTRIBUTED_METHODS, METHODS, TrainConfig, compiles_by_default
     from early.train import train as run_training
 
@@ -239,6 +240,7 @@ def train(
     )
     try:
         config.validate()
+        threads_from_environment()
     except ValueError as error:
         _fail(str(error))
     # Every option is checked before the run directory is named or anything is started.

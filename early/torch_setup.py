@@ -8,6 +8,7 @@ import os
 import torch
 
 _configured = False
+THREADS_ENV = "EARLY_TORCH_THREADS"  # torch threads for every process of the project
 
 
 def configure_torch(threads: int | None = None) -> int:
@@ -32,7 +33,7 @@ def configure_torch(threads: int | None = None) -> int:
     there, and give the same losses either way.
     """
     global _configured
-    wanted = threads or int(os.environ.get("EARLY_TORCH_THREADS", "0")) or _usable_cores()
+    wanted = threads or threads_from_environment() or usable_cores()
     torch.set_num_threads(wanted)
     torch.set_flush_denormal(True)
     if not _configured:
@@ -43,7 +44,20 @@ def configure_torch(threads: int | None = None) -> int:
     return torch.get_num_threads()
 
 
-def _usable_cores() -> int:
+def threads_from_environment() -> int | None:
+    """``$EARLY_TORCH_THREADS`` as a thread count; ``None`` when it is unset, empty or 0
+    (every core). ``ValueError`` naming it when it is not a whole number >= 0."""
+    value = os.environ.get(THREADS_ENV, "").strip()
+    try:
+        threads = int(value or "0")
+    except ValueError:
+        threads = -1
+    if threads < 0:
+        raise ValueError(f"${THREADS_ENV} must be a whole number of threads, got {value!r}")
+    return threads or None
+
+
+def usable_cores() -> int:
     """The cores this process may run on (a taskset or container may allow fewer than exist)."""
     try:
         return len(os.sched_getaffinity(0)) or 1

@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
 from early.learner import Progress
+from early.torch_setup import threads_from_environment, usable_cores
 from early.train import TrainConfig
 from services.bus import BusConfig, Keys, RejectCounter, free_port, open_session, subscribe
 from services.messages import LearnerStatus
@@ -240,6 +241,27 @@ def stop_all(services: list[ServiceProcess], timeout: float) -> None:
             service.log.close()
 
 
+def torch_threads(role: str) -> int:
+    """Torch threads for a local service of ``role``: ``$EARLY_TORCH_THREADS`` if set, else
+    half the cores for the learner and one for every other service.
+
+    The learner's update is the one piece of torch work big enough to split. An actor's
+    single-row actions never are, and its episode scoring is short; with more threads
+    it would keep OpenMP threads spinning after each of those short loops, on the
+    cores the learner trains on. On two cores, two threads for every service made the
+    embedded run 1.6-1.7x slower than two for the learner alone, in the runs just
+    before and after it (16.2 against 10.1 and 9.5 s per 1000 steps;
+    docs/performance.md, session 18)::
+
+        torch_threads("learner")   # 4 on an 8-core machine, 1 on 2 cores
+        torch_threads("actor")     # 1
+    """
+    chosen = threads_from_environment()
+    if chosen is not None:
+        return chosen
+    return max(1, usable_cores() // 2) if role == "learner" else 1
+
+
 def run_embedded(
     config: TrainConfig,
     run_dir: Path,
@@ -285,8 +307,6 @@ def run_embedded(
     services = plan_services(config_path, run_dir, run, endpoint, options)
     # The services stop by themselves if this process dies without stopping them.
     env = {**os.environ, "PYTHONUNBUFFERED": "1", LAUNCHER_PID_ENV: str(os.getpid())}
-    threads = max(1, (os.cpu_count() or 1) // 2)
-    env.setdefault("EARLY_TORCH_THREADS", str(threads))
     if options.people:
         # To the station by its environment, never its command line (visible to every user).
         env.setdefault("EARLY_TEACHING_TOKEN", secrets.token_urlsafe(32))
@@ -299,7 +319,10 @@ def run_embedded(
         for service in services:
             service.log = (run_dir / "logs" / f"{service.name}.log").open("wb")
             service.process = subprocess.Popen(
-                service.command, stdout=service.log, stderr=subprocess.STDOUT, env=env
+                service.command,
+                stdout=service.log,
+                stderr=subprocess.STDOUT,
+                env={**env, "EARLY_TORCH_THREADS": str(torch_threads(service.role))},
             )
         write_services_json(run_dir, endpoint, services)
         if options.ray:

@@ -29,7 +29,9 @@ def environment(tmp_path: Path) -> dict[str, str]:
     return {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache"), "EARLY_TORCH_THREADS": "1"}
 
 
-def start_training(run_dir: Path, tmp_path: Path, *extra: str) -> subprocess.Popen:
+def start_training(
+    run_dir: Path, tmp_path: Path, *extra: str, env: dict[str, str] | None = None
+) -> subprocess.Popen:
     command = [
         *EARLY,
         "train",
@@ -46,7 +48,10 @@ def start_training(run_dir: Path, tmp_path: Path, *extra: str) -> subprocess.Pop
         *extra,
     ]
     return subprocess.Popen(
-        command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=environment(tmp_path)
+        command,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env=environment(tmp_path) if env is None else env,
     )
 
 
@@ -185,9 +190,11 @@ def test_embedded_run_survives_a_killed_actor_and_is_scraped_by_prometheus(
         assert not alive(service["pid"]), service["name"]
 
 
-def running_with_one_actor(run_dir: Path, tmp_path: Path) -> tuple[subprocess.Popen, list[int]]:
+def running_with_one_actor(
+    run_dir: Path, tmp_path: Path, env: dict[str, str] | None = None
+) -> tuple[subprocess.Popen, list[int]]:
     """An embedded run that has begun to train, and the pids of its services."""
-    process = start_training(run_dir, tmp_path, "--actors", "1")
+    process = start_training(run_dir, tmp_path, "--actors", "1", env=env)
     wait_for("the run to start", lambda: learner_env_steps(run_dir) >= 100, 120, every=0.2)
     return process, [s["pid"] for s in services(run_dir)]
 
@@ -217,6 +224,44 @@ def test_ctrl_c_or_sigterm_stops_every_service(signum: int, tmp_path: Path):
     assert_all_exit(pids, within=20)
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["status"] == "interrupted"
+
+
+def test_the_learner_gets_half_the_cores_and_every_other_service_one_thread(tmp_path: Path):
+    """Without ``$EARLY_TORCH_THREADS`` each service starts with the launcher's rule,
+    read back from the running processes' environments (on two cores: one each)."""
+    env = environment(tmp_path)
+    del env["EARLY_TORCH_THREADS"]
+    run_dir = tmp_path / "runs" / "threads"
+    process, pids = running_with_one_actor(run_dir, tmp_path, env)
+    try:
+        threads = {
+            s["role"]: environment_of(s["pid"]).get("EARLY_TORCH_THREADS")
+            for s in services(run_dir)
+        }
+    finally:
+        process.send_signal(signal.SIGTERM)
+        process.communicate(timeout=150)
+        assert_all_exit(pids, within=20)
+    learner = str(max(1, len(os.sched_getaffinity(0)) // 2))
+    assert threads == {"learner": learner, "broker": "1", "demonstrator": "1", "actor": "1"}
+
+
+def test_torch_threads_split_the_cores_for_the_learner_alone(monkeypatch: pytest.MonkeyPatch):
+    import services.launcher as launcher
+
+    roles = ("learner", "broker", "demonstrator", "actor")
+    monkeypatch.delenv("EARLY_TORCH_THREADS", raising=False)
+    monkeypatch.setattr(launcher, "usable_cores", lambda: 8)
+    assert [launcher.torch_threads(role) for role in roles] == [4, 1, 1, 1]
+    monkeypatch.setattr(launcher, "usable_cores", lambda: 1)
+    assert [launcher.torch_threads(role) for role in roles] == [1, 1, 1, 1]
+    monkeypatch.setenv("EARLY_TORCH_THREADS", "3")  # the user's choice, for every service
+    assert [launcher.torch_threads(role) for role in roles] == [3, 3, 3, 3]
+
+
+def environment_of(pid: int) -> dict[str, str]:
+    entries = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+    return dict(e.decode().partition("=")[::2] for e in entries if b"=" in e)
 
 
 def test_services_stop_when_their_launcher_is_killed(tmp_path: Path):

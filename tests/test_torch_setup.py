@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import re
+
+import pytest
 import torch
 
-from early.torch_setup import configure_torch
+from early.torch_setup import configure_torch, threads_from_environment
 
 
 def test_configure_torch_sets_the_threads_and_flushes_denormals() -> None:
@@ -17,3 +20,17 @@ def test_configure_torch_sets_the_threads_and_flushes_denormals() -> None:
     assert configure_torch(1) == 1
     assert torch.get_num_threads() == 1
     assert float(denormal / 1) == 0.0
+
+
+def test_the_thread_count_in_the_environment_is_read_and_checked(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    for value, threads in (("3", 3), (" 2 ", 2), ("0", None), ("", None)):
+        monkeypatch.setenv("EARLY_TORCH_THREADS", value)
+        assert threads_from_environment() == threads
+    monkeypatch.delenv("EARLY_TORCH_THREADS")
+    assert threads_from_environment() is None
+    for bad in ("two", "-1", "1.5"):
+        monkeypatch.setenv("EARLY_TORCH_THREADS", bad)
+        with pytest.raises(ValueError, match=f"got '{re.escape(bad)}'"):
+            threads_from_environment()

@@ -221,6 +221,23 @@ def test_bad_input_gets_a_clear_error(args: list[str], message: str, tmp_path: P
     assert not run_dir.exists()
 
 
+@pytest.mark.parametrize("threads", ["two", "-1"])
+def test_a_bad_thread_count_in_the_environment_gets_a_clear_error(threads: str, tmp_path: Path):
+    run_dir = tmp_path / "r"
+    result = subprocess.run(
+        [*EARLY, "train", "--run-dir", str(run_dir)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**cli_env(tmp_path), "EARLY_TORCH_THREADS": threads},
+    )
+    assert result.returncode == 2
+    assert f"$EARLY_TORCH_THREADS must be a whole number of threads, got '{threads}'" in (
+        result.stderr
+    )
+    assert not run_dir.exists()
+
+
 def test_eval_without_checkpoint_fails_clearly(tmp_path: Path):
     result = run_cli(["eval", "--run-dir", str(tmp_path)], tmp_path)
     assert result.returncode == 2 and "no policy.pt" in result.stderr
