@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
 from early.learner import Progress
-from early.torch_setup import threads_from_environment, usable_cores
+from early.torch_setup import THREADS_ENV, threads_from_environment, usable_cores
 from early.train import TrainConfig
 from services.bus import BusConfig, Keys, RejectCounter, free_port, open_session, subscribe
 from services.messages import LearnerStatus
@@ -322,7 +322,7 @@ def run_embedded(
                 service.command,
                 stdout=service.log,
                 stderr=subprocess.STDOUT,
-                env={**env, "EARLY_TORCH_THREADS": str(torch_threads(service.role))},
+                env={**env, THREADS_ENV: str(torch_threads(service.role))},
             )
         write_services_json(run_dir, endpoint, services)
         if options.ray:

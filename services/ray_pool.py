@@ -23,6 +23,7 @@ from typing import Any
 
 import ray
 
+from early.torch_setup import THREADS_ENV
 from early.train import TrainConfig
 from services.bus import free_port
 from services.service import ServiceOptions, setup_logging
@@ -41,7 +42,7 @@ class ServiceHost:
         extra: dict[str, Any],
     ):
         setup_logging()
-        os.environ.setdefault("EARLY_TORCH_THREADS", "1")
+        os.environ.setdefault(THREADS_ENV, "1")
         self.host = ray.util.get_node_ip_address()
         self.port = free_port("0.0.0.0")
         service_options = ServiceOptions(
@@ -83,7 +84,7 @@ class RayPool:
                 include_dashboard=False,
                 log_to_driver=False,
                 configure_logging=False,
-                runtime_env={"env_vars": {"EARLY_TORCH_THREADS": "1"}},
+                runtime_env={"env_vars": {THREADS_ENV: "1"}},
             )
         self.handles: dict[str, Any] = {}
 

@@ -260,8 +260,9 @@ def test_torch_threads_split_the_cores_for_the_learner_alone(monkeypatch: pytest
 
 
 def environment_of(pid: int) -> dict[str, str]:
-    entries = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
-    return dict(e.decode().partition("=")[::2] for e in entries if b"=" in e)
+    """A running process's environment, as the kernel holds it: NUL-separated NAME=value."""
+    entries = Path(f"/proc/{pid}/environ").read_bytes().decode().split("\0")
+    return dict(entry.split("=", 1) for entry in entries if "=" in entry)
 
 
 def test_services_stop_when_their_launcher_is_killed(tmp_path: Path):
