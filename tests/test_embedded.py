@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 
 from early.demo_store import DemoStore
+from early.torch_setup import usable_cores
 from support import wait_for
 
 EARLY = [sys.executable, "-m", "services"]
@@ -242,7 +243,7 @@ def test_the_learner_gets_half_the_cores_and_every_other_service_one_thread(tmp_
         process.send_signal(signal.SIGTERM)
         process.communicate(timeout=150)
         assert_all_exit(pids, within=20)
-    learner = str(max(1, len(os.sched_getaffinity(0)) // 2))
+    learner = str(max(1, usable_cores() // 2))
     assert threads == {"learner": learner, "broker": "1", "demonstrator": "1", "actor": "1"}
 
 

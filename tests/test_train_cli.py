@@ -23,9 +23,16 @@ def cli_env(tmp_path: Path) -> dict[str, str]:
     return {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache"), "EARLY_TORCH_THREADS": "1"}
 
 
-def run_cli(args: list[str], tmp_path: Path, timeout: float = 300) -> subprocess.CompletedProcess:
+def run_cli(
+    args: list[str], tmp_path: Path, timeout: float = 300, **env: str
+) -> subprocess.CompletedProcess:
+    """``early ARGS`` in :func:`cli_env`, with ``env`` set on top of it."""
     return subprocess.run(
-        EARLY + args, capture_output=True, text=True, timeout=timeout, env=cli_env(tmp_path)
+        EARLY + args,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**cli_env(tmp_path), **env},
     )
 
 
@@ -224,13 +231,7 @@ def test_bad_input_gets_a_clear_error(args: list[str], message: str, tmp_path: P
 @pytest.mark.parametrize("threads", ["two", "-1"])
 def test_a_bad_thread_count_in_the_environment_gets_a_clear_error(threads: str, tmp_path: Path):
     run_dir = tmp_path / "r"
-    result = subprocess.run(
-        [*EARLY, "train", "--run-dir", str(run_dir)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        env={**cli_env(tmp_path), "EARLY_TORCH_THREADS": threads},
-    )
+    result = run_cli(["train", "--run-dir", str(run_dir)], tmp_path, EARLY_TORCH_THREADS=threads)
     assert result.returncode == 2
     assert f"$EARLY_TORCH_THREADS must be a whole number of threads, got '{threads}'" in (
         result.stderr
