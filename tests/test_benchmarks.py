@@ -1,0 +1,64 @@
+"""The issue's four benchmarks run as a user runs them, at toy sizes, and print their figure.
+
+Their figures are measured by hand (docs/performance.md); these runs only check that
+each script still starts from the repository, runs its yardstick beside our code
+and ends on the line its docstring promises, so a change elsewhere cannot leave a
+benchmark broken until someone next wants its number.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+RATIO = r"\d+\.\d\dx"
+
+# script, toy-size arguments, the pattern its last line must match
+BENCHMARKS = [
+    (
+        "sac_updates.py",
+        ["--batches", "32", "--rounds", "1", "--updates", "3", "--no-compiled"],
+        rf"^ours/sb3 at batch 32: {RATIO} sb3, \d+% of limit \(cpu\), {RATIO} sb3, "
+        r"\d+% of limit \(wall\)$",
+    ),
+    (
+        "env_steps.py",
+        ["--envs", "20", "--steps", "3", "--rounds", "1"],
+        r"^batched/SyncVectorEnv at B=20: \d+\.\dx; evaluation \d+\.\d\d s$",
+    ),
+    (
+        "transport.py",
+        ["--batches", "5", "--rounds", "3"],
+        r"^zenoh/inline: transitions \d+\.\d\dx, weights latency \d+\.\dx$",
+    ),
+    (
+        "train_wall.py",
+        ["--steps", "300", "--eval-every", "300", "--eval-episodes", "5", "--threads", "1"],
+        rf"^sb3/inline {RATIO}, distributed/inline {RATIO} \(whole commands, 300 steps; ",
+    ),
+]
+
+
+@pytest.mark.parametrize(
+    ("script", "args", "last_line"), BENCHMARKS, ids=[b[0] for b in BENCHMARKS]
+)
+def test_benchmark_prints_its_figure(script: str, args: list[str], last_line: str, tmp_path):
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache"), "EARLY_TORCH_THREADS": "1"}
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / script), *args],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=tmp_path,  # not the repository: the script must find its own imports
+        env=env,
+    )
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
+    lines = done.stdout.strip().splitlines()
+    assert lines, done.stderr[-3000:]
+    assert re.search(last_line, lines[-1]), lines[-5:]
