@@ -19,7 +19,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 RATIO = r"\d+\.\d\dx"
 
-# script, toy-size arguments, the pattern its last line must match
+# script, toy-size arguments ({tmp}: the test's directory), the pattern its last line must match
 BENCHMARKS = [
     (
         "sac_updates.py",
@@ -39,7 +39,18 @@ BENCHMARKS = [
     ),
     (
         "train_wall.py",
-        ["--steps", "300", "--eval-every", "300", "--eval-episodes", "5", "--threads", "1"],
+        [
+            "--steps",
+            "300",
+            "--eval-every",
+            "300",
+            "--eval-episodes",
+            "5",
+            "--threads",
+            "1",
+            "--out",
+            "{tmp}/runs",
+        ],
         rf"^sb3/inline {RATIO}, distributed/inline {RATIO} \(whole commands, 300 steps; ",
     ),
 ]
@@ -51,7 +62,7 @@ BENCHMARKS = [
 def test_benchmark_prints_its_figure(script: str, args: list[str], last_line: str, tmp_path):
     env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache"), "EARLY_TORCH_THREADS": "1"}
     done = subprocess.run(
-        [sys.executable, str(ROOT / "bench" / script), *args],
+        [sys.executable, str(ROOT / "bench" / script), *(a.format(tmp=tmp_path) for a in args)],
         capture_output=True,
         text=True,
         timeout=600,
