@@ -79,12 +79,15 @@ class RayPool:
 
     def __init__(self, address: str | None = None):
         if not ray.is_initialized():
+            from services.launcher import torch_threads
+
             ray.init(
                 address=address,
                 include_dashboard=False,
                 log_to_driver=False,
                 configure_logging=False,
-                runtime_env={"env_vars": {THREADS_ENV: "1"}},
+                # The local actors' rule: one thread, or the value the user exported.
+                runtime_env={"env_vars": {THREADS_ENV: str(torch_threads("actor"))}},
             )
         self.handles: dict[str, Any] = {}
 

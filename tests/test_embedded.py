@@ -294,3 +294,26 @@ def test_ray_actors_are_restarted_when_killed(tmp_path: Path):
     finish(process, timeout=300)
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["status"] == "completed" and summary["env_steps"] >= 1500
+
+
+def test_ray_workers_get_the_threads_the_user_exported(monkeypatch: pytest.MonkeyPatch):
+    """A local Ray's workers start with the local actors' rule: one torch thread, or the
+    user's ``$EARLY_TORCH_THREADS``."""
+    import ray
+
+    from services.ray_pool import RayPool
+
+    @ray.remote(num_cpus=0)
+    def exported() -> str | None:
+        return os.environ.get("EARLY_TORCH_THREADS")
+
+    for chosen, expected in ((None, "1"), ("2", "2")):
+        if chosen is None:
+            monkeypatch.delenv("EARLY_TORCH_THREADS", raising=False)
+        else:
+            monkeypatch.setenv("EARLY_TORCH_THREADS", chosen)
+        pool = RayPool()
+        try:
+            assert ray.get(exported.remote(), timeout=180) == expected
+        finally:
+            pool.shutdown()
