@@ -3,12 +3,13 @@
 pytest's default ("prepend") import mode puts ``tests/`` on ``sys.path`` for the test
 modules here (there is no ``tests/__init__.py``), so they import this as ``support``::
 
-    from support import Inbox, metric, scrape, wait_for
+    from support import Inbox, child_env, metric, scrape, wait_for
 """
 
 from __future__ import annotations
 
 import math
+import os
 import subprocess
 import threading
 import time
@@ -20,6 +21,13 @@ from typing import Any, TypeVar
 from prometheus_client.parser import text_string_to_metric_families
 
 T = TypeVar("T")
+
+
+def child_env(tmp_path: Path) -> dict[str, str]:
+    """The environment for a process a test starts (an ``early`` command, a service, a
+    benchmark): this one's, with its own cache under ``tmp_path`` and one torch thread."""
+    return {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache"), "EARLY_TORCH_THREADS": "1"}
+
 
 Samples = dict[tuple[str, tuple[tuple[str, str], ...]], float]
 """A scraped /metrics page: each sample's value, keyed by its name and sorted labels."""

@@ -24,6 +24,7 @@ from early.query import BernoulliQuery, CurrentQuery, EarlyQuery
 from early.sac import SAC, SACConfig
 from early.train import METHODS, TrainConfig, load_policy, train, upfront_demo_starts
 from early.trajectory import Trajectory, replay
+from support import child_env
 
 NEW_METHODS = ("ddpg-lfd", "i-arld", "gail", "bc", "early-bernoulli", "early-current")
 UPFRONT = ("ddpg-lfd", "gail", "bc")
@@ -164,7 +165,7 @@ def test_saved_policy_re_evaluates_to_the_last_score(method: str, smoke_runs: di
 
 def test_train_without_inline_runs_other_methods_inline_with_a_note(tmp_path: Path):
     early = Path(sys.executable).parent / "early"
-    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache"), "EARLY_TORCH_THREADS": "1"}
+    env = child_env(tmp_path)
     args = ["train", "--method", "bc", "--steps", "100", "--eval-every", "100"]
     args += ["--eval-episodes", "5", "--run-dir", str(tmp_path / "bc")]
     result = subprocess.run(

@@ -8,13 +8,14 @@ benchmark broken until someone next wants its number.
 
 from __future__ import annotations
 
-import os
 import re
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+
+from support import child_env
 
 ROOT = Path(__file__).resolve().parent.parent
 RATIO = r"\d+\.\d\dx"
@@ -60,14 +61,13 @@ BENCHMARKS = [
     ("script", "args", "last_line"), BENCHMARKS, ids=[b[0] for b in BENCHMARKS]
 )
 def test_benchmark_prints_its_figure(script: str, args: list[str], last_line: str, tmp_path):
-    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache"), "EARLY_TORCH_THREADS": "1"}
     done = subprocess.run(
         [sys.executable, str(ROOT / "bench" / script), *(a.format(tmp=tmp_path) for a in args)],
         capture_output=True,
         text=True,
         timeout=600,
         cwd=tmp_path,  # not the repository: the script must find its own imports
-        env=env,
+        env=child_env(tmp_path),
     )
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
     lines = done.stdout.strip().splitlines()

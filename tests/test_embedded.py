@@ -21,13 +21,9 @@ import pytest
 
 from early.demo_store import DemoStore
 from early.torch_setup import usable_cores
-from support import wait_for
+from support import child_env, wait_for
 
 EARLY = [sys.executable, "-m", "services"]
-
-
-def environment(tmp_path: Path) -> dict[str, str]:
-    return {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache"), "EARLY_TORCH_THREADS": "1"}
 
 
 def start_training(
@@ -52,7 +48,7 @@ def start_training(
         command,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
-        env=environment(tmp_path) if env is None else env,
+        env=child_env(tmp_path) if env is None else env,
     )
 
 
@@ -230,7 +226,7 @@ def test_ctrl_c_or_sigterm_stops_every_service(signum: int, tmp_path: Path):
 def test_the_learner_gets_half_the_cores_and_every_other_service_one_thread(tmp_path: Path):
     """Without ``$EARLY_TORCH_THREADS`` each service starts with the launcher's rule,
     read back from the running processes' environments (on two cores: one each)."""
-    env = environment(tmp_path)
+    env = child_env(tmp_path)
     del env["EARLY_TORCH_THREADS"]
     run_dir = tmp_path / "runs" / "threads"
     process, pids = running_with_one_actor(run_dir, tmp_path, env)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -15,7 +14,7 @@ from typer.testing import CliRunner
 
 from early.cli import app
 from early.experiment import ExperimentConfig, ExperimentError, run_experiment, run_state
-from support import wait_for
+from support import child_env, wait_for
 
 EARLY = [sys.executable, "-m", "early"]
 GRID = [
@@ -35,10 +34,6 @@ GRID = [
     "--jobs",
     "1",
 ]
-
-
-def environment(tmp: Path) -> dict[str, str]:
-    return {**os.environ, "XDG_CACHE_HOME": str(tmp / "cache"), "EARLY_TORCH_THREADS": "1"}
 
 
 def snapshot(run_dir: Path) -> dict[str, tuple[int, bytes]]:
@@ -62,7 +57,7 @@ def interrupted_then_resumed(tmp_path_factory: pytest.TempPathFactory) -> dict:
     """Run the grid, SIGINT it once the first run is done and the second has begun, resume."""
     tmp = tmp_path_factory.mktemp("experiment")
     out = tmp / "exp"
-    env = environment(tmp)
+    env = child_env(tmp)
     first, second = out / "runs" / "nav-1-early-0", out / "runs" / "nav-1-sac-0"
     proc = subprocess.Popen(
         [*EARLY, *GRID, "--out", str(out)],

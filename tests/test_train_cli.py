@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -13,26 +12,21 @@ from pathlib import Path
 import pytest
 
 from early.demo_store import DemoStore
-from support import wait_for
+from support import child_env, wait_for
 
 EARLY = [sys.executable, "-m", "early"]
-
-
-def cli_env(tmp_path: Path) -> dict[str, str]:
-    """The environment every `early` process of these tests runs in: its own cache, 1 thread."""
-    return {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache"), "EARLY_TORCH_THREADS": "1"}
 
 
 def run_cli(
     args: list[str], tmp_path: Path, timeout: float = 300, **env: str
 ) -> subprocess.CompletedProcess:
-    """``early ARGS`` in :func:`cli_env`, with ``env`` set on top of it."""
+    """``early ARGS`` in :func:`support.child_env`, with ``env`` set on top of it."""
     return subprocess.run(
         EARLY + args,
         capture_output=True,
         text=True,
         timeout=timeout,
-        env={**cli_env(tmp_path), **env},
+        env={**child_env(tmp_path), **env},
     )
 
 
@@ -153,7 +147,7 @@ def test_sigterm_stops_an_inline_run_with_its_summary(tmp_path: Path):
     log = tmp_path / "train.log"
     with log.open("w") as out:
         process = subprocess.Popen(
-            EARLY + args, stdout=out, stderr=subprocess.STDOUT, env=cli_env(tmp_path)
+            EARLY + args, stdout=out, stderr=subprocess.STDOUT, env=child_env(tmp_path)
         )
     metrics = run_dir / "metrics.csv"
     wait_for(
