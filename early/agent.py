@@ -24,7 +24,9 @@ import torch
 from early.envs import NavEnv, Task
 from early.replay import DualReplay
 from early.sac import SAC, Batch, Losses
+from early.sac_value import ValueSAC
 from early.trajectory import Trajectory
+from early.uncertainty import td_errors
 
 if TYPE_CHECKING:
     from early.train import TrainConfig
@@ -32,10 +34,18 @@ if TYPE_CHECKING:
 OBS_DIM, ACTION_DIM = 4, 2
 
 
+LEARNERS = ("sac", "sac-value")
+"""SAC-based methods' learner: ``sac`` (twin Q with target critics, :class:`early.sac.SAC`)
+or ``sac-value`` (the paper's code: a state-value network, :class:`early.sac_value.ValueSAC`)."""
+
+
 class Agent(Protocol):
     """The learning half of a run, whatever the method."""
 
     updates: int  # gradient steps taken so far
+    # Whether the policy samples its actions (SAC). A protocol that scores the sampled
+    # policy scores a deterministic one (BC, DDPG's actor without its noise) as it is.
+    stochastic: bool
 
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
         """Actions for one observation ``(4,)`` or a batch ``(B, 4)``, float32 in [-1, 1]."""
@@ -78,20 +88,48 @@ class Agent(Protocol):
 
 
 class SACAgent:
-    """SAC on the dual replay (half agent, half demo): EARLY's learner and its SAC baselines."""
+    """SAC on the dual replay (half agent, half demo): EARLY's learner and its SAC baselines.
 
-    def __init__(self, sac: SAC, replay: DualReplay, batch_size: int):
+    The learner is :class:`early.sac.SAC` or, with ``config.learner == "sac-value"``,
+    the paper's :class:`early.sac_value.ValueSAC`, which starts updating as soon as
+    both buffers together hold more than a batch (the other once the agent's does).
+    """
+
+    stochastic = True
+
+    def __init__(
+        self,
+        sac: SAC | ValueSAC,
+        replay: DualReplay,
+        batch_size: int,
+        gamma: float,
+        reward_scale: float = 1.0,
+    ):
         self.sac = sac
         self.replay = replay
         self.batch_size = batch_size
+        self.gamma = gamma
+        self.reward_scale = reward_scale
 
     @classmethod
     def build(cls, config: TrainConfig, task: Task) -> SACAgent:
+        if config.learner == "sac-value":
+            settings = config.sac_value
+            value_sac = ValueSAC(OBS_DIM, ACTION_DIM, settings)
+            replay = DualReplay(OBS_DIM, ACTION_DIM, config.buffer_capacity, settings.gamma)
+            return cls(value_sac, replay, settings.batch_size, settings.gamma)
         sac = SAC(OBS_DIM, ACTION_DIM, NavEnv(task).observation_space.high, config.sac)
         replay = DualReplay(
             OBS_DIM, ACTION_DIM, config.buffer_capacity, config.sac.gamma, config.sac.n_step
         )
-        return cls(sac, replay, config.sac.batch_size)
+        return cls(sac, replay, config.sac.batch_size, config.sac.gamma, config.sac.reward_scale)
+
+    def td_errors(self, trajectory: Trajectory) -> np.ndarray:
+        """Each step's TD error under the current networks (EARLY's uncertainty averages
+        their magnitude): through the value target for ValueSAC, the twin critics for SAC."""
+        if isinstance(self.sac, ValueSAC):
+            return self.sac.td_errors(trajectory)
+        return td_errors(trajectory, self.sac.critic, self.sac.actor, self.gamma, self.reward_scale)
 
     @property
     def updates(self) -> int:
@@ -119,7 +157,10 @@ class SACAgent:
 
     def next_batch(self, generator: torch.Generator) -> Batch | None:
         """The batch of the next update, or ``None`` while there is not enough data."""
-        if not self.replay.ready(self.batch_size):
+        if isinstance(self.sac, ValueSAC):
+            if len(self.replay.agent) + len(self.replay.demo) <= self.batch_size:
+                return None
+        elif not self.replay.ready(self.batch_size):
             return None
         return self.replay.sample(self.batch_size, generator)
 
@@ -136,5 +177,10 @@ class SACAgent:
         return self.sac.update_and_act(batch, obs)
 
     def checkpoint(self) -> dict[str, Any]:
-        # The format `early eval` reads: the SAC state and the config that shapes it.
+        # The format `early eval` reads: the learner's state and the config that shapes it.
+        if isinstance(self.sac, ValueSAC):
+            return {
+                "sac_value": self.sac.state_dict(),
+                "sac_value_config": dataclasses.asdict(self.sac.config),
+            }
         return {"sac": self.sac.state_dict(), "sac_config": dataclasses.asdict(self.sac.config)}

@@ -129,6 +129,35 @@ def train(
         float | None, typer.Option(help="Entropy the tuned temperature aims for; default -2.")
     ] = None,
     random_steps: Annotated[int, typer.Option(help="Uniform random actions first.")] = 0,
+    eval_protocol: Annotated[
+        str,
+        typer.Option(
+            help="What scores the run: task (the task's own starts, the policy's mean "
+            "action) or reference (the paper's code's test starts, sampled actions; "
+            "nav-1/2/3). Both are logged where the task has both."
+        ),
+    ] = "task",
+    learner: Annotated[
+        str,
+        typer.Option(
+            help="SAC-based methods' learner: sac (twin Q, tuned temperature) or sac-value "
+            "(the paper's code: a state-value network, temperature 1; inline only)."
+        ),
+    ] = "sac",
+    count_demo_steps: Annotated[
+        bool,
+        typer.Option(
+            help="A queried demo's steps count as env steps, each with an update "
+            "(the paper's code; inline only)."
+        ),
+    ] = False,
+    threshold_rule: Annotated[
+        str,
+        typer.Option(
+            help="The query threshold: history (among the history and this roll-out) or "
+            "reference (the paper's code: among the roll-outs before it)."
+        ),
+    ] = "history",
     critic_layer_norm: Annotated[
         bool, typer.Option(help="Layer norm in the critics' hidden layers.")
     ] = SAC_DEFAULTS.critic_layer_norm,
@@ -214,8 +243,12 @@ def train(
         _fail(str(error))
     if method not in METHODS:
         _fail(f"unknown method '{method}'; choose one of {', '.join(METHODS)}")
+    from early.evaluate import protocol_problem
+
+    if problem := protocol_problem(eval_protocol, load_task(task)):
+        _fail(f"--eval-protocol: {problem}")
     if compile_updates is None:
-        compile_updates = compiles_by_default(method, steps)
+        compile_updates = compiles_by_default(method, steps) and learner == "sac"
     config = TrainConfig(
         task=task,
         method=method,
@@ -227,6 +260,10 @@ def train(
         r_query=r_query,
         distinct_queries=distinct_queries,
         random_steps=random_steps,
+        eval_protocol=eval_protocol,
+        learner=learner,
+        count_demo_steps=count_demo_steps,
+        threshold_rule=threshold_rule,
         sac=SACConfig(
             autotune_entropy=autotune_entropy,
             alpha=alpha,
@@ -264,6 +301,12 @@ def train(
             f" running {method} inline"
         )
         distributed = False
+    inline_settings = {
+        "--learner sac-value": learner == "sac-value",
+        "--count-demo-steps": count_demo_steps,
+    }
+    for setting in (name for name, used in inline_settings.items() if used and distributed):
+        _fail(f"{setting} runs inline only (add --inline)")
     if demonstrator not in ("rrt", "human", "mixed"):
         _fail(f"unknown demonstrator '{demonstrator}'; choose rrt, human or mixed")
     if demonstrator != "rrt" and not distributed:
@@ -321,6 +364,16 @@ def train(
 def evaluate(
     run_dir: Annotated[Path, typer.Option(help="A run directory with a policy.pt checkpoint.")],
     episodes: Annotated[int | None, typer.Option(help="Test episodes; default: the run's.")] = None,
+    eval_protocol: Annotated[
+        str | None,
+        typer.Option(
+            help="task (the task's starts, mean action) or reference (the paper's code's "
+            "starts, sampled actions); default: the run's."
+        ),
+    ] = None,
+    best: Annotated[
+        bool, typer.Option("--best", help="Score policy_best.pt (the best evaluation's policy).")
+    ] = False,
     plot: Annotated[
         bool,
         typer.Option(
@@ -336,24 +389,37 @@ def evaluate(
     import torch
 
     from early.envs import parse_task
-    from early.evaluate import Evaluator
+    from early.evaluate import Evaluator, ProtocolError, samples_actions
     from early.run_dir import RunDirectory
-    from early.train import load_policy
+    from early.train import load_agent_policy
 
     run = RunDirectory(run_dir) if run_dir.is_dir() else None
-    if run is None or not run.checkpoint_path.is_file():
-        _fail(f"{run_dir} holds no policy.pt checkpoint")
-    checkpoint = torch.load(run.checkpoint_path, weights_only=False)
-    task = parse_task(checkpoint["task"], where=str(run.checkpoint_path))
+    name = "policy_best.pt" if best else "policy.pt"
+    if run is None:
+        _fail(f"{run_dir} is not a run directory")
+    path = run.best_checkpoint_path if best else run.checkpoint_path
+    if not path.is_file():
+        _fail(f"{run_dir} holds no {name} checkpoint")
+    if episodes is not None and episodes < 1:
+        _fail(f"--episodes must be at least 1, got {episodes}")
+    checkpoint = torch.load(path, weights_only=False)
+    task = parse_task(checkpoint["task"], where=str(path))
     config = run.read_json("config.json")["config"] if (run.path / "config.json").is_file() else {}
     episodes = episodes or int(config.get("eval_episodes", 1000))
+    protocol = eval_protocol or config.get("eval_protocol", "task")
     try:
-        policy = load_policy(checkpoint, task)
+        evaluator = Evaluator(task, episodes=episodes, protocol=protocol)
+    except ProtocolError as error:
+        _fail(f"--eval-protocol: {error}")
+    try:
+        policy = load_agent_policy(checkpoint, task, deterministic=not samples_actions(protocol))
     except ValueError as error:
-        _fail(f"{run.checkpoint_path}: {error}")
-    result = Evaluator(task, episodes=episodes).evaluate(policy, record_paths=plot)
+        _fail(f"{path}: {error}")
+    result = evaluator.evaluate(policy, record_paths=plot)
     record = {
         "task": task.name,
+        "checkpoint": name,
+        "eval_protocol": protocol,
         "episodes": episodes,
         "env_step": checkpoint["env_step"],
         "success_rate": result.success_rate,

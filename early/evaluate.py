@@ -1,10 +1,16 @@
 """Evaluation on a fixed test set of starts, and the expert level it is judged by.
 
-Every method is scored on the same 1000 starts of a task, drawn with
-:data:`EVAL_SEED` (separate from any training seed), with the deterministic
-policy, all episodes stepped at once::
+Every method is scored on the same starts of a task, all episodes stepped at once.
+Two protocols say which starts and which policy (:data:`PROTOCOLS`):
 
-    evaluator = Evaluator(task, episodes=1000)
+- ``task``: 1000 starts drawn from the task's own start distribution with
+  :data:`EVAL_SEED` (separate from any training seed), the deterministic policy;
+- ``reference``: the test set of the paper's published code, for nav-1, nav-2 and
+  nav-3 only (:func:`reference_test_starts`), with the stochastic policy.
+
+::
+
+    evaluator = Evaluator(task, episodes=1000, protocol="task")
     result = evaluator.evaluate(lambda obs: sac.act(obs, deterministic=True))
     expert = expert_success_rate(task, oracle, evaluator.starts)
 """
@@ -20,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from early.envs import BatchedNavEnv, Task
 from early.oracle import OracleError
@@ -32,9 +39,85 @@ CONVERGENCE_HOLD = 2  # evaluations after the first that must stay within tolera
 Policy = Callable[[np.ndarray], np.ndarray]
 
 
-def test_starts(task: Task, episodes: int, seed: int = EVAL_SEED) -> np.ndarray:
-    """The task's fixed evaluation starts, float32 ``(episodes, 4)``."""
+PROTOCOLS = ("task", "reference")
+"""The evaluation protocols: which test starts, and whether the policy samples."""
+
+REFERENCE_SEEDS = 10  # the reference test set: seeds 0-9, episodes / 10 starts each
+_REFERENCE_X = (0.01, 19.9)  # its start and goal x range (narrower than the map's)
+_REFERENCE_BANDS = {"y": (1.0, 8.0), "goal y": (12.0, 19.0)}  # nav-3's start and goal y
+# Per task: which coordinates the reference test set draws, the rest being fixed.
+_REFERENCE_DRAWN = {
+    "nav-1": ("x",),
+    "nav-2": ("x", "goal x"),
+    "nav-3": ("x", "y", "goal x", "goal y"),
+}
+
+
+class ProtocolError(ValueError):
+    """An evaluation protocol that does not exist, or is not defined for this task."""
+
+
+def protocol_problem(protocol: str, task: Task) -> str | None:
+    """What stops ``protocol`` from scoring ``task``, or ``None``."""
+    if protocol not in PROTOCOLS:
+        return f"unknown evaluation protocol '{protocol}'; choose one of {', '.join(PROTOCOLS)}"
+    if protocol == "reference" and task.name not in _REFERENCE_DRAWN:
+        return (
+            f"the reference protocol is defined for {', '.join(_REFERENCE_DRAWN)} only, "
+            f"not for task '{task.name}'"
+        )
+    return None
+
+
+def reference_test_starts(task: Task, episodes: int = 1000) -> np.ndarray:
+    """The published code's test starts for nav-1, nav-2 or nav-3, float32 ``(episodes, 4)``.
+
+    For each seed 0-9 in order, ``episodes / 10`` starts. Each drawn coordinate
+    comes from its own ``default_rng(seed)``, all seeded alike, so within an episode
+    they are the same uniform number mapped onto different ranges: on nav-2 the
+    goal's x equals the start's x, and on nav-3 the goal is also 11 above the start.
+    Every test episode goes straight up past the walls; the task's own starts
+    (``protocol="task"``) do not. Coordinates not drawn take the task's fixed value.
+    """
+    if problem := protocol_problem("reference", task):
+        raise ProtocolError(problem)
+    if episodes < REFERENCE_SEEDS or episodes % REFERENCE_SEEDS:
+        raise ProtocolError(
+            f"the reference protocol takes a multiple of {REFERENCE_SEEDS} episodes, got {episodes}"
+        )
+    per_seed = episodes // REFERENCE_SEEDS
+    drawn = _REFERENCE_DRAWN[task.name]
+    ranges = {"x": _REFERENCE_X, "goal x": _REFERENCE_X, **_REFERENCE_BANDS}
+    fixed = {"x": task.start.x, "y": task.start.y, "goal x": task.goal.x, "goal y": task.goal.y}
+    columns = []
+    for name in ("x", "y", "goal x", "goal y"):
+        if name in drawn:
+            low, high = ranges[name]
+            per = [np.random.default_rng(s).uniform(low, high, per_seed) for s in range(10)]
+            columns.append(np.concatenate(per))
+        else:
+            columns.append(np.full(episodes, fixed[name].lo))
+    return np.stack(columns, axis=1).astype(np.float32)
+
+
+def test_starts(
+    task: Task, episodes: int = 1000, protocol: str = "task", seed: int = EVAL_SEED
+) -> np.ndarray:
+    """A protocol's fixed evaluation starts, float32 ``(episodes, 4)``.
+
+    ``task``: drawn from the task's start distribution with ``seed``;
+    ``reference``: :func:`reference_test_starts` (``seed`` is not used).
+    """
+    if problem := protocol_problem(protocol, task):
+        raise ProtocolError(problem)
+    if protocol == "reference":
+        return reference_test_starts(task, episodes)
     return task.sample_initial_states(np.random.default_rng(seed), episodes)
+
+
+def samples_actions(protocol: str) -> bool:
+    """Whether a protocol scores the sampled (stochastic) policy rather than its mean."""
+    return protocol == "reference"
 
 
 OUTCOMES = ("goal", "crash", "time limit")
@@ -60,15 +143,29 @@ class EvalResult:
 
 
 class Evaluator:
-    """Runs a policy from every test start to the end of its episode, in one batch."""
+    """Runs a policy from every test start to the end of its episode, in one batch.
 
-    def __init__(self, task: Task, episodes: int = 1000, seed: int = EVAL_SEED):
+    ``protocol`` picks the starts (:func:`test_starts`); the caller picks the policy
+    it asks for (:func:`samples_actions`). A sampling policy draws from torch's
+    global generator: each evaluation draws from :data:`EVAL_SEED` and restores the
+    generator afterwards, so evaluating never changes what training draws.
+    """
+
+    def __init__(
+        self, task: Task, episodes: int = 1000, seed: int = EVAL_SEED, protocol: str = "task"
+    ):
         self.task = task
-        self.starts = test_starts(task, episodes, seed)
+        self.protocol = protocol
+        self.starts = test_starts(task, episodes, protocol, seed)
         self.env = BatchedNavEnv(task, num_envs=episodes)
 
     def evaluate(self, policy: Policy, record_paths: bool = False) -> EvalResult:
         """Every test episode to its end; ``record_paths`` keeps where each one went."""
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(EVAL_SEED)
+            return self._run(policy, record_paths)
+
+    def _run(self, policy: Policy, record_paths: bool) -> EvalResult:
         obs = self.env.reset(initial_states=self.starts)
         returns = np.zeros(len(self.starts))
         success = np.zeros(len(self.starts), dtype=bool)

@@ -24,6 +24,7 @@ import platform
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -32,13 +33,22 @@ import torch
 from early.agent import Agent, SACAgent
 from early.demo_store import DemoStore
 from early.envs import Task, load_task
-from early.evaluate import EvalResult, Evaluator, expert_success_rate, steps_to_converge
+from early.evaluate import (
+    PROTOCOLS,
+    EvalResult,
+    Evaluator,
+    ProtocolError,
+    expert_success_rate,
+    protocol_problem,
+    samples_actions,
+    steps_to_converge,
+)
 from early.oracle import RRTStarOracle
 from early.run_dir import RunDirectory
 from early.sac import SAC, Losses
+from early.sac_value import ValueSAC
 from early.torch_setup import configure_torch
 from early.trajectory import Trajectory
-from early.uncertainty import trajectory_uncertainty
 
 if TYPE_CHECKING:
     from early.train import TrainConfig
@@ -77,6 +87,23 @@ def expert_level(
     return expert_success_rate(task, oracle.demonstrate, evaluator.starts, key, report)
 
 
+LAST_EVALUATIONS = 20  # a run's late level: its mean success over this many last evaluations
+
+
+def protocol_figures(history: list[tuple[int, float]], expert: float) -> dict[str, Any]:
+    """A run's figures from its ``(env step, success)`` evaluations under one protocol."""
+    steps = [s for s, _ in history]
+    rates = [r for _, r in history]
+    late = rates[-LAST_EVALUATIONS:]
+    return {
+        "expert_success_rate": expert,
+        "final_success_rate": rates[-1] if rates else None,
+        "best_success_rate": max(rates) if rates else None,
+        "last_20_mean_success": float(np.mean(late)) if late else None,
+        "steps_to_converge": steps_to_converge(steps, rates, expert),
+    }
+
+
 class Learner:
     """The agent, the demo store, the evaluator and the run directory's writers.
 
@@ -110,8 +137,18 @@ class Learner:
         )
         torch.manual_seed(config.seed)
         self.sample_generator = torch.Generator().manual_seed(config.seed)
-        self.evaluator = Evaluator(self.task, episodes=config.eval_episodes)
-        self.expert = expert_level(config, self.evaluator, progress)
+        if problem := protocol_problem(config.eval_protocol, self.task):
+            raise ProtocolError(problem)
+        # Every protocol the task has is scored; the run's own decides convergence.
+        protocols = [config.eval_protocol] + [
+            p for p in PROTOCOLS if p != config.eval_protocol and not protocol_problem(p, self.task)
+        ]
+        self.evaluators = {
+            p: Evaluator(self.task, episodes=config.eval_episodes, protocol=p) for p in protocols
+        }
+        self.evaluator = self.evaluators[config.eval_protocol]
+        self.experts = {p: expert_level(config, e, progress) for p, e in self.evaluators.items()}
+        self.expert = self.experts[config.eval_protocol]
         self.agent: Agent = (make_agent or SACAgent.build)(config, self.task)
         self.store = DemoStore(run.demos_path)
         run.create_logs()  # queries.csv exists, header only, even if no demo is ever asked for
@@ -124,12 +161,14 @@ class Learner:
         self.episodes = 0
         self.losses: Losses | None = None
         self.history: list[tuple[int, float]] = []
+        self.histories: dict[str, list[tuple[int, float]]] = {p: [] for p in self.evaluators}
+        self.best: tuple[int, float] | None = None  # (env step, success) of policy_best.pt
         self.recent_success: list[bool] = []
         self.next_eval = config.eval_every
         self.started = time.perf_counter()
 
     @property
-    def sac(self) -> SAC:
+    def sac(self) -> SAC | ValueSAC:
         """The SAC of a SAC-based agent (EARLY, its ablations, sac, sac-lfd, gail, i-arld)."""
         return self.agent.sac  # type: ignore[attr-defined]
 
@@ -225,12 +264,14 @@ class Learner:
             self.losses = losses
         return losses
 
+    def can_update(self) -> bool:
+        """Whether the agent's buffers hold enough for an update."""
+        return self.agent.next_batch(self.sample_generator) is not None  # type: ignore[attr-defined]
+
     def uncertainty(self, rollout: Trajectory) -> float:
-        """The roll-out's trajectory TD uncertainty under the current critics."""
-        sac = self.config.sac
-        return trajectory_uncertainty(
-            rollout, self.sac.critic, self.sac.actor, sac.gamma, sac.reward_scale
-        )
+        """The roll-out's trajectory TD uncertainty, ``mean_t |delta_t|``, under the
+        current critics (:mod:`early.uncertainty`)."""
+        return float(np.mean(np.abs(self.agent.td_errors(rollout))))  # type: ignore[attr-defined]
 
     def maybe_evaluate(self) -> EvalResult | None:
         """Evaluate once ``env_steps`` reaches the next multiple of ``eval_every``."""
@@ -241,12 +282,24 @@ class Learner:
         return self.evaluate()
 
     def evaluate(self) -> EvalResult:
-        result = self.evaluator.evaluate(lambda o: self.agent.act(o, deterministic=True))
+        """Score the policy under every protocol; the run's own is the result."""
+        results = {}
+        for protocol, evaluator in self.evaluators.items():
+            deterministic = not (samples_actions(protocol) and self.agent.stochastic)
+            results[protocol] = evaluator.evaluate(
+                lambda o, d=deterministic: self.agent.act(o, deterministic=d)
+            )
+            self.histories[protocol].append((self.env_steps, results[protocol].success_rate))
+        result = results[self.config.eval_protocol]
         self.history.append((self.env_steps, result.success_rate))
+        if self.best is None or result.success_rate > self.best[1]:
+            self.best = (self.env_steps, result.success_rate)
+            self.checkpoint(self.run.best_checkpoint_path)
         elapsed = time.perf_counter() - self.started
         losses = self.losses
         self.run.metrics.append(
             {
+                **{f"{p}_success_rate": r.success_rate for p, r in results.items()},
                 "env_step": self.env_steps,
                 "success_rate": result.success_rate,
                 "mean_return": result.mean_return,
@@ -280,7 +333,10 @@ class Learner:
     def last_success_rate(self) -> float | None:
         return self.history[-1][1] if self.history else None
 
-    def checkpoint(self) -> None:
+    def checkpoint(self, path: Path | None = None) -> None:
+        """The agent's policy now into ``policy.pt`` (or ``path``), written atomically."""
+        target = path or self.run.checkpoint_path
+        tmp = target.with_suffix(target.suffix + ".tmp")
         torch.save(
             {
                 **self.agent.checkpoint(),
@@ -288,15 +344,14 @@ class Learner:
                 "task": self.task.to_dict(),
                 "env_step": self.env_steps,
             },
-            self.run.checkpoint_path,
+            tmp,
         )
+        tmp.replace(target)
 
     def finish(self, status: str = "completed") -> dict[str, Any]:
         """Write the checkpoint, ``summary.json`` and the learning curve; return the summary."""
         wall = time.perf_counter() - self.started
         self.checkpoint()
-        steps = [s for s, _ in self.history]
-        rates = [r for _, r in self.history]
         summary = {
             "task": self.task.name,
             "method": self.config.method,
@@ -309,12 +364,14 @@ class Learner:
             "demos_used": self.demos_used,
             "demo_steps": self.demo_steps,
             "demo_budget": self.config.demo_budget,
-            "expert_success_rate": self.expert,
-            "final_success_rate": rates[-1] if rates else None,
-            "best_success_rate": max(rates) if rates else None,
-            "steps_to_converge": steps_to_converge(steps, rates, self.expert),
+            "eval_protocol": self.config.eval_protocol,
+            **protocol_figures(self.history, self.expert),
+            "best_step": None if self.best is None else self.best[0],
             "wall_seconds": wall,
             "steps_per_second": self.env_steps / max(wall, 1e-9),
+            "protocols": {
+                p: protocol_figures(h, self.experts[p]) for p, h in self.histories.items()
+            },
         }
         self.run.write_json("summary.json", summary)
         self.run.close()

@@ -33,6 +33,10 @@ def ratio_problem(ratio: float) -> str | None:
     return None if 0.0 <= ratio <= 1.0 else f"must lie in [0, 1], got {ratio}"
 
 
+THRESHOLD_RULES = ("history", "reference")
+"""Where :class:`EarlyQuery`'s threshold comes from (see its docstring)."""
+
+
 @dataclass
 class QueryDecision:
     """What the rule saw for one roll-out (a row of ``queries.csv`` when it queried)."""
@@ -51,6 +55,12 @@ class EarlyQuery:
     the most uncertain feature in the history (not necessarily its own), while
     fewer than ``budget`` demos were asked for. Then the oldest entry is dropped.
 
+    ``threshold_rule="reference"`` is the paper's published code: the threshold is
+    taken among the ``history`` roll-outs before this one, at index
+    ``int(history * ratio) - 1``, and a roll-out at or above it triggers. For a
+    ratio of 0.35 both ask when the roll-out is among the 7 most uncertain of the
+    21; they differ on ties and on ratios where the two indices round apart.
+
     ``distinct=True`` is a variant, not the paper's rule: the queried entry leaves
     the history instead of the oldest one, so one feature is never asked for twice
     while it would otherwise stay the history's maximum (in the paper's rule it is
@@ -58,7 +68,12 @@ class EarlyQuery:
     """
 
     def __init__(
-        self, history: int = 20, ratio: float = 0.35, budget: int = 60, distinct: bool = False
+        self,
+        history: int = 20,
+        ratio: float = 0.35,
+        budget: int = 60,
+        distinct: bool = False,
+        threshold_rule: str = "history",
     ):
         if history < 1:
             raise ValueError(f"history must be at least 1, got {history}")
@@ -66,11 +81,20 @@ class EarlyQuery:
             raise ValueError(f"ratio {problem}")
         if budget < 0:
             raise ValueError(f"budget must not be negative, got {budget}")
+        if threshold_rule not in THRESHOLD_RULES:
+            raise ValueError(
+                f"unknown threshold rule '{threshold_rule}'; choose one of "
+                f"{', '.join(THRESHOLD_RULES)}"
+            )
         self.history = history
         self.ratio = ratio
         self.budget = budget
         self.distinct = distinct
-        self.threshold_index = round(history * ratio)
+        self.threshold_rule = threshold_rule
+        if threshold_rule == "reference":
+            self.threshold_index = max(int(history * ratio) - 1, 0)
+        else:
+            self.threshold_index = round(history * ratio)
         self.features: deque[np.ndarray] = deque()
         self.uncertainties: deque[float] = deque()
         self.used = 0
@@ -84,19 +108,29 @@ class EarlyQuery:
         """Record one roll-out; return the feature to query, or ``None``."""
         return self.decide(feature, uncertainty).feature
 
-    def decide(self, feature: np.ndarray, uncertainty: float) -> QueryDecision:
-        """Like :meth:`observe`, also returning the threshold the decision used."""
+    def decide(
+        self, feature: np.ndarray, uncertainty: float, may_ask: bool = True
+    ) -> QueryDecision:
+        """Like :meth:`observe`, also returning the threshold the decision used.
+
+        ``may_ask=False`` records the roll-out without asking (the reference code
+        does not ask before its buffers hold a batch).
+        """
         if not np.isfinite(uncertainty):
             raise ValueError(f"uncertainty must be finite, got {uncertainty}")
         self.features.append(np.array(feature, dtype=np.float32, copy=True))
         self.uncertainties.append(float(uncertainty))
         if len(self.uncertainties) < self.history + 1:
             return QueryDecision(None, None)
-        ordered = sorted(self.uncertainties, reverse=True)
+        ranked = list(self.uncertainties)
+        if self.threshold_rule == "reference":
+            ranked.pop()  # the roll-out is compared with the history before it
+        ordered = sorted(ranked, reverse=True)
         self.threshold = ordered[self.threshold_index]
         decision = QueryDecision(None, self.threshold)
         leaving = 0  # the oldest entry
-        if self.triggered(uncertainty, self.threshold) and self.used < self.budget:
+        asks = may_ask and self.used < self.budget
+        if asks and self.triggered(uncertainty, self.threshold):
             chosen = self.choose()
             decision = QueryDecision(
                 self.features[chosen].copy(), self.threshold, self.uncertainties[chosen]
@@ -109,7 +143,10 @@ class EarlyQuery:
         return decision
 
     def triggered(self, uncertainty: float, threshold: float) -> bool:
-        """*When*: the roll-out is more uncertain than the history's threshold."""
+        """*When*: the roll-out is more uncertain than the history's threshold (or as
+        uncertain, under the reference rule)."""
+        if self.threshold_rule == "reference":
+            return uncertainty >= threshold
         return uncertainty > threshold
 
     def choose(self) -> int:
@@ -133,8 +170,9 @@ class BernoulliQuery(EarlyQuery):
         ratio: float = 0.35,
         budget: int = 60,
         rng: np.random.Generator | None = None,
+        threshold_rule: str = "history",
     ):
-        super().__init__(history, ratio, budget)
+        super().__init__(history, ratio, budget, threshold_rule=threshold_rule)
         self.rng = rng if rng is not None else np.random.default_rng()
 
     def triggered(self, uncertainty: float, threshold: float) -> bool:

@@ -208,7 +208,12 @@ class DualReplay:
         return len(self.agent) >= batch_size
 
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
-        """Uniform over the agent buffer, or half agent and half demo once demos exist."""
+        """Uniform over the agent buffer, or half agent and half demo once demos exist
+        (all demo while the agent buffer is empty)."""
+        if len(self.agent) == 0:
+            return self.demo.gather(
+                torch.randint(len(self.demo), (batch_size,), generator=generator)
+            )
         if len(self.demo) == 0:
             return self.agent.gather(
                 torch.randint(len(self.agent), (batch_size,), generator=generator)

@@ -2,8 +2,8 @@
 
 ``config.json`` (what was asked), ``metrics.csv`` (one row per evaluation),
 ``queries.csv`` (one row per demo asked for), ``demos.sqlite``, ``policy.pt``
-(the final checkpoint), ``learning_curve.png`` and ``summary.json`` (the
-figures of the run)::
+(the final checkpoint), ``policy_best.pt`` (the policy of the best evaluation),
+``learning_curve.png`` and ``summary.json`` (the figures of the run)::
 
     run = RunDirectory(Path("runs/nav-1-early-0"))
     run.write_json("config.json", config)
@@ -31,6 +31,10 @@ METRICS_FIELDS = (
     "actor_loss",
     "alpha",
     "wall_seconds",
+    # Each evaluation protocol's success (early.evaluate.PROTOCOLS); success_rate is
+    # the run's own protocol's, and a protocol the task lacks stays empty.
+    "task_success_rate",
+    "reference_success_rate",
 )
 QUERIES_FIELDS = (
     "env_step",
@@ -146,6 +150,11 @@ class RunDirectory:
     @property
     def checkpoint_path(self) -> Path:
         return self.path / "policy.pt"
+
+    @property
+    def best_checkpoint_path(self) -> Path:
+        """The policy of the run's best evaluation (``summary.json``'s ``best_step``)."""
+        return self.path / "policy_best.pt"
 
     def write_json(self, name: str, data: dict[str, Any]) -> None:
         """Write atomically (temp file, then rename), so a reader never sees half a file."""

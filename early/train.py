@@ -24,17 +24,19 @@ from typing import Any
 
 import numpy as np
 
-from early.agent import SACAgent
+from early.agent import LEARNERS, SACAgent
 from early.baselines.bc import BCAgent, BCConfig
 from early.baselines.ddpg_lfd import DDPGLfD, DDPGLfDConfig
 from early.baselines.gail import GAILAgent, GAILConfig
 from early.baselines.i_arld import IARLDConfig, IARLDTeacher, Takeover
 from early.envs import NavEnv, Task
+from early.evaluate import PROTOCOLS
 from early.learner import AgentFactory, Learner, Progress, ProgressCallback
 from early.oracle import OracleConfig, RRTStarOracle
-from early.query import BernoulliQuery, CurrentQuery, EarlyQuery, ratio_problem
+from early.query import THRESHOLD_RULES, BernoulliQuery, CurrentQuery, EarlyQuery, ratio_problem
 from early.run_dir import RunDirectory
 from early.sac import SAC, SACConfig
+from early.sac_value import ValueSAC, ValueSACConfig
 from early.trajectory import Trajectory
 
 __all__ = ["METHODS", "Method", "Progress", "TrainConfig", "train"]
@@ -56,7 +58,18 @@ class TrainConfig:
     distinct_queries: bool = False  # a variant of the rule: see EarlyQuery(distinct=True)
     buffer_capacity: int = 1_000_000
     random_steps: int = 0  # uniform random actions before the policy takes over
+    # Which test starts and policy score the run (early.evaluate.PROTOCOLS); every
+    # protocol defined for the task is evaluated and logged, this one is the run's.
+    eval_protocol: str = "task"
+    # The SAC-based methods' learner (early.agent.LEARNERS): "sac" trains `sac`,
+    # "sac-value" the paper's state-value SAC with the settings in `sac_value`.
+    learner: str = "sac"
+    # A queried demo's steps count as environment steps, each followed by an update
+    # and, on a multiple of eval_every, an evaluation (as the paper's code does).
+    count_demo_steps: bool = False
+    threshold_rule: str = "history"  # the query rule's threshold (early.query.THRESHOLD_RULES)
     sac: SACConfig = field(default_factory=SACConfig)
+    sac_value: ValueSACConfig = field(default_factory=ValueSACConfig)
     oracle: OracleConfig = field(default_factory=OracleConfig)
     # The baselines' own settings (each used by its method only).
     ddpg_lfd: DDPGLfDConfig = field(default_factory=DDPGLfDConfig)
@@ -76,6 +89,33 @@ class TrainConfig:
             raise ValueError(f"demo_budget must not be negative, got {self.demo_budget}")
         if self.sac.n_step < 1:
             raise ValueError(f"n_step must be at least 1, got {self.sac.n_step}")
+        choices = {
+            "eval_protocol": PROTOCOLS,
+            "learner": LEARNERS,
+            "threshold_rule": THRESHOLD_RULES,
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(
+                    f"unknown {name} '{getattr(self, name)}'; choose one of {', '.join(allowed)}"
+                )
+        method = METHODS[self.method]
+        if self.learner != "sac" and method.agent != SACAgent.build:
+            raise ValueError(
+                f"learner is a setting of the SAC-based methods; {self.method} has its own"
+            )
+        if self.learner == "sac-value":
+            sac_settings = {"n_step": self.sac.n_step > 1, "compile": self.sac.compile}
+            for setting in (name for name, used in sac_settings.items() if used):
+                raise ValueError(f"{setting} is a setting of the sac learner, not of sac-value")
+        for name, used in (
+            ("count_demo_steps", self.count_demo_steps),
+            ("threshold_rule", self.threshold_rule != "history"),
+        ):
+            if used and method.rule is None:
+                raise ValueError(
+                    f"{name} is a setting of the episode query rule; {self.method} has none"
+                )
         if METHODS[self.method].agent != SACAgent.build:
             sac_settings = {"n_step": self.sac.n_step > 1, "compile": self.sac.compile}
             for setting in (name for name, used in sac_settings.items() if used):
@@ -94,6 +134,7 @@ class TrainConfig:
         data = dict(data)
         sections = {
             "sac": SACConfig,
+            "sac_value": ValueSACConfig,
             "oracle": OracleConfig,
             "ddpg_lfd": DDPGLfDConfig,
             "i_arld": IARLDConfig,
@@ -142,16 +183,24 @@ def _early_rule(config: TrainConfig, task: Task) -> EarlyQuery:
         ratio=_ratio(config, task),
         budget=config.demo_budget,
         distinct=config.distinct_queries,
+        threshold_rule=config.threshold_rule,
     )
 
 
 def _bernoulli_rule(config: TrainConfig, task: Task) -> EarlyQuery:
     rng = np.random.default_rng([config.seed, 0xB3])
-    return BernoulliQuery(config.history, _ratio(config, task), config.demo_budget, rng)
+    return BernoulliQuery(
+        config.history, _ratio(config, task), config.demo_budget, rng, config.threshold_rule
+    )
 
 
 def _current_rule(config: TrainConfig, task: Task) -> EarlyQuery:
-    return CurrentQuery(config.history, _ratio(config, task), config.demo_budget)
+    return CurrentQuery(
+        config.history,
+        _ratio(config, task),
+        config.demo_budget,
+        threshold_rule=config.threshold_rule,
+    )
 
 
 @dataclass(frozen=True)
@@ -225,10 +274,22 @@ def load_policy(checkpoint: dict[str, Any], task: Task) -> Callable[[np.ndarray]
         policy = load_policy(torch.load(run / "policy.pt", weights_only=False), task)
         Evaluator(task).evaluate(policy)
     """
+    return load_agent_policy(checkpoint, task, deterministic=True)
+
+
+def load_agent_policy(
+    checkpoint: dict[str, Any], task: Task, deterministic: bool
+) -> Callable[[np.ndarray], np.ndarray]:
+    """:func:`load_policy`, or with ``deterministic=False`` the policy's sampled actions
+    (a deterministic policy stays deterministic: BC, DDPG-LfD)."""
     if "sac" in checkpoint:
         sac = SAC(4, 2, NavEnv(task).observation_space.high, SACConfig(**checkpoint["sac_config"]))
         sac.load_state_dict(checkpoint["sac"])
-        return lambda obs: sac.act(obs, deterministic=True)
+        return lambda obs: sac.act(obs, deterministic=deterministic)
+    if "sac_value" in checkpoint:
+        value_sac = ValueSAC(4, 2, ValueSACConfig(**checkpoint["sac_value_config"]))
+        value_sac.load_state_dict(checkpoint["sac_value"])
+        return lambda obs: value_sac.act(obs, deterministic=deterministic)
     restorers = {"bc": BCAgent.restore, "ddpg_lfd": DDPGLfD.restore}
     for key, restore in restorers.items():
         if key in checkpoint:
@@ -338,7 +399,8 @@ def train(
                 learner.end_episode(rollout.success)
                 if rule is not None:
                     u = learner.uncertainty(rollout)
-                    decision = rule.decide(rollout.initial_state, u)
+                    may_ask = config.threshold_rule != "reference" or learner.can_update()
+                    decision = rule.decide(rollout.initial_state, u, may_ask)
                     if decision.feature is not None:
                         query_id = f"q{rule.used:04d}"
                         demo = take_demo(query_id, decision.feature)
@@ -349,6 +411,13 @@ def train(
                             threshold=decision.threshold,
                             trigger_uncertainty=u,
                         )
+                        if config.count_demo_steps:
+                            # Each demo step is an env step with its update, as the
+                            # paper's code replays a demo; the roll-out's own comes below.
+                            for _ in range(min(demo.length, config.steps - learner.env_steps)):
+                                learner.count_teacher_steps(1)
+                                learner.update()
+                                learner.maybe_evaluate()
                 obs, _ = env.reset()
                 recorder = EpisodeRecorder(obs)
             # One update, then the next step's action from the updated policy: for SAC

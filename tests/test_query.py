@@ -110,3 +110,46 @@ def test_distinct_variant_removes_the_queried_entry_instead_of_the_oldest():
     assert list(distinct.uncertainties) == [1, 2, 3, 4]
     np.testing.assert_array_equal(paper.observe(feature(4.5), 4.5), feature(5))
     np.testing.assert_array_equal(distinct.observe(feature(4.5), 4.5), feature(4.5))
+
+
+@pytest.mark.parametrize(
+    ("ratio", "index"), [(0.35, 6), (0.30, 5), (0.40, 7), (0.55, 10), (0.0, 0)]
+)
+def test_reference_threshold_index_is_int_history_times_ratio_minus_one(ratio: float, index: int):
+    assert EarlyQuery(20, ratio, 60, threshold_rule="reference").threshold_index == index
+
+
+def test_reference_rule_ranks_the_roll_out_against_the_history_before_it():
+    rule = EarlyQuery(history=4, ratio=0.5, budget=10, threshold_rule="reference")
+    assert feed(rule, [1, 2, 3, 4]) == [None] * 4
+    # Before it: [1, 2, 3, 4], sorted desc [4, 3, 2, 1], index int(4 * 0.5) - 1 = 1 -> 3.
+    # 3 >= 3 asks, for the most uncertain of all five entries: 4.
+    np.testing.assert_array_equal(rule.observe(feature(3), 3.0), feature(4))
+    assert rule.threshold == 3.0 and rule.used == 1
+    # History now [2, 3, 4, 3]: threshold 3 again; 2.9 < 3 does not ask.
+    assert rule.observe(feature(2.9), 2.9) is None
+    assert list(rule.uncertainties) == [3.0, 4.0, 3.0, 2.9]
+
+
+def test_the_two_rules_differ_on_a_tie_with_the_threshold():
+    history = [1.0, 2.0, 3.0, 4.0]
+    ours = EarlyQuery(history=4, ratio=0.5, budget=10)
+    reference = EarlyQuery(history=4, ratio=0.5, budget=10, threshold_rule="reference")
+    feed(ours, history)
+    feed(reference, history)
+    # Ours: [1, 2, 3, 4, 3] sorted [4, 3, 3, 2, 1], index 2 -> 3; 3 > 3 is false.
+    assert ours.observe(feature(3), 3.0) is None
+    assert reference.observe(feature(3), 3.0) is not None
+
+
+def test_a_rule_told_it_may_not_ask_records_the_roll_out_only():
+    rule = EarlyQuery(history=4, ratio=0.5, budget=10, threshold_rule="reference")
+    feed(rule, [1, 2, 3, 4])
+    decision = rule.decide(feature(9), 9.0, may_ask=False)
+    assert decision.feature is None and decision.threshold == 3.0 and rule.used == 0
+    assert list(rule.uncertainties) == [2.0, 3.0, 4.0, 9.0]
+
+
+def test_an_unknown_threshold_rule_is_refused():
+    with pytest.raises(ValueError, match="unknown threshold rule 'median'"):
+        EarlyQuery(threshold_rule="median")

@@ -43,6 +43,8 @@ class BCConfig:
 class BCAgent(Agent):
     """A deterministic policy fitted to the demo transitions."""
 
+    stochastic = False
+
     def __init__(self, actor: Actor, config: BCConfig):
         self.actor = actor
         self.config = config

@@ -197,6 +197,8 @@ class PrioritisedReplay:
 class DDPGLfD(Agent):
     """DDPG with demos, n-step returns, L2 regularisation and prioritised replay."""
 
+    stochastic = False
+
     def __init__(self, obs_high: np.ndarray, config: DDPGLfDConfig, capacity: int, seed: int):
         self.config = config
         obs_scale = 1.0 / np.asarray(obs_high, dtype=np.float64)
