@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from early.envs import NavEnv, Task
+from early.hindsight import HindsightRelabeller
 from early.replay import DualReplay
 from early.sac import SAC, Batch, Losses
 from early.sac_value import ValueSAC
@@ -113,16 +114,23 @@ class SACAgent:
 
     @classmethod
     def build(cls, config: TrainConfig, task: Task) -> SACAgent:
+        gamma = config.sac_value.gamma if config.learner == "sac-value" else config.sac.gamma
+        hindsight = None
+        if config.hindsight_goals:
+            rng = np.random.default_rng([config.seed, 0x4E5])
+            hindsight = HindsightRelabeller(config.hindsight_goals, task.goal_radius, gamma, rng)
         if config.learner == "sac-value":
             settings = config.sac_value
             value_sac = ValueSAC(OBS_DIM, ACTION_DIM, settings)
-            replay = DualReplay(OBS_DIM, ACTION_DIM, config.buffer_capacity, settings.gamma)
-            return cls(value_sac, replay, settings.batch_size, settings.gamma)
+            replay = DualReplay(
+                OBS_DIM, ACTION_DIM, config.buffer_capacity, gamma, hindsight=hindsight
+            )
+            return cls(value_sac, replay, settings.batch_size, gamma)
         sac = SAC(OBS_DIM, ACTION_DIM, NavEnv(task).observation_space.high, config.sac)
         replay = DualReplay(
-            OBS_DIM, ACTION_DIM, config.buffer_capacity, config.sac.gamma, config.sac.n_step
+            OBS_DIM, ACTION_DIM, config.buffer_capacity, gamma, config.sac.n_step, hindsight
         )
-        return cls(sac, replay, config.sac.batch_size, config.sac.gamma, config.sac.reward_scale)
+        return cls(sac, replay, config.sac.batch_size, gamma, config.sac.reward_scale)
 
     def td_errors(self, trajectory: Trajectory) -> np.ndarray:
         """Each step's TD error under the current networks (EARLY's uncertainty averages

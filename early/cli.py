@@ -115,6 +115,9 @@ def train(
     eval_episodes: Annotated[int, typer.Option(help="Test episodes per evaluation.")] = 1000,
     demo_budget: Annotated[int, typer.Option(help="Most demos the run may ask for.")] = 60,
     r_query: Annotated[float | None, typer.Option(help="Query ratio; default: the task's.")] = None,
+    history: Annotated[
+        int, typer.Option(help="Roll-outs the query rule's shifting history holds.")
+    ] = 20,
     distinct_queries: Annotated[
         bool,
         typer.Option(help="Variant: a queried start leaves the history (never asked twice)."),
@@ -151,6 +154,13 @@ def train(
             "(the paper's code; inline only)."
         ),
     ] = False,
+    hindsight_goals: Annotated[
+        int,
+        typer.Option(
+            help="SAC-based methods: each roll-out step is also stored with this many goals "
+            "it reached later in its episode (hindsight relabelling; 0: off)."
+        ),
+    ] = 0,
     threshold_rule: Annotated[
         str,
         typer.Option(
@@ -258,12 +268,14 @@ def train(
         eval_episodes=eval_episodes,
         demo_budget=demo_budget,
         r_query=r_query,
+        history=history,
         distinct_queries=distinct_queries,
         random_steps=random_steps,
         eval_protocol=eval_protocol,
         learner=learner,
         count_demo_steps=count_demo_steps,
         threshold_rule=threshold_rule,
+        hindsight_goals=hindsight_goals,
         sac=SACConfig(
             autotune_entropy=autotune_entropy,
             alpha=alpha,

@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from early.hindsight import HindsightRelabeller
 from early.n_step import NStepStreams, n_step_transitions
 from early.sac import Batch
 from early.trajectory import Trajectory
@@ -140,7 +141,8 @@ class DualReplay:
     With ``n_step > 1`` steps wait in :class:`~early.n_step.NStepStreams`, one adder
     per ``stream`` (an actor's id), until their return is complete, so that
     interleaved batches from several actors are each chained with their own
-    episode's steps.
+    episode's steps. With a ``hindsight`` relabeller each finished roll-out also
+    enters the agent buffer with other goals (:mod:`early.hindsight`).
     """
 
     def __init__(
@@ -150,9 +152,13 @@ class DualReplay:
         capacity: int = 1_000_000,
         gamma: float = 0.99,
         n_step: int = 1,
+        hindsight: HindsightRelabeller | None = None,
     ):
         if n_step < 1:
             raise ValueError(f"n_step must be at least 1, got {n_step}")
+        if hindsight is not None and n_step > 1:
+            raise ValueError("hindsight relabelling takes 1-step transitions (n_step 1)")
+        self.hindsight = hindsight
         self.agent = TransitionBuffer(obs_dim, action_dim, capacity)
         self._obs_dim, self._action_dim = obs_dim, action_dim
         self.gamma, self.n_step = gamma, n_step
@@ -179,6 +185,12 @@ class DualReplay:
         if self.n_step == 1:
             discounts = self.gamma * (1.0 - np.asarray(terminated, dtype=np.float32))
             self.agent.add(observations, actions, rewards, next_observations, terminated, discounts)
+            if self.hindsight is not None and ended is not None:
+                relabelled = self.hindsight.add(
+                    stream, observations, actions, rewards, next_observations, ended
+                )
+                if relabelled is not None:
+                    self.agent.add(*relabelled)
             return
         rows = self._streams.add(
             stream, observations, actions, rewards, next_observations, terminated, ended

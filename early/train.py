@@ -68,6 +68,9 @@ class TrainConfig:
     # and, on a multiple of eval_every, an evaluation (as the paper's code does).
     count_demo_steps: bool = False
     threshold_rule: str = "history"  # the query rule's threshold (early.query.THRESHOLD_RULES)
+    # SAC-based methods: each roll-out step also enters the agent buffer with this many
+    # goals reached later in its episode (early/hindsight.py); 0 is off.
+    hindsight_goals: int = 0
     sac: SACConfig = field(default_factory=SACConfig)
     sac_value: ValueSACConfig = field(default_factory=ValueSACConfig)
     oracle: OracleConfig = field(default_factory=OracleConfig)
@@ -104,6 +107,15 @@ class TrainConfig:
             raise ValueError(
                 f"learner is a setting of the SAC-based methods; {self.method} has its own"
             )
+        if self.hindsight_goals < 0:
+            raise ValueError(f"hindsight_goals must not be negative, got {self.hindsight_goals}")
+        if self.hindsight_goals and method.agent != SACAgent.build:
+            raise ValueError(
+                f"hindsight_goals relabels env rewards for the SAC-based methods; "
+                f"{self.method} learns from other rewards or none"
+            )
+        if self.hindsight_goals and self.sac.n_step > 1:
+            raise ValueError("hindsight_goals takes 1-step transitions (n_step 1)")
         if self.learner == "sac-value":
             sac_settings = {"n_step": self.sac.n_step > 1, "compile": self.sac.compile}
             for setting in (name for name, used in sac_settings.items() if used):

@@ -210,6 +210,15 @@ def test_a_compiled_run_trains_and_records_its_setting(tmp_path: Path):
         (["--ray"], "--ray is an option of the distributed services"),
         (["--demonstrator", "robot"], "unknown demonstrator 'robot'"),
         (["--teach-rate", "0"], "--teach-rate must be positive"),
+        (["--eval-protocol", "mine"], "unknown evaluation protocol 'mine'"),
+        (["--learner", "magic"], "unknown learner 'magic'"),
+        (["--method", "bc", "--learner", "sac-value"], "learner is a setting of the SAC-based"),
+        (["--learner", "sac-value", "--n-step", "3"], "n_step is a setting of the sac learner"),
+        (["--threshold-rule", "median"], "unknown threshold_rule 'median'"),
+        (["--method", "sac", "--count-demo-steps"], "count_demo_steps is a setting of the"),
+        (["--hindsight-goals", "-1"], "hindsight_goals must not be negative"),
+        (["--method", "gail", "--hindsight-goals", "2"], "hindsight_goals relabels env rewards"),
+        (["--history", "0"], "history must be at least 1"),
     ],
 )
 def test_bad_input_gets_a_clear_error(args: list[str], message: str, tmp_path: Path):
@@ -276,3 +285,50 @@ def test_without_a_cxx_compiler_long_runs_stay_eager(monkeypatch: pytest.MonkeyP
     monkeypatch.setenv("PATH", "/nonexistent")
     monkeypatch.delenv("CXX", raising=False)
     assert not compiles_by_default("early", 100_000)
+
+
+def test_the_papers_settings_train_and_score_both_protocols(tmp_path: Path):
+    """The reference learner, threshold rule, counted demo steps and protocol, end to end."""
+    run_dir = tmp_path / "paper"
+    args = ["train", "--inline", "--task", "nav-1", "--steps", "1500", "--eval-every", "500"]
+    args += ["--eval-episodes", "20", "--learner", "sac-value", "--count-demo-steps"]
+    args += ["--threshold-rule", "reference", "--eval-protocol", "reference"]
+    args += ["--history", "3", "--r-query", "1.0", "--run-dir", str(run_dir)]
+    result = run_cli(args, tmp_path)
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["eval_protocol"] == "reference" and set(summary["protocols"]) == {
+        "reference",
+        "task",
+    }
+    rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
+    assert [r["success_rate"] for r in rows] == [r["reference_success_rate"] for r in rows]
+    assert all(r["task_success_rate"] != "" for r in rows)
+    # Demo steps are env steps: the roll-outs' steps are the rest, one update each.
+    assert summary["env_steps"] == 1500 and summary["demos_used"] > 0
+    assert summary["updates"] > 1500 - summary["demo_steps"] - 200
+    assert (run_dir / "policy_best.pt").is_file() and summary["best_step"] in {500, 1000, 1500}
+    for extra in ([], ["--best"], ["--eval-protocol", "task"]):
+        result = run_cli(["eval", "--run-dir", str(run_dir), *extra], tmp_path)
+        assert result.returncode == 0, result.stderr
+        record = json.loads((run_dir / "eval.json").read_text())
+        protocol = "task" if extra[:1] == ["--eval-protocol"] else "reference"
+        assert record["eval_protocol"] == protocol
+        assert record["checkpoint"] == ("policy_best.pt" if extra == ["--best"] else "policy.pt")
+
+
+def test_hindsight_goals_train_and_are_recorded(tmp_path: Path):
+    run_dir = tmp_path / "her"
+    args = ["train", "--inline", "--steps", "600", "--eval-every", "300", "--eval-episodes", "20"]
+    args += ["--hindsight-goals", "2", "--run-dir", str(run_dir)]
+    result = run_cli(args, tmp_path)
+    assert result.returncode == 0, result.stderr
+    config = json.loads((run_dir / "config.json").read_text())["config"]
+    assert config["hindsight_goals"] == 2
+
+
+def test_the_inline_only_settings_are_refused_for_the_services(tmp_path: Path):
+    for flag in (["--learner", "sac-value"], ["--count-demo-steps"]):
+        result = run_cli(["train", "--run-dir", str(tmp_path / "r"), *flag], tmp_path)
+        assert result.returncode == 2 and "runs inline only" in result.stderr
+        assert not (tmp_path / "r").exists()
