@@ -55,7 +55,7 @@ def _matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     Compiled, a product over an inner size of at most ``_SMALL_INNER`` is written as a
     broadcast product summed over that axis, which inductor fuses into the loop of the
     elementwise work around it (the layer norm after a first layer). Few rows or
-    columns with a long inner axis stay matmuls: summed that way they measured slower.
+    columns with a long inner axis stay matmuls: summed that way they are slower.
     Eagerly the broadcast would be materialised, so every product stays a matmul.
     """
     if torch.compiler.is_compiling() and a.shape[-1] <= _SMALL_INNER:
@@ -531,7 +531,7 @@ def sac_update_and_draw(
     Returns the update's four values and the action ``(A,)`` for ``obs`` ``(obs_dim,)``:
     a roll-out's step, whose next action needs this update's policy. Compiled, the
     draw runs inside the update's graph, where the policy's weights are still in the
-    caches; drawn by a separate call after an update it cost about three times what
+    caches; drawn by a separate call after an update it costs about three times what
     it costs warm (docs/performance.md). Eagerly it is the two calls, in the same
     order on the same random generator.
     """

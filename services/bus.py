@@ -141,8 +141,8 @@ def free_port(host: str = "127.0.0.1") -> int:
 
     A port from the ephemeral range (what ``bind(0)`` gives) can be taken, between
     picking it and a service binding it, by any outgoing connection on the machine,
-    zenoh's own among them; an embedded run with four actors once lost its learner to
-    that. Below the range only another listener can take it.
+    zenoh's own among them, and a service that loses its port fails to start. Below
+    the range only another listener can take it.
     """
     low, _ = ephemeral_ports()
     rng = random.SystemRandom()
@@ -435,11 +435,11 @@ def publisher(
 
     Reliable publishers (demos, requests, acks, weights, credit, summaries) use
     reliable transport and ``BLOCK`` congestion control: a full queue makes
-    ``put`` wait rather than drop (``DROP`` lost 17% of a fast burst on this
-    machine's loopback). Best-effort publishers (roll-out transitions) use
-    ``DROP`` at a lower priority: an actor that outruns the learner should lose
-    off-policy data rather than stall its own loop, the loss is visible in
-    :attr:`TransitionBatch.seq`, and credit bounds how far an actor runs ahead anyway.
+    ``put`` wait rather than drop (``DROP`` lost 17% of a fast burst on loopback).
+    Best-effort publishers (roll-out transitions) use ``DROP`` at a lower priority:
+    an actor that outruns the learner should lose off-policy data rather than stall
+    its own loop, the loss is visible in :attr:`TransitionBatch.seq`, and credit
+    bounds how far an actor runs ahead anyway.
     """
     if reliable:
         zpub = session.declare_publisher(

@@ -249,9 +249,7 @@ def torch_threads(role: str) -> int:
     single-row actions never are, and its episode scoring is short; with more threads
     it would keep OpenMP threads spinning after each of those short loops, on the
     cores the learner trains on. On two cores, two threads for every service made the
-    embedded run 1.6-1.7x slower than two for the learner alone, in the runs just
-    before and after it (16.2 against 10.1 and 9.5 s per 1000 steps;
-    docs/performance.md, session 18)::
+    embedded run 1.6-1.7x slower than two for the learner alone (docs/performance.md)::
 
         torch_threads("learner")   # 4 on an 8-core machine, 1 on 2 cores
         torch_threads("actor")     # 1

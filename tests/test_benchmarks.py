@@ -1,4 +1,4 @@
-"""The issue's four benchmarks run as a user runs them, at toy sizes, and print their figure.
+"""The four speed benchmarks run as a user runs them, at toy sizes, and print their figure.
 
 Their figures are measured by hand (docs/performance.md); these runs only check that
 each script still starts from the repository, runs its yardstick beside our code

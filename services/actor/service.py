@@ -267,12 +267,12 @@ class RolloutWorker:
                 self.send_batch()  # the learner needs these steps to grant more
             # Score here, after a send and before the wait: the learner is training on
             # what was sent, so the scoring (about 4 ms) overlaps its update. Between a
-            # credit and the step it allows, it held up the step the learner waits for.
+            # credit and the step it allows, it would hold up the step the learner waits for.
             self.score_finished()
             if not self.wait_for_credit():
                 return None
             # Newer weights take over mid-episode, as the inline trainer's policy changes
-            # after every update: waiting for the episode's end made early episodes run
+            # after every update: waiting for the episode's end would leave early episodes
             # on a policy hundreds of updates old.
             self.swap_weights()
             action = self.act(obs)

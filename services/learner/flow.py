@@ -39,30 +39,17 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 # How far an actor's policy may lag the learner's. Inline, the policy acting is the one
-# just trained; here an actor acts on weights up to ``publish_every`` updates old and
-# may run ``window`` steps past what the learner trained on. The policy lag of a
-# whole-episode window (200 steps on nav-1, plus 25 updates between weights) made
-# distributed runs stand still where inline runs learned; a 32-step window with
-# weights every 4 updates still stood still in 16 of 90 evaluations, 16 steps with
-# weights after every update in none, but still converged later than inline (median
-# 30 000 against 22 000 env steps over 1e5-step runs). One step, the actor in lockstep
-# with the learner as inline, converged at a median of 19 000 on the same seeds; once
-# the learner sent a finished batch's credit before its idle wait, a lockstep round
-# trip costs about 11 ms beside a 7-10 ms update (docs/results.md, issue 3). Two
-# steps let the actor take its next step while the learner trains on the last one
-# (0.75-0.81x inline's steps/s against lockstep's 0.53-0.55x, one actor), with a
-# policy one update older than inline's. Over 1e5 steps it took 1.07x inline's wall
-# time (lockstep 1.73x), but three seeds of it converged at 37 000, 70 000 and not
-# by 75 000, behind lockstep and inline (docs/results.md, issue 4), so lockstep
-# stays the default.
+# just trained; here an actor acts on weights up to ``publish_every`` updates old and may
+# run ``window`` steps past what the learner trained on. Every such lag showed in the
+# learning: wider windows and sparser weights made distributed runs stall or converge
+# later than inline, even a window of 2 (docs/results.md). So the actor runs in lockstep
+# with the learner and gets the policy after every update.
 #
-# Training ahead moves the lag from the policy to the data: the learner runs the
-# update owed for the step an actor was just granted while the actor takes it, on the
-# buffer without that one step, so the actor still acts on weights with every update
-# inline would have done. In lockstep with one update ahead, one actor ran at 0.83x
-# inline's steps/s over 3000 steps (0.47x without), and five 1e5-step seeds converged
-# at 22 000-36 000 env steps (median 25 000; lockstep 19 000, inline 22 000), so it is
-# the default.
+# Training ahead moves the lag from the policy to the data: while an actor takes the step
+# it was just granted, the learner runs the update owed for it on the buffer without that
+# one step, so the actor still acts on weights with every update inline would have done.
+# That hides lockstep's round trip behind the update without a policy lag (one actor:
+# 0.90x inline's steps/s against lockstep's 0.56x, docs/performance.md).
 DEFAULT_PUBLISH_EVERY = 1
 DEFAULT_WINDOW = 1
 # Updates the learner may run for steps an actor has been granted and not yet sent.
