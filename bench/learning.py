@@ -84,42 +84,63 @@ def protocol_views(summary: dict) -> dict[str, dict]:
 
 
 def summarize_metrics(run_dir: Path) -> dict:
-    """Figures of a run from its ``metrics.csv`` alone (for runs stopped before their end)."""
+    """Figures of a run from its ``metrics.csv`` alone (for runs stopped before their end),
+    per evaluation protocol the file has a column for."""
     from early.evaluate import steps_to_converge
     from early.run_dir import read_csv
 
     rows = read_csv(run_dir / "metrics.csv")
     steps = [int(r["env_step"]) for r in rows]
-    rates = [float(r["success_rate"]) for r in rows]
     summary_path = run_dir / "summary.json"
-    expert = 1.0  # the oracle's level on nav-1 in every run here; a summary says for sure
-    if summary_path.is_file():
-        expert = json.loads(summary_path.read_text())["expert_success_rate"]
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+    own = summary.get("eval_protocol", "task")
+    columns = {own: "success_rate"}
+    for protocol in ("task", "reference"):
+        if protocol != own and rows and rows[0].get(f"{protocol}_success_rate"):
+            columns[protocol] = f"{protocol}_success_rate"
+    protocols = {}
+    for protocol, column in columns.items():
+        rates = [float(r[column]) for r in rows]
+        # The oracle's level is 1.0 on nav-1 in every run here; a summary says for sure.
+        expert = (
+            summary.get("protocols", {})
+            .get(protocol, {})
+            .get("expert_success_rate", summary.get("expert_success_rate", 1.0))
+        )
+        protocols[protocol] = {
+            "steps_to_converge": steps_to_converge(steps, rates, expert),
+            "final_success_rate": rates[-1],
+            "best_success_rate": max(rates),
+            "last_20_mean_success": statistics.mean(rates[-20:]),
+        }
     return {
-        "steps_to_converge": steps_to_converge(steps, rates, expert),
-        "final_success_rate": rates[-1],
-        "best_success_rate": max(rates),
-        "last_20_mean_success": statistics.mean(rates[-20:]),
+        **protocols[own],
+        "protocols": protocols,
         "demos_used": int(rows[-1]["demos_used"]),
         "wall_seconds": float(rows[-1]["wall_seconds"]),
         "env_steps": steps[-1],
     }
 
 
-def report(run_dirs: list[Path]) -> None:
-    """Print the figures of existing run directories, complete or not."""
+def report(run_dirs: list[Path], never: float) -> None:
+    """Print the figures of existing run directories, complete or not, then per group
+    (the runs whose names differ only in their last ``-seed`` part)."""
     print(
         f"{'run':<40} {'env steps':>9} {'converged at':>13} {'final':>6} {'last 20':>7} "
         f"{'best':>6} {'demos':>5} {'wall s':>7}"
     )
+    groups: dict[str, list[dict]] = {}
     for run_dir in run_dirs:
         r = summarize_metrics(run_dir)
+        groups.setdefault(run_dir.name.rpartition("-")[0], []).append(r)
         conv = "never" if r["steps_to_converge"] is None else str(r["steps_to_converge"])
         print(
             f"{run_dir.name:<40} {r['env_steps']:>9} {conv:>13} {r['final_success_rate']:>6.3f} "
             f"{r['last_20_mean_success']:>7.3f} {r['best_success_rate']:>6.3f} "
             f"{r['demos_used']:>5} {r['wall_seconds']:>7.0f}"
         )
+    for name, runs in groups.items():
+        print(group_line(name, runs, never))
 
 
 def median_steps(runs: list[dict], never: float) -> float:
@@ -177,7 +198,7 @@ def main() -> None:
     )
     args = parser.parse_args()
     if args.report:
-        report(args.report)
+        report(args.report, float(args.steps))
         return
     methods = args.methods.split(",")
     modes = args.modes.split(",")
