@@ -17,6 +17,27 @@ field present with its type and no unknown one, array dtypes and shapes (named
 dimensions such as ``"N"`` must agree across fields), and every float finite.
 :func:`encode` runs the same checks, so a sender learns about a NaN before the
 network does, and whatever it sends is something a receiver accepts.
+
+Bounds. Whatever a receiver would trip over later is refused here, where it is
+counted and dropped before it is stored or acted on:
+
+- every ``int`` field is in ``0 .. MAX_COUNT`` (``2**53 - 1``: a float64, and so
+  JSON and a browser, holds it exactly; no run counts that far), except where the
+  field says otherwise (``-1`` for "not said", a NASA-TLX scale in ``0 .. 20``, an
+  episode's ``length`` in ``1 .. MAX_EPISODE_STEPS``);
+- a named dimension is within :data:`DIMENSIONS`: a transition batch or a demo has
+  at least one step and at most :data:`MAX_EPISODE_STEPS`. The decoder does not
+  know the task, so this is a bound above every task's ``max_steps``; the learner
+  also holds batches and demos to its task's ``max_steps``;
+- a weights tensor has at most :data:`MAX_TENSOR_RANK` dimensions and at most
+  :data:`MAX_TENSOR_ELEMENTS` elements even counting its zero-length dimensions as one;
+- a string, a tensor name, a meta key or a meta string is at most :data:`MAX_TEXT`
+  characters, and ``meta`` has at most :data:`MAX_META` entries, each of the type
+  :data:`META_KEYS` gives its key (any :data:`MetaValue` for other keys).
+
+Whatever the bytes, :func:`decode` returns a valid message or raises
+:class:`BadMessage`; ``tests/test_messages_properties.py`` and
+``bench/message_fuzz.py`` check that on generated and mutated payloads.
 """
 
 from __future__ import annotations
@@ -42,6 +63,22 @@ DEFAULT_MAX_BYTES = 8 * MiB
 
 FLOAT32 = "<f4"  # little-endian on the wire whatever the host: dtype.str, not dtype.name
 
+MAX_COUNT = 2**53 - 1  # the largest counter, version or id number: exact as a float64
+MAX_EPISODE_STEPS = 10_000  # steps of any task's episode (the shipped tasks stop at 200)
+MAX_HISTORY = 10_000  # starts in the broker's shifting history (a run's is about 20)
+MAX_TEXT = 256  # characters of a string field, a tensor name, a meta key or meta string
+MAX_META = 64  # entries of a demo's meta
+MAX_TENSOR_RANK = 8  # dimensions of a weights tensor (a state dict's are 0 to 2)
+MAX_TENSOR_ELEMENTS = (64 << 20) // 4  # a weights message's byte limit in float32s
+
+# (lowest, highest) of each named dimension of an array field.
+DIMENSIONS: dict[str, tuple[int, int]] = {
+    "N": (1, MAX_EPISODE_STEPS),  # a transition batch: an empty one is not a batch
+    "T": (1, MAX_EPISODE_STEPS),  # a demo's steps
+    "T+1": (2, MAX_EPISODE_STEPS + 1),  # and its observations
+    "H": (0, MAX_HISTORY),  # the broker's history is empty until the first episode
+}
+
 # The reasons a payload is refused; they label the rejected-messages counter, to which
 # services.bus.subscribe adds "handler_error" (the receiving code raised) and "decode_error".
 REASONS = (
@@ -56,6 +93,7 @@ REASONS = (
     "bad_shape",
     "not_finite",
     "bad_value",
+    "too_long",
 )
 
 
@@ -81,6 +119,12 @@ def array(*shape: int | str | None, dtype: str = FLOAT32) -> Any:
     return field(metadata={"array": ArraySpec(tuple(shape), dtype)})
 
 
+def integer(low: int = 0, high: int = MAX_COUNT, **kwargs: Any) -> Any:
+    """Declare an ``int`` field with other bounds than ``0 .. MAX_COUNT``:
+    ``last_batch: int = integer(-1, default=-1)``."""
+    return field(metadata={"range": (low, high)}, **kwargs)
+
+
 def now() -> float:
     """Wall-clock seconds, the clock of every ``*_at`` field (compared across machines)."""
     return time.time()
@@ -92,6 +136,7 @@ class Message:
     KIND: ClassVar[str]
     MAX_BYTES: ClassVar[int] = DEFAULT_MAX_BYTES
     _FIELDS: ClassVar[dict[str, Any]]  # field name -> type hint or ArraySpec
+    _RANGES: ClassVar[dict[str, tuple[int, int]]]  # int field name -> (lowest, highest)
 
     version: int
 
@@ -115,6 +160,11 @@ def message(kind: str) -> typing.Callable[[type[M]], type[M]]:
         cls._FIELDS = {
             f.name: f.metadata.get("array", hints[f.name]) for f in dataclasses.fields(cls)
         }
+        cls._RANGES = {
+            f.name: f.metadata.get("range", (0, MAX_COUNT))
+            for f in dataclasses.fields(cls)
+            if hints[f.name] is int and f.name != "version"  # the version is checked first
+        }
         MESSAGE_TYPES[kind] = cls
         return cls
 
@@ -124,6 +174,20 @@ def message(kind: str) -> typing.Callable[[type[M]], type[M]]:
 # --------------------------------------------------------------------------- the messages
 
 MetaValue = float | int | str | bool
+
+# The meta keys receivers read, and what each must hold; any other key holds any MetaValue.
+# "seconds": a finite int or float, 0 or more; "count": an int in 0 .. MAX_COUNT;
+# "number": a finite int or float; "flag": a bool; "text": a string.
+META_KEYS: dict[str, str] = {
+    "human_seconds": "seconds",  # a person's time on the demo (the learner's human_demos.csv)
+    "human_retries": "count",  # their retries (ditto)
+    "planning_seconds": "seconds",  # an RRT* worker's planning time
+    "request_attempt": "count",  # the DemoRequest.attempt answered
+    "guided": "flag",  # a teaching station's guided mode
+    "planner": "text",  # "rrt*", "human", ..
+    "start_x": "number",  # where a person started, when not guided
+    "start_y": "number",
+}
 
 
 @message("transitions")
@@ -139,7 +203,7 @@ class TransitionBatch(Message):
 
     actor_id: str
     seq: int
-    policy_version: int
+    policy_version: int = integer(-1)  # -1: no weights yet (the actor's own)
     obs: np.ndarray = array("N", 4)
     actions: np.ndarray = array("N", 2)
     rewards: np.ndarray = array("N")
@@ -152,6 +216,15 @@ class TransitionBatch(Message):
     sent_at: float = field(default_factory=now)
     version: int = SCHEMA_VERSION
 
+    def check(self) -> None:
+        done = self.terminated
+        if not ((done == 0.0) | (done == 1.0)).all():
+            raise BadMessage("bad_value", "terminated holds values other than 0 and 1")
+        if done[:-1].any():
+            raise BadMessage("bad_value", "only the last step of a batch can be terminal")
+        if done[-1] and not self.episode_end:
+            raise BadMessage("bad_value", "a terminal last step must end the episode")
+
 
 @message("episode")
 class EpisodeSummary(Message):
@@ -159,14 +232,15 @@ class EpisodeSummary(Message):
 
     actor_id: str
     episode: int
-    policy_version: int
+    policy_version: int = integer(-1)
     phi: np.ndarray = array(4)
     uncertainty: float
     episode_return: float
-    length: int
+    length: int = integer(1, MAX_EPISODE_STEPS)
     success: bool
     env_steps: int  # the actor's total env steps when the episode ended
-    last_batch: int = -1  # the seq of the episode's last TransitionBatch (-1: not said)
+    # The seq of the episode's last TransitionBatch (-1: not said).
+    last_batch: int = integer(-1, default=-1)
     sent_at: float = field(default_factory=now)
     version: int = SCHEMA_VERSION
 
@@ -178,7 +252,7 @@ class Weights(Message):
     MAX_BYTES: ClassVar[int] = 64 * MiB
     MAX_TENSORS: ClassVar[int] = 1024
 
-    policy_version: int
+    policy_version: int = integer(-1)  # -1: a marker, never a policy an actor keeps for long
     tensors: dict[str, np.ndarray]
     sent_at: float = field(default_factory=now)
     version: int = SCHEMA_VERSION
@@ -201,7 +275,8 @@ class DemoRequest(Message):
 class Demo(Message):
     """A demonstrator's answer to ``query_id``: a whole episode from the queried state.
 
-    ``meta`` carries small facts about how it was made, e.g. ``{"human_seconds": 41.0}``.
+    ``meta`` carries small facts about how it was made, e.g. ``{"human_seconds": 41.0}``:
+    at most :data:`MAX_META` of them, each of the type :data:`META_KEYS` gives its key.
     """
 
     query_id: str
@@ -296,21 +371,18 @@ class TaskLoad(Message):
     station_id: str
     session_seconds: float
     demos: int
-    mental: int
-    physical: int
-    temporal: int
-    performance: int
-    effort: int
-    frustration: int
+    mental: int = integer(0, 20)
+    physical: int = integer(0, 20)
+    temporal: int = integer(0, 20)
+    performance: int = integer(0, 20)
+    effort: int = integer(0, 20)
+    frustration: int = integer(0, 20)
     sent_at: float = field(default_factory=now)
     version: int = SCHEMA_VERSION
 
     def check(self) -> None:
-        for scale in TLX_SCALES:
-            if not 0 <= getattr(self, scale) <= 20:
-                raise BadMessage("bad_value", f"{scale} = {getattr(self, scale)} is not in 0-20")
-        if self.session_seconds < 0 or self.demos < 0:
-            raise BadMessage("bad_value", "session_seconds and demos must not be negative")
+        if self.session_seconds < 0:
+            raise BadMessage("bad_value", "session_seconds must not be negative")
 
 
 @message("broker_status")
@@ -347,11 +419,11 @@ class Credit(Message):
     # The actor's own count at its last batch the learner has trained on (-1: not said).
     # An actor scores a finished episode once this reaches the episode's end, with the
     # critics the learner sent before this credit: those that trained on all of it.
-    consumed: int = -1
+    consumed: int = integer(-1, default=-1)
     # The version of those critics (-1: not said). They travel on another key, and each
     # subscriber has its own thread, so this credit can be handled before they are: the
     # actor waits until it holds critics of at least this version.
-    critics: int = -1
+    critics: int = integer(-1, default=-1)
     sent_at: float = field(default_factory=now)
     version: int = SCHEMA_VERSION
 
@@ -398,7 +470,7 @@ def decode(payload: bytes, expected: type[M], max_bytes: int | None = None) -> M
         raise BadMessage("too_large", f"{len(payload)} bytes > {limit}")
     try:
         wire = msgpack.unpackb(payload, raw=False, strict_map_key=True)
-    except (ValueError, TypeError, msgpack.UnpackException) as err:  # ExtraData, FormatError, ..
+    except Exception as err:  # ExtraData, FormatError, StackError, UnicodeDecodeError, ..
         raise BadMessage("not_msgpack", type(err).__name__) from None
     return _from_wire(wire, expected)
 
@@ -422,8 +494,8 @@ def _to_wire(name: str, spec: Any, value: Any) -> Any:
 
 
 def _array_to_wire(name: str, value: Any, dtype: str) -> dict[str, Any]:
-    try:
-        a = np.ascontiguousarray(value, dtype=dtype)
+    try:  # not ascontiguousarray: it makes a 0-d array 1-d, and tobytes() is C order anyway
+        a = np.asarray(value, dtype=dtype)
     except (TypeError, ValueError):
         raise BadMessage("bad_type", f"{name} is not a numeric array") from None
     return {"dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
@@ -435,15 +507,15 @@ def _from_wire(wire: Any, cls: type[M], copy: bool = True) -> M:
     if "kind" not in wire:
         raise BadMessage("missing_field", "kind")
     if wire["kind"] != cls.KIND:
-        raise BadMessage("wrong_kind", f"{str(wire['kind'])[:40]!r}, expected {cls.KIND!r}")
+        raise BadMessage("wrong_kind", f"{_show(wire['kind'])}, expected {cls.KIND!r}")
     # The version comes before the fields: another version may have other fields.
     if "version" not in wire:
         raise BadMessage("missing_field", "version")
     if type(wire["version"]) is not int or wire["version"] != SCHEMA_VERSION:
-        raise BadMessage("bad_version", f"{wire['version']!r}, expected {SCHEMA_VERSION}")
+        raise BadMessage("bad_version", f"{_show(wire['version'])}, expected {SCHEMA_VERSION}")
     unknown = set(wire) - set(cls._FIELDS) - {"kind"}
     if unknown:
-        raise BadMessage("unknown_field", ", ".join(sorted(str(k)[:40] for k in unknown)))
+        raise BadMessage("unknown_field", ", ".join(sorted(_show(k) for k in unknown)))
     values: dict[str, Any] = {}
     dims: dict[str, int] = {}
     for name, spec in cls._FIELDS.items():
@@ -453,6 +525,10 @@ def _from_wire(wire: Any, cls: type[M], copy: bool = True) -> M:
             values[name] = _array_from_wire(name, spec, wire[name], dims, copy=copy)
         else:
             values[name] = _scalar_from_wire(name, spec, wire[name], copy)
+        if name in cls._RANGES:
+            low, high = cls._RANGES[name]
+            if not low <= values[name] <= high:
+                raise BadMessage("bad_value", f"{name} = {values[name]} is not in {low}..{high}")
     msg = cls(**values)
     msg.check()
     return msg
@@ -460,7 +536,7 @@ def _from_wire(wire: Any, cls: type[M], copy: bool = True) -> M:
 
 def _scalar_from_wire(name: str, spec: Any, value: Any, copy: bool = True) -> Any:
     if spec is str:
-        return _expect(name, value, str)
+        return _text(name, _expect(name, value, str))
     if spec is bool:
         return _expect(name, value, bool)
     if spec is int:
@@ -485,12 +561,10 @@ def _scalar_from_wire(name: str, spec: Any, value: Any, copy: bool = True) -> An
         }
     if spec == dict[str, MetaValue]:
         meta = _expect(name, value, dict)
+        if len(meta) > MAX_META:
+            raise BadMessage("too_large", f"{len(meta)} entries in {name}")
         for k, v in meta.items():
-            _key(name, k)
-            if type(v) not in (float, int, str, bool):
-                raise BadMessage("bad_type", f"{name}[{k}] is {type(v).__name__}")
-            if type(v) is float and not math.isfinite(v):
-                raise BadMessage("not_finite", f"{name}[{k}]")
+            _meta_value(f"{name}[{_key(name, k)}]", META_KEYS.get(k), v)
         return meta
     raise TypeError(f"no wire rule for field {name}: {spec!r}")  # a schema bug, not bad input
 
@@ -507,18 +581,29 @@ def _array_from_wire(
         raise BadMessage("bad_type", f"{name} is not an array map")
     dtype, shape, data = value["dtype"], value["shape"], value["data"]
     if dtype != spec.dtype:
-        raise BadMessage("bad_dtype", f"{name} is {str(dtype)[:20]!r}, expected {spec.dtype!r}")
+        raise BadMessage("bad_dtype", f"{name} is {_show(dtype)}, expected {spec.dtype!r}")
     if (
         not isinstance(shape, list)
         or not all(type(d) is int and d >= 0 for d in shape)
         or not isinstance(data, bytes)
     ):
         raise BadMessage("bad_type", f"{name} shape or data")
-    if not any_rank:
+    if any_rank:  # numpy refuses more than 64 dimensions, and sizes past its index type
+        if len(shape) > MAX_TENSOR_RANK:
+            raise BadMessage("bad_shape", f"{name} has {len(shape)} dimensions")
+        if math.prod(max(d, 1) for d in shape) > MAX_TENSOR_ELEMENTS:
+            raise BadMessage("too_large", f"{name} has shape {shape}")
+    else:
         if len(shape) != len(spec.shape):
             raise BadMessage("bad_shape", f"{name} has shape {shape}, expected {spec.shape}")
         for got, want in zip(shape, spec.shape, strict=True):
             if isinstance(want, str):
+                if want not in dims:
+                    low, high = DIMENSIONS[want]
+                    if got < low:
+                        raise BadMessage("bad_shape", f"{name}: {want} = {got} < {low}")
+                    if got > high:
+                        raise BadMessage("too_long", f"{name}: {want} = {got} > {high}")
                 want = dims.setdefault(want, got)
             if want is not None and got != want:
                 raise BadMessage("bad_shape", f"{name} has shape {shape}, expected {spec.shape}")
@@ -545,4 +630,43 @@ def _expect(name: str, value: Any, typ: type) -> Any:
 def _key(name: str, key: Any) -> str:
     if type(key) is not str or not key:
         raise BadMessage("bad_type", f"{name} has a key that is not a non-empty string")
-    return key
+    return _text(f"a key of {name}", key)
+
+
+def _text(name: str, value: str) -> str:
+    if len(value) > MAX_TEXT:
+        raise BadMessage("too_long", f"{name} has {len(value)} characters > {MAX_TEXT}")
+    return value
+
+
+def _meta_value(name: str, kind: str | None, value: Any) -> None:
+    """One meta value: a :data:`MetaValue`, of the kind :data:`META_KEYS` gives its key."""
+    typ = type(value)
+    if typ not in (float, int, str, bool):
+        raise BadMessage("bad_type", f"{name} is {typ.__name__}")
+    if typ is float and not math.isfinite(value):
+        raise BadMessage("not_finite", name)
+    if typ is str:
+        _text(name, value)
+    allowed = {
+        None: (float, int, str, bool),
+        "seconds": (float, int),
+        "number": (float, int),
+        "count": (int,),
+        "flag": (bool,),
+        "text": (str,),
+    }[kind]
+    if typ not in allowed:
+        raise BadMessage("bad_type", f"{name} is {typ.__name__}, expected {kind}")
+    if kind == "seconds" and value < 0:
+        raise BadMessage("bad_value", f"{name} = {value} is negative")
+    if kind == "count" and not 0 <= value <= MAX_COUNT:
+        raise BadMessage("bad_value", f"{name} = {value} is not in 0..{MAX_COUNT}")
+
+
+def _show(value: Any) -> str:
+    """A short, safe description of a wire value for an error (``str`` of a deep list
+    recurses, and one of a long string is long)."""
+    if isinstance(value, str | bytes | int | float | bool) or value is None:
+        return repr(value)[:40]
+    return type(value).__name__

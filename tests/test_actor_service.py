@@ -342,3 +342,19 @@ def test_in_lockstep_the_step_a_credit_allows_goes_out_before_the_episode_is_sco
     assert summary.env_steps == ends
     # Both stamped in the actor's process, as each message was made.
     assert after.sent_at <= summary.sent_at, "scored between the credit and its step"
+
+
+def test_weights_that_do_not_fit_never_become_the_newest_policy():
+    """A forged huge version whose tensors do not fit is refused before it is ranked."""
+    import threading
+
+    from services.actor.service import LearnerFeed
+    from services.messages import Weights
+
+    good = sac_tensors(fresh_sac(1))
+    forged = {name: np.zeros((3,), np.float32) for name in good}
+    feed = LearnerFeed(threading.Event(), fits=lambda w, part: w.tensors is good)
+    feed.on_weights(Weights(policy_version=10**12, tensors=forged))
+    assert feed.weights is None and feed.critics is None
+    feed.on_weights(Weights(policy_version=3, tensors=good))
+    assert feed.weights is not None and feed.weights.policy_version == 3

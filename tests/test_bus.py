@@ -22,7 +22,9 @@ import pytest
 import zenoh
 from prometheus_client import CollectorRegistry
 
+import early.envs
 from early.demo_store import DemoStore
+from early.envs import load_task
 from services.bus import (
     BusConfig,
     DeliveryFailed,
@@ -39,6 +41,10 @@ from services.bus import (
     watch_alive,
 )
 from services.messages import (
+    MAX_COUNT,
+    MAX_EPISODE_STEPS,
+    MAX_META,
+    MAX_TEXT,
     BadMessage,
     Credit,
     Demo,
@@ -194,6 +200,30 @@ def arr(*shape: int, dtype: type = np.float32, fill: float = 0.0) -> dict[str, A
 
 BATCH, SUMMARY, WEIGHTS, *_ = examples()
 DEMO, ACK = demo("q1"), DemoAck(query_id="q1", stored=True, duplicate=False)
+CREDIT = Credit(actor_id="actor-0", grant=5000, env_step=4100)
+SMALL_WEIGHTS = Weights(policy_version=8, tensors={"actor.w": np.ones((2, 3), np.float32)})
+LONG = MAX_EPISODE_STEPS + 1  # steps: longer than any episode
+
+
+def rows(steps: int) -> dict[str, Any]:
+    """The array fields of a transitions message of ``steps`` steps, as the wire has them."""
+    return {
+        "obs": arr(steps, 4),
+        "actions": arr(steps, 2),
+        "rewards": arr(steps),
+        "next_obs": arr(steps, 4),
+        "terminated": arr(steps),
+    }
+
+
+def tensor(shape: list[int], data: bytes = b"") -> dict[str, Any]:
+    return {"tensors": {"actor.w": {"dtype": "<f4", "shape": shape, "data": data}}}
+
+
+def deep(depth: int) -> bytes:
+    """A msgpack list nested ``depth`` deep: ``str`` of it recurses past Python's limit."""
+    return b"\x91" * depth + b"\xc0"
+
 
 MALFORMED: list[tuple[str, type[Message], bytes, str]] = [
     ("garbage", Demo, b"\xc1\x00\xff garbage", "not_msgpack"),
@@ -219,6 +249,40 @@ MALFORMED: list[tuple[str, type[Message], bytes, str]] = [
     ("list in meta", Demo, changed(DEMO, meta={"x": [1]}), "bad_type"),
     ("inf in weights", Weights, changed(WEIGHTS, tensors={"w": arr(1, fill=np.inf)}), "not_finite"),
     ("oversize", Demo, bytes(Demo.MAX_BYTES + 1), "too_large"),
+    # What would break a run once it is in is refused here, where it is counted.
+    ("empty batch", TransitionBatch, changed(BATCH, **rows(0)), "bad_shape"),
+    ("batch of a long episode", TransitionBatch, changed(BATCH, **rows(LONG)), "too_long"),
+    (
+        "demo of a long episode",
+        Demo,
+        changed(DEMO, observations=arr(LONG + 1, 4), actions=arr(LONG, 2), rewards=arr(LONG)),
+        "too_long",
+    ),
+    ("terminated 0.5", TransitionBatch, changed(BATCH, terminated=arr(5, fill=0.5)), "bad_value"),
+    ("terminal mid-batch", TransitionBatch, changed(BATCH, terminated=arr(5, fill=1)), "bad_value"),
+    ("terminal, not an end", TransitionBatch, changed(BATCH, episode_end=False), "bad_value"),
+    ("huge version", Weights, changed(SMALL_WEIGHTS, policy_version=2**63), "bad_value"),
+    ("version past 2**53", Weights, changed(SMALL_WEIGHTS, policy_version=2**53), "bad_value"),
+    ("negative seq", TransitionBatch, changed(BATCH, seq=-1), "bad_value"),
+    ("grant past 2**53", Credit, changed(CREDIT, grant=MAX_COUNT + 1), "bad_value"),
+    ("-2 for not said", Credit, changed(CREDIT, consumed=-2), "bad_value"),
+    ("episode of 0 steps", EpisodeSummary, changed(SUMMARY, length=0), "bad_value"),
+    ("human_seconds a str", Demo, changed(DEMO, meta={"human_seconds": "41"}), "bad_type"),
+    ("human_seconds a bool", Demo, changed(DEMO, meta={"human_seconds": True}), "bad_type"),
+    ("human_seconds < 0", Demo, changed(DEMO, meta={"human_seconds": -1.0}), "bad_value"),
+    ("human_retries a float", Demo, changed(DEMO, meta={"human_retries": 1.5}), "bad_type"),
+    (
+        "meta too big",
+        Demo,
+        changed(DEMO, meta={f"k{i}": i for i in range(MAX_META + 1)}),
+        "too_large",
+    ),
+    ("long id", DemoAck, changed(ACK, query_id="q" * (MAX_TEXT + 1)), "too_long"),
+    ("65 dimensions", Weights, changed(SMALL_WEIGHTS, **tensor([1] * 65, bytes(4))), "bad_shape"),
+    ("0 x 2**63", Weights, changed(SMALL_WEIGHTS, **tensor([0, 2**63])), "too_large"),
+    ("0 x 2**64 - 1", Weights, changed(SMALL_WEIGHTS, **tensor([2**64 - 1, 0])), "too_large"),
+    ("deep kind", Demo, b"\x81\xa4kind" + deep(1000), "wrong_kind"),
+    ("deep version", Demo, b"\x82\xa4kind\xa4demo\xa7version" + deep(1000), "bad_version"),
 ]
 
 
@@ -252,6 +316,33 @@ def test_size_limits_are_per_kind_and_can_be_overridden():
     decode(payload, Weights)
     with pytest.raises(BadMessage, match="too_large"):
         decode(payload, Weights, max_bytes=1 << 20)
+
+
+def test_a_sender_learns_of_a_broken_message_before_the_network_does():
+    empty = TransitionBatch(
+        actor_id="a",
+        seq=0,
+        policy_version=0,
+        **{name: np.zeros(a["shape"], np.float32) for name, a in rows(0).items()},
+    )
+    with pytest.raises(BadMessage, match="bad_shape"):
+        encode(empty)
+    with pytest.raises(BadMessage, match="bad_value"):
+        encode(dataclasses.replace(SMALL_WEIGHTS, policy_version=MAX_COUNT + 1))
+    # The bounds themselves pass, and -1 where a field means "not said".
+    assert decode(encode(dataclasses.replace(CREDIT, grant=MAX_COUNT)), Credit).grant == MAX_COUNT
+    marker = dataclasses.replace(SMALL_WEIGHTS, policy_version=-1)
+    assert decode(encode(marker), Weights).policy_version == -1
+    longest = demo("q2", steps=MAX_EPISODE_STEPS)
+    assert len(decode(encode(longest), Demo).actions) == MAX_EPISODE_STEPS
+
+
+def test_the_step_bound_is_above_every_tasks_episodes():
+    """The codec cannot know the run's task; its bound must never refuse a real episode."""
+    tasks = sorted((Path(early.envs.__file__).parent / "tasks").glob("*.toml"))
+    assert tasks
+    for path in tasks:
+        assert load_task(path.stem).max_steps <= MAX_EPISODE_STEPS, path.stem
 
 
 # --------------------------------------------------------------------------- pub / sub

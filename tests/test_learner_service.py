@@ -13,14 +13,17 @@ from __future__ import annotations
 
 import json
 import os
+import queue
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import msgpack
@@ -47,9 +50,17 @@ from services.bus import (
     subscribe,
 )
 from services.learner.flow import FlowControl
-from services.learner.service import IDLE_WAIT
+from services.learner.service import IDLE_WAIT, LearnerService
 from services.learner.weights import tensor_parts
-from services.messages import Credit, Demo, LearnerStatus, TransitionBatch, Weights, encode
+from services.messages import (
+    Credit,
+    Demo,
+    DemoAck,
+    LearnerStatus,
+    TransitionBatch,
+    Weights,
+    encode,
+)
 from support import Inbox, metric, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -119,6 +130,45 @@ def test_the_budget_is_shared_and_never_overspent():
 def test_a_window_under_one_step_is_refused():
     with pytest.raises(ValueError, match="at least one env step"):
         FlowControl(total_steps=1000, window=0)
+
+
+def test_a_demo_longer_than_the_tasks_episodes_is_refused_before_it_is_stored():
+    """The codec bounds a demo by MAX_EPISODE_STEPS; the learner, which knows the task,
+    refuses one past its max_steps (stored=False: the sender stops resending)."""
+    task = load_task("nav-1")
+    stored: list[str] = []
+    acks: list[DemoAck] = []
+    rejected = RejectCounter("learner", registry=CollectorRegistry())
+    learner = SimpleNamespace(
+        task=task, store_demo=lambda query_id, *args, **kwargs: stored.append(query_id) or True
+    )
+    # The service's state that _on_demo touches, without a bus or a run.
+    service = SimpleNamespace(
+        learner=learner,
+        runtime=SimpleNamespace(rejected=rejected),
+        acks_out=SimpleNamespace(send=acks.append),
+        metrics=SimpleNamespace(store_seconds=SimpleNamespace(observe=lambda seconds: None)),
+        events=queue.SimpleQueue(),
+        _demo_lock=threading.Lock(),
+        _closed=False,
+    )
+
+    def demo(query_id: str, steps: int) -> Demo:
+        return Demo(
+            query_id=query_id,
+            worker_id="rrt-0",
+            observations=np.ones((steps + 1, 4), np.float32),
+            actions=np.zeros((steps, 2), np.float32),
+            rewards=np.full(steps, -1.0, np.float32),
+            terminated=False,
+            truncated=True,
+        )
+
+    LearnerService._on_demo(service, demo("q-long", task.max_steps + 1))  # type: ignore[arg-type]
+    LearnerService._on_demo(service, demo("q-full", task.max_steps))  # type: ignore[arg-type]
+    assert stored == ["q-full"]
+    assert [(a.query_id, a.stored) for a in acks] == [("q-long", False), ("q-full", True)]
+    assert rejected.count("demo", "too_long") == 1
 
 
 # --------------------------------------------------------------------------- the service

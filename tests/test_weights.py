@@ -8,7 +8,13 @@ import pytest
 import torch
 
 from early.sac import SAC, SACConfig, build_networks
-from services.learner.weights import WeightsWire, load_tensors, sac_tensors, tensor_parts
+from services.learner.weights import (
+    WeightsWire,
+    check_tensors,
+    load_tensors,
+    sac_tensors,
+    tensor_parts,
+)
 from services.messages import BadMessage, Weights, decode, encode
 
 OBS_HIGH = np.full(4, 20.0)
@@ -60,6 +66,22 @@ def test_weights_of_other_networks_are_refused_and_change_nothing() -> None:
     for module, before in ((actor, before_actor), (critic, before_critic)):
         for name, value in module.state_dict().items():
             assert torch.equal(value, before[name]), name
+
+
+def test_weights_can_be_checked_against_the_networks_without_loading_them() -> None:
+    """What an actor needs to check a message's shapes before it takes its version."""
+    sac = trained_sac()
+    tensors = sac_tensors(sac)
+    actor, critic = build_networks(4, 2, OBS_HIGH, SACConfig(batch_size=8))
+    before = state(actor)
+    check_tensors(actor, critic, tensors)
+    check_tensors(actor, critic, tensors, ("actor",))
+    assert all(torch.equal(v, before[k]) for k, v in actor.state_dict().items())
+    small_actor, small_critic = build_networks(4, 2, OBS_HIGH, SACConfig(hidden=64))
+    with pytest.raises(RuntimeError, match="do not fit"):
+        check_tensors(small_actor, small_critic, tensors, ("critic",))
+    with pytest.raises(KeyError):
+        check_tensors(actor, critic, sac_tensors(sac, ("critic",)), ("actor",))
 
 
 def test_sending_still_refuses_what_a_receiver_would_and_leaves_the_message_alone() -> None:

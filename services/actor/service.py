@@ -45,7 +45,7 @@ from services.actor.episodes import (
     episode_uncertainty,
 )
 from services.bus import publisher, subscribe
-from services.learner.weights import load_tensors, tensor_parts
+from services.learner.weights import check_tensors, load_tensors, tensor_parts
 from services.messages import Credit, LearnerStatus, TransitionBatch, Weights
 from services.service import ServiceOptions, ServiceRuntime
 
@@ -127,8 +127,14 @@ class FinishedEpisode:
 class LearnerFeed:
     """What the learner sends this actor, handed from zenoh's threads to the roll-out loop."""
 
-    def __init__(self, stopping: threading.Event):
+    def __init__(
+        self, stopping: threading.Event, fits: Callable[[Weights, str], bool] = lambda w, p: True
+    ):
         self.stopping = stopping
+        # Whether a message's tensors of one part fit this actor's networks: a version
+        # is taken as the newest only if they do, so a forged huge version cannot freeze
+        # the policy.
+        self.fits = fits
         self._cond = threading.Condition()
         self.weights: Weights | None = None  # the newest with the policy
         self.critics: Weights | None = None  # the newest with the critics
@@ -140,13 +146,15 @@ class LearnerFeed:
 
     def on_weights(self, msg: Weights) -> None:
         parts = tensor_parts(msg.tensors)
+        policy = "actor" in parts and self.fits(msg, "actor")
+        critics = "critic" in parts and self.fits(msg, "critic")
         with self._cond:
             newest = self.weights is None or msg.policy_version > self.weights.policy_version
-            if "actor" in parts and newest:
+            if policy and newest:
                 self.weights = msg
                 self._cond.notify_all()
             # Critics alone come at the version of the policy they go with, after it.
-            if "critic" in parts and (
+            if critics and (
                 self.critics is None or msg.policy_version >= self.critics.policy_version
             ):
                 self.critics = msg
@@ -223,7 +231,7 @@ class RolloutWorker:
         self.cutter = BatchCutter(actor_id, batch_steps)
         self.last_batch: TransitionBatch | None = None
         self.metrics = ActorMetrics(runtime.registry)
-        self.feed = LearnerFeed(runtime.stopping)
+        self.feed = LearnerFeed(runtime.stopping, fits=self._fits)
         session, keys, rejected = runtime.session, runtime.keys, runtime.rejected
         assert session is not None
         self.batches_out = publisher(session, keys.transitions, reliable=False)
@@ -370,6 +378,15 @@ class RolloutWorker:
         )
         self.metrics.uncertainty.set(u)
         self.metrics.grant.set(self.feed.grant)
+
+    def _fits(self, weights: Weights, part: str) -> bool:
+        """Whether ``part`` of ``weights`` fits this actor's networks (refusals are counted)."""
+        try:
+            check_tensors(self.policy.actor, self.policy.critic, weights.tensors, (part,))
+        except (KeyError, RuntimeError) as err:
+            self.runtime.rejected.reject(weights.KIND, "bad_shape", str(err)[:200])
+            return False
+        return True
 
     def _load(self, weights: Weights, part: str) -> bool:
         """Load ``part`` of ``weights``; refuse weights of other networks (and say so)."""

@@ -210,7 +210,16 @@ class LearnerService:
         self.events.put(("alive", (ident, alive)))
 
     def _on_demo(self, demo: Demo) -> None:
-        """Store, then ack (every copy: an ack can be lost), then queue it for learning."""
+        """Store, then ack (every copy: an ack can be lost), then queue it for learning.
+
+        A demo longer than the task's episodes is refused (``stored=False``, so its sender
+        stops resending) before anything is stored: the codec only bounds it by
+        :data:`~services.messages.MAX_EPISODE_STEPS`, as it does not know the task.
+        """
+        if len(demo.actions) > self.learner.task.max_steps:
+            self.runtime.rejected.reject(demo.KIND, "too_long", f"{len(demo.actions)} steps")
+            self.acks_out.send(DemoAck(query_id=demo.query_id, stored=False, duplicate=False))
+            return
         trajectory = demo.trajectory
         with self._demo_lock:
             if self._closed:

@@ -67,6 +67,34 @@ def load_tensors(
     ``KeyError``/``RuntimeError`` on a mismatch (a learner with other network sizes),
     before anything is changed. A part that came is loaded whole; one that did not
     is left; ``KeyError`` if none of ``parts`` came."""
+    received, live = _fitting(actor, critic, tensors, parts)
+    with torch.no_grad():
+        for part, arrays in received.items():
+            for name, value in live[part].items():
+                value.copy_(torch.from_numpy(_writable(arrays[name])))
+
+
+def check_tensors(
+    actor: nn.Module,
+    critic: nn.Module,
+    tensors: dict[str, np.ndarray],
+    parts: Iterable[str] = PARTS,
+) -> None:
+    """Raise what :func:`load_tensors` would (``KeyError``/``RuntimeError``), loading nothing.
+
+    It reads only names and shapes, so a receiving thread can check a message before
+    it takes the message's version as its newest.
+    """
+    _fitting(actor, critic, tensors, parts)
+
+
+def _fitting(
+    actor: nn.Module,
+    critic: nn.Module,
+    tensors: dict[str, np.ndarray],
+    parts: Iterable[str],
+) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, dict[str, torch.Tensor]]]:
+    """The arrays of ``parts`` that came, by part, and the live tensors they go into."""
     wanted = set(parts)
     received: dict[str, dict[str, np.ndarray]] = {}
     for key, value in tensors.items():
@@ -88,10 +116,7 @@ def load_tensors(
         got = {k: v.shape for k, v in arrays.items()}
         if expected != got:
             raise RuntimeError(f"{part} weights do not fit: expected {expected}, got {got}")
-    with torch.no_grad():
-        for part, arrays in received.items():
-            for name, value in live[part].items():
-                value.copy_(torch.from_numpy(_writable(arrays[name])))
+    return received, live
 
 
 def _writable(array: np.ndarray) -> np.ndarray:
