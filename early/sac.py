@@ -140,7 +140,7 @@ class Actor(nn.Module):
         """The action :meth:`sample` gives for the same noise, without its log-probability.
 
         What acting needs: a roll-out draws one action per env step, and the
-        log-probability was about a third of that draw's time (bench/act.py).
+        log-probability was about a third of that draw's time (docs/performance.md).
         """
         return draw_action(ActorParams.of(self), self.obs_scale, obs).action
 
@@ -328,7 +328,7 @@ class SAC:
 
         The same losses and action as the two calls (bit for bit eagerly); compiled,
         one call does both (:func:`early.sac_update.sac_update_and_draw`), which saves
-        most of what the action costs right after an update (bench/update_and_act.py).
+        most of what the action costs right after an update (docs/performance.md).
         """
         obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32))
         if obs_t.ndim != 1:

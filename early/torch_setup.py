@@ -27,8 +27,8 @@ def configure_torch(threads: int | None = None) -> int:
         configure_torch(1)     # one of several busy processes
 
     It also flushes denormal floats to zero. DDPG-LfD's weights and gradients drift
-    into the denormal range, where the CPU's float units slow down many times: in
-    ``bench/denormals.py`` a 3000-step DDPG-LfD run was 1.7x slower with them kept,
+    into the denormal range, where the CPU's float units slow down many times: a
+    3000-step DDPG-LfD run was 1.7x slower with them kept,
     and the gap grew as they piled up (docs/performance.md). SAC's runs never got
     there, and give the same losses either way.
     """
