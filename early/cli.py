@@ -255,8 +255,8 @@ def train(
         _fail(f"unknown method '{method}'; choose one of {', '.join(METHODS)}")
     from early.evaluate import protocol_problem
 
-    if problem := protocol_problem(eval_protocol, load_task(task)):
-        _fail(f"--eval-protocol: {problem}")
+    if problem := protocol_problem(eval_protocol, load_task(task), eval_episodes):
+        _fail(f"--eval-protocol {eval_protocol}: {problem}")
     if compile_updates is None:
         compile_updates = compiles_by_default(method, steps) and learner == "sac"
     config = TrainConfig(
@@ -369,7 +369,8 @@ def train(
             summary = DISTRIBUTED_RUNNER(config, run_dir, options, progress)
         else:
             summary = run_training(config, run_dir, progress)
-    console.print_json(json.dumps(summary))
+    # The summary alone on stdout, so it pipes (`| jq`); progress and notes go to stderr.
+    typer.echo(json.dumps(summary, indent=2))
 
 
 @app.command("eval")
@@ -440,7 +441,7 @@ def evaluate(
         "outcomes": result.outcome_counts(),
     }
     run.write_json("eval.json", record)
-    console.print_json(json.dumps(record))
+    typer.echo(json.dumps(record, indent=2))
     if plot:
         from early.plots import plot_eval_outcomes
 

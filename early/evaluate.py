@@ -57,14 +57,19 @@ class ProtocolError(ValueError):
     """An evaluation protocol that does not exist, or is not defined for this task."""
 
 
-def protocol_problem(protocol: str, task: Task) -> str | None:
-    """What stops ``protocol`` from scoring ``task``, or ``None``."""
+def protocol_problem(protocol: str, task: Task, episodes: int | None = None) -> str | None:
+    """What stops ``protocol`` from scoring ``task`` (on ``episodes`` starts), or ``None``."""
     if protocol not in PROTOCOLS:
         return f"unknown evaluation protocol '{protocol}'; choose one of {', '.join(PROTOCOLS)}"
     if protocol == "reference" and task.name not in _REFERENCE_DRAWN:
         return (
             f"the reference protocol is defined for {', '.join(_REFERENCE_DRAWN)} only, "
             f"not for task '{task.name}'"
+        )
+    uneven = episodes is not None and (episodes < REFERENCE_SEEDS or episodes % REFERENCE_SEEDS)
+    if protocol == "reference" and uneven:
+        return (
+            f"the reference protocol takes a multiple of {REFERENCE_SEEDS} episodes, got {episodes}"
         )
     return None
 
@@ -79,12 +84,8 @@ def reference_test_starts(task: Task, episodes: int = 1000) -> np.ndarray:
     Every test episode goes straight up past the walls; the task's own starts
     (``protocol="task"``) do not. Coordinates not drawn take the task's fixed value.
     """
-    if problem := protocol_problem("reference", task):
+    if problem := protocol_problem("reference", task, episodes):
         raise ProtocolError(problem)
-    if episodes < REFERENCE_SEEDS or episodes % REFERENCE_SEEDS:
-        raise ProtocolError(
-            f"the reference protocol takes a multiple of {REFERENCE_SEEDS} episodes, got {episodes}"
-        )
     per_seed = episodes // REFERENCE_SEEDS
     drawn = _REFERENCE_DRAWN[task.name]
     ranges = {"x": _REFERENCE_X, "goal x": _REFERENCE_X, **_REFERENCE_BANDS}

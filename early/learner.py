@@ -137,11 +137,14 @@ class Learner:
         )
         torch.manual_seed(config.seed)
         self.sample_generator = torch.Generator().manual_seed(config.seed)
-        if problem := protocol_problem(config.eval_protocol, self.task):
+        episodes = config.eval_episodes
+        if problem := protocol_problem(config.eval_protocol, self.task, episodes):
             raise ProtocolError(problem)
-        # Every protocol the task has is scored; the run's own decides convergence.
+        # Every protocol that can score the task is scored; the run's own decides convergence.
         protocols = [config.eval_protocol] + [
-            p for p in PROTOCOLS if p != config.eval_protocol and not protocol_problem(p, self.task)
+            p
+            for p in PROTOCOLS
+            if p != config.eval_protocol and not protocol_problem(p, self.task, episodes)
         ]
         self.evaluators = {
             p: Evaluator(self.task, episodes=config.eval_episodes, protocol=p) for p in protocols

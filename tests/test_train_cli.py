@@ -116,6 +116,7 @@ def test_eval_re_evaluates_the_saved_policy(early_run: Path, tmp_path: Path):
     result = run_cli(["eval", "--run-dir", str(early_run), "--plot"], tmp_path)
     assert result.returncode == 0, result.stderr
     record = json.loads((early_run / "eval.json").read_text())
+    assert json.loads(result.stdout) == record  # stdout holds the record alone: it pipes
     last = list(csv.DictReader((early_run / "metrics.csv").open()))[-1]
     assert record["success_rate"] == pytest.approx(float(last["success_rate"]))
     outcomes = record["outcomes"]
@@ -211,6 +212,7 @@ def test_a_compiled_run_trains_and_records_its_setting(tmp_path: Path):
         (["--demonstrator", "robot"], "unknown demonstrator 'robot'"),
         (["--teach-rate", "0"], "--teach-rate must be positive"),
         (["--eval-protocol", "mine"], "unknown evaluation protocol 'mine'"),
+        (["--eval-protocol", "reference", "--eval-episodes", "15"], "a multiple of 10 episodes"),
         (["--learner", "magic"], "unknown learner 'magic'"),
         (["--method", "bc", "--learner", "sac-value"], "learner is a setting of the SAC-based"),
         (["--learner", "sac-value", "--n-step", "3"], "n_step is a setting of the sac learner"),
