@@ -59,6 +59,27 @@ from services.messages import (
     encode,
 )
 
+
+def _flushing_denormals() -> bool:
+    """Whether the CPU flushes subnormal floats to zero (process-wide state)."""
+    return bool(np.float64(5e-324) * np.float64(1.0) == 0.0)
+
+
+@pytest.fixture(autouse=True)
+def subnormal_floats():
+    """Hypothesis draws subnormal floats and refuses to run where the CPU flushes them,
+    which ``early.torch_setup.configure_torch`` turns on for the whole process when an
+    earlier test in the same run configured torch; off here, as it was, after."""
+    import torch
+
+    flushing = _flushing_denormals()
+    if flushing:
+        torch.set_flush_denormal(False)
+    yield
+    if flushing:
+        torch.set_flush_denormal(True)
+
+
 DEFAULT_EXAMPLES = 400  # per message type, over its properties
 TYPES = sorted(MESSAGE_TYPES.values(), key=lambda cls: cls.KIND)
 SMALL_ROWS = 24  # the largest named dimension generated (the bounds have their own tests)
