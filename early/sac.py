@@ -228,6 +228,19 @@ def _compiled(update: Callable) -> Callable:
     return torch.compile(update, options={"fallback_random": True, "cpp_wrapper": True})
 
 
+@torch.no_grad()
+def policy_actions(actor: nn.Module, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+    """A policy's actions (its ``deterministic`` or ``draw``) for one observation or a batch,
+    as float32 numpy: how every SAC-style learner acts."""
+    obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32))
+    single = obs_t.ndim == 1
+    if single:
+        obs_t = obs_t[None]
+    action = actor.deterministic(obs_t) if deterministic else actor.draw(obs_t)
+    action = action.numpy()
+    return action[0] if single else action
+
+
 class SAC:
     """The SAC agent: actor, twin critics, their target and the temperature."""
 
@@ -336,16 +349,9 @@ class SAC:
         values, action = self._update_and_draw(self._begin_update(batch), obs_t)
         return self._count(values), action.numpy()
 
-    @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
         """Actions for a batch (or one) of observations, as float32 numpy."""
-        obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32))
-        single = obs_t.ndim == 1
-        if single:
-            obs_t = obs_t[None]
-        action = self.actor.deterministic(obs_t) if deterministic else self.actor.draw(obs_t)
-        action = action.numpy()
-        return action[0] if single else action
+        return policy_actions(self.actor, obs, deterministic)
 
     def state_dict(self) -> dict:
         """Everything needed to resume or to evaluate (networks, optimisers, temperature)."""

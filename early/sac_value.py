@@ -27,7 +27,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from early.sac import Batch, Losses
+from early.sac import Batch, Losses, policy_actions
 from early.trajectory import Trajectory
 
 _LOG_PROB_EPS = 1e-6  # the reference's guard in log(1 - tanh(u)^2 + eps)
@@ -195,15 +195,8 @@ class ValueSAC:
     def update_and_act(self, batch: Batch, obs: np.ndarray) -> tuple[Losses, np.ndarray]:
         return self.update(batch), self.act(obs)
 
-    @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
-        obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32))
-        single = obs_t.ndim == 1
-        if single:
-            obs_t = obs_t[None]
-        action = self.actor.deterministic(obs_t) if deterministic else self.actor.draw(obs_t)
-        action = action.numpy()
-        return action[0] if single else action
+        return policy_actions(self.actor, obs, deterministic)
 
     @torch.no_grad()
     def td_errors(self, trajectory: Trajectory) -> np.ndarray:
