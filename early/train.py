@@ -116,9 +116,15 @@ class TrainConfig:
             )
         if self.hindsight_goals and self.sac.n_step > 1:
             raise ValueError("hindsight_goals takes 1-step transitions (n_step 1)")
-        if self.learner == "sac-value":
-            sac_settings = {"n_step": self.sac.n_step > 1, "compile": self.sac.compile}
-            for setting in (name for name, used in sac_settings.items() if used):
+        sac_settings = {"n_step": self.sac.n_step > 1, "compile": self.sac.compile}
+        for setting in (name for name, used in sac_settings.items() if used):
+            if method.agent != SACAgent.build:
+                sac_methods = [name for name, m in METHODS.items() if m.agent == SACAgent.build]
+                raise ValueError(
+                    f"{setting} is a setting of the SAC learner ({', '.join(sac_methods)}); "
+                    f"{self.method} does not use it"
+                )
+            if self.learner == "sac-value":
                 raise ValueError(f"{setting} is a setting of the sac learner, not of sac-value")
         for name, used in (
             ("count_demo_steps", self.count_demo_steps),
@@ -127,14 +133,6 @@ class TrainConfig:
             if used and method.rule is None:
                 raise ValueError(
                     f"{name} is a setting of the episode query rule; {self.method} has none"
-                )
-        if METHODS[self.method].agent != SACAgent.build:
-            sac_settings = {"n_step": self.sac.n_step > 1, "compile": self.sac.compile}
-            for setting in (name for name, used in sac_settings.items() if used):
-                sac_methods = [name for name, m in METHODS.items() if m.agent == SACAgent.build]
-                raise ValueError(
-                    f"{setting} is a setting of the SAC learner ({', '.join(sac_methods)}); "
-                    f"{self.method} does not use it"
                 )
 
     def to_dict(self) -> dict[str, Any]:
