@@ -171,6 +171,13 @@ def train(
     critic_layer_norm: Annotated[
         bool, typer.Option(help="Layer norm in the critics' hidden layers.")
     ] = SAC_DEFAULTS.critic_layer_norm,
+    backup_entropy: Annotated[
+        bool,
+        typer.Option(
+            help="Keep the entropy bonus in the critics' target (soft Q); "
+            "--no-backup-entropy: the critics value rewards alone."
+        ),
+    ] = SAC_DEFAULTS.backup_entropy,
     initial_std: Annotated[
         float | None, typer.Option(help="The untrained policy's action std.")
     ] = SAC_DEFAULTS.initial_std,
@@ -283,6 +290,7 @@ def train(
             target_entropy=target_entropy,
             initial_std=initial_std,
             critic_layer_norm=critic_layer_norm,
+            backup_entropy=backup_entropy,
             n_step=n_step,
             compile=compile_updates,
         ),

@@ -64,6 +64,11 @@ class SACConfig:
     target_entropy: float | None = None  # None: -action_dim
     initial_std: float | None = None  # the untrained policy's std; None: exp(-1.5) = 0.22
     critic_layer_norm: bool = True  # layer norm in the critics' hidden layers
+    # Keep the entropy bonus in the critics' target (soft Q, as in Haarnoja 2018). Without
+    # it the critics value rewards alone and the entropy only shapes the actor's loss:
+    # with a negative target entropy the bonus is a cost of about alpha * |H| per step,
+    # which over an episode rivals the collision penalty and so weakens it.
+    backup_entropy: bool = True
     # Bootstrap after n steps' rewards (early/n_step.py); 1 is textbook SAC. The replay
     # builds the n-step rows, so the update is the same either way. An n-step return of
     # off-policy steps is not corrected for the policy having changed, and the entropy
@@ -283,6 +288,7 @@ class SAC:
             target_entropy=self.target_entropy,
             autotune_entropy=self.config.autotune_entropy,
             layer_norm=self.critic.layer_norm,
+            backup_entropy=self.config.backup_entropy,
             adam=adam,
         )
         self._actor_params = ActorParams.of(self.actor)

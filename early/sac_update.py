@@ -413,6 +413,7 @@ class UpdateSettings:
     target_entropy: float
     autotune_entropy: bool
     layer_norm: bool
+    backup_entropy: bool
     adam: AdamSettings
 
 
@@ -476,7 +477,7 @@ def sac_update(
         critic_target, input_scale, settings.layer_norm, next_obs, next_pass.action
     )
     next_q = target_pass.q.min(dim=0).values
-    soft_next_value = next_q - alpha * next_pass.log_prob
+    soft_next_value = next_q - alpha * next_pass.log_prob if settings.backup_entropy else next_q
     target = settings.reward_scale * batch.rewards + batch.discount * soft_next_value
     q_pass = critic_forward(
         critic, input_scale, settings.layer_norm, batch.observations, batch.actions

@@ -116,7 +116,11 @@ class TrainConfig:
             )
         if self.hindsight_goals and self.sac.n_step > 1:
             raise ValueError("hindsight_goals takes 1-step transitions (n_step 1)")
-        sac_settings = {"n_step": self.sac.n_step > 1, "compile": self.sac.compile}
+        sac_settings = {
+            "n_step": self.sac.n_step > 1,
+            "compile": self.sac.compile,
+            "backup_entropy": not self.sac.backup_entropy,
+        }
         for setting in (name for name, used in sac_settings.items() if used):
             if method.agent != SACAgent.build:
                 sac_methods = [name for name, m in METHODS.items() if m.agent == SACAgent.build]

@@ -81,7 +81,9 @@ class ReferenceSAC:
         with torch.no_grad():
             next_action, next_log_prob = self.sample(b.next_observations)
             q1_next, q2_next = reference_q(self.critic_target, b.next_observations, next_action)
-            next_value = torch.min(q1_next, q2_next) - alpha * next_log_prob
+            next_value = torch.min(q1_next, q2_next)
+            if c.backup_entropy:
+                next_value = next_value - alpha * next_log_prob
             target = c.reward_scale * b.rewards + c.gamma * (1 - b.terminated) * next_value
         q1, q2 = reference_q(self.critic, b.observations, b.actions)
         critic_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
@@ -201,7 +203,9 @@ CONFIGS = {
     "no-layer-norm": SACConfig(critic_layer_norm=False),
     "scaled-rewards": SACConfig(reward_scale=0.01, tau=0.05),
     "fixed-temperature": SACConfig(autotune_entropy=False, alpha=0.05),
+    "no-entropy-backup": SACConfig(backup_entropy=False),
     "compiled": SACConfig(compile=True),
+    "compiled-no-entropy-backup": SACConfig(compile=True, backup_entropy=False),
     "compiled-no-layer-norm-fixed-temperature": SACConfig(
         compile=True, critic_layer_norm=False, autotune_entropy=False
     ),
@@ -225,8 +229,13 @@ def test_fast_update_matches_plain_reference(config: SACConfig):
 
 @pytest.mark.parametrize(
     "changed",
-    [SACConfig(gamma=0.98), SACConfig(tau=0.02), SACConfig(learning_rate=3.3e-4)],
-    ids=["gamma", "tau", "learning-rate"],
+    [
+        SACConfig(gamma=0.98),
+        SACConfig(tau=0.02),
+        SACConfig(learning_rate=3.3e-4),
+        SACConfig(backup_entropy=False),
+    ],
+    ids=["gamma", "tau", "learning-rate", "entropy-backup"],
 )
 def test_comparison_catches_a_different_update(changed: SACConfig):
     """The check is sharp enough to fail: a reference off in one setting is told apart."""

@@ -183,6 +183,14 @@ def test_n_step_sac_trains_and_records_its_setting(tmp_path: Path):
         assert [int(row["env_step"]) for row in csv.DictReader(rows)] == [300, 600]
 
 
+def test_a_run_without_entropy_backup_trains_and_records_its_setting(tmp_path: Path):
+    args = ["train", "--inline", "--steps", "600", "--eval-every", "300", "--eval-episodes", "10"]
+    result = run_cli([*args, "--no-backup-entropy", "--run-dir", str(tmp_path / "r")], tmp_path)
+    assert result.returncode == 0, result.stderr
+    config = json.loads((tmp_path / "r" / "config.json").read_text())["config"]
+    assert config["sac"]["backup_entropy"] is False
+
+
 def test_a_compiled_run_trains_and_records_its_setting(tmp_path: Path):
     args = ["train", "--inline", "--steps", "400", "--eval-every", "200", "--eval-episodes", "10"]
     result = run_cli([*args, "--compile", "--run-dir", str(tmp_path / "r")], tmp_path)
@@ -205,6 +213,8 @@ def test_a_compiled_run_trains_and_records_its_setting(tmp_path: Path):
         (["--n-step", "0"], "n_step must be at least 1"),
         (["--method", "gail", "--n-step", "3"], "gail does not use it"),
         (["--method", "bc", "--compile"], "compile is a setting of the SAC learner"),
+        (["--method", "bc", "--no-backup-entropy"], "backup_entropy is a setting of the SAC"),
+        (["--learner", "sac-value", "--no-backup-entropy"], "backup_entropy is a setting of"),
         (["--r-query", "1.5"], "r_query must lie in [0, 1], got 1.5"),
         (["--actors", "4"], "--actors is an option of the distributed services"),
         (["--oracle-workers", "0"], "--oracle-workers must be at least 1"),
