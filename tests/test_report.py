@@ -211,7 +211,7 @@ def test_human_tables_appear_with_human_data(runs: list[Path], tmp_path: Path):
     run_report(runs, out)
     report = (out / "report.md").read_text()
     assert "## Human teaching" in report
-    # demos/run 3, s/demo 80, retries/run 1.5, minutes 4 ± 1.41, session 5 ± 1.41,
+    # demos/run 3, s/demo 80, retries/run 1.5, minutes 4 ± 1.41, session length 5 ± 1.41,
     # converged 1 of the 2 taught runs at 2000, and the paper's 3.22 minutes and 53.9k
     # steps for EARLY beside them.
     assert (
