@@ -4,6 +4,8 @@
 #   prometheus --config.file=deploy/prometheus.yml --storage.tsdb.path=/tmp/early-prom
 global:
   scrape_interval: 5s
+  evaluation_interval: 15s
+rule_files: [prometheus-rules.yml]
 scrape_configs:
   - job_name: early
     file_sd_configs:

@@ -47,7 +47,7 @@ from typing import Any, Literal, TypeVar
 import zenoh
 from prometheus_client import REGISTRY, CollectorRegistry, Counter
 
-from services.messages import BadMessage, DemoAck, Message, decode, encode
+from services.messages import REASONS, BadMessage, DemoAck, Message, decode, encode
 
 log = logging.getLogger(__name__)
 
@@ -297,6 +297,12 @@ class RejectCounter:
         self._last_log: dict[tuple[str, str], float] = {}
         self._suppressed: dict[tuple[str, str], int] = {}
 
+    def expect(self, kind: str) -> None:
+        """Give every reason a payload of ``kind`` can be dropped for a series at zero, so
+        a rate over it is defined (and alerts can fire) before the first rejection."""
+        for reason in (*REASONS, "decode_error", "handler_error"):
+            self._counter.labels(self.service, kind, reason)
+
     def reject(
         self, kind: str, reason: str, detail: str = "", key: str = "", exc_info: bool = False
     ) -> None:
@@ -345,6 +351,7 @@ def subscribe(
     """
     kind = message_type.KIND
     limit = message_type.MAX_BYTES if max_bytes is None else max_bytes
+    rejected.expect(kind)
 
     def on_sample(sample: zenoh.Sample) -> None:
         where = str(sample.key_expr)

@@ -28,7 +28,7 @@ from pathlib import Path
 from types import FrameType, TracebackType
 
 import zenoh
-from prometheus_client import CollectorRegistry, start_http_server
+from prometheus_client import CollectorRegistry, ProcessCollector, start_http_server
 
 from services.bus import BusConfig, Keys, RejectCounter, declare_alive, open_session
 
@@ -86,6 +86,8 @@ class ServiceRuntime:
         self.keys = Keys(options.run)
         self.registry = CollectorRegistry()
         self.rejected = RejectCounter(role, registry=self.registry)
+        # CPU seconds, resident memory and open fds of this process, for every service.
+        ProcessCollector(registry=self.registry)
         self.stopping = threading.Event()
         self.session: zenoh.Session | None = None
         self.metrics_port: int | None = None
@@ -102,9 +104,14 @@ class ServiceRuntime:
         )
         self._http = server
         self.metrics_port = int(server.server_address[1])
-        self.session = open_session_retrying(
-            self.options.bus_config(), self.options.connect_timeout
-        )
+        try:
+            self.session = open_session_retrying(
+                self.options.bus_config(), self.options.connect_timeout
+            )
+        except BaseException:
+            # __exit__ does not run when __enter__ raises: free the port here.
+            self._stop_http()
+            raise
         self._token = declare_alive(self.session, self.keys, self.role, self.ident)
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, self._on_signal)
@@ -143,9 +150,13 @@ class ServiceRuntime:
         self._token = None
         if self.session is not None:
             self.session.close()
+        self._stop_http()
+
+    def _stop_http(self) -> None:
         if self._http is not None:
             self._http.shutdown()  # type: ignore[attr-defined]
             self._http.server_close()  # type: ignore[attr-defined]
+            self._http = None
 
 
 def setup_logging(level: str = "INFO", log_file: Path | None = None) -> None:
