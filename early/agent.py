@@ -170,7 +170,13 @@ class SACAgent:
                 return None
         elif not self.replay.ready(self.batch_size):
             return None
-        return self.replay.sample(self.batch_size, generator)
+        batch = self.replay.sample(self.batch_size, generator)
+        if isinstance(self.sac, SAC) and self.sac.config.demo_bc > 0:
+            from_demo = self.replay.demo_rows(self.batch_size)
+            demo = torch.zeros(self.batch_size)
+            demo[self.batch_size - from_demo :] = 1.0
+            batch = batch._replace(demo=demo)
+        return batch
 
     def update(self, generator: torch.Generator) -> Losses | None:
         batch = self.next_batch(generator)

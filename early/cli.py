@@ -178,6 +178,13 @@ def train(
             "--no-backup-entropy: the critics value rewards alone."
         ),
     ] = SAC_DEFAULTS.backup_entropy,
+    demo_bc: Annotated[
+        float,
+        typer.Option(
+            help="Weight of Q-filtered behaviour cloning on demo rows in the policy's loss "
+            "(0: off; 0.4 is TD3+BC's weight)."
+        ),
+    ] = SAC_DEFAULTS.demo_bc,
     initial_std: Annotated[
         float | None, typer.Option(help="The untrained policy's action std.")
     ] = SAC_DEFAULTS.initial_std,
@@ -291,6 +298,7 @@ def train(
             initial_std=initial_std,
             critic_layer_norm=critic_layer_norm,
             backup_entropy=backup_entropy,
+            demo_bc=demo_bc,
             n_step=n_step,
             compile=compile_updates,
         ),

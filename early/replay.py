@@ -219,6 +219,12 @@ class DualReplay:
         """Whether a batch can be drawn: the agent buffer holds at least one batch."""
         return len(self.agent) >= batch_size
 
+    def demo_rows(self, batch_size: int) -> int:
+        """How many of a :meth:`sample`'s rows come from the demo buffer (they come last)."""
+        if len(self.agent) == 0:
+            return batch_size
+        return 0 if len(self.demo) == 0 else batch_size // 2
+
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
         """Uniform over the agent buffer, or half agent and half demo once demos exist
         (all demo while the agent buffer is empty)."""

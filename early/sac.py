@@ -69,6 +69,11 @@ class SACConfig:
     # with a negative target entropy the bonus is a cost of about alpha * |H| per step,
     # which over an episode rivals the collision penalty and so weakens it.
     backup_entropy: bool = True
+    # Q-filtered behaviour cloning on demo rows (Nair et al. 2018): the actor's loss adds
+    # demo_bc * mean|Q| * |a~ - a_demo|^2 where the critics rate the demo's action above
+    # the policy's. The mean|Q| factor keeps the term's weight against the Q term the
+    # same on the raw +-1000 rewards as on scaled ones (as TD3+BC normalises). 0: off.
+    demo_bc: float = 0.0
     # Bootstrap after n steps' rewards (early/n_step.py); 1 is textbook SAC. The replay
     # builds the n-step rows, so the update is the same either way. An n-step return of
     # off-policy steps is not corrected for the policy having changed, and the entropy
@@ -92,6 +97,8 @@ class Batch(NamedTuple):
     # The factor of next_observations' value in the target: gamma, gamma^m for an m-step
     # return, 0 after a terminal step.
     discount: torch.Tensor  # (B,)
+    # 1.0 on rows drawn from the demo buffer; only set where an update uses it (demo_bc).
+    demo: torch.Tensor | None = None  # (B,)
 
 
 class Losses(NamedTuple):
@@ -289,6 +296,7 @@ class SAC:
             autotune_entropy=self.config.autotune_entropy,
             layer_norm=self.critic.layer_norm,
             backup_entropy=self.config.backup_entropy,
+            demo_bc=self.config.demo_bc,
             adam=adam,
         )
         self._actor_params = ActorParams.of(self.actor)

@@ -415,6 +415,7 @@ class UpdateSettings:
     layer_norm: bool
     backup_entropy: bool
     adam: AdamSettings
+    demo_bc: float = 0.0
 
 
 class AdamStates(NamedTuple):
@@ -495,6 +496,14 @@ def sac_update(
     actor_loss = (alpha * pi.log_prob - min_q).mean()
     d_q = torch.zeros_like(pi_q.q).scatter_(0, smaller.unsqueeze(0), -1.0 / n)
     d_action = critic_input_backward(critic, input_scale, pi_q, d_q)[:, -pi.action.shape[1] :]
+    if settings.demo_bc > 0 and batch.demo is not None:
+        # Clone a demo's action only where the critics (before this step's update) rate
+        # it above the policy's own, so a poor demo is not copied against the critics.
+        better = batch.demo * (q_pass.q.min(dim=0).values > min_q).to(min_q.dtype)
+        weight = settings.demo_bc * min_q.abs().mean()
+        miss = pi.action - batch.actions
+        actor_loss = actor_loss + weight * (better * miss.square().sum(-1)).mean()
+        d_action = d_action + (2.0 * weight / n) * better.unsqueeze(1) * miss
     actor_grads = actor_backward(actor, pi, d_action, alpha / n)
     adam_step(list(actor), list(actor_grads), states.actor, settings.adam, actor_corr)
 

@@ -15,6 +15,7 @@ episode queries or I-ARLD's takeovers)::
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import shutil
 from collections.abc import Callable
@@ -107,6 +108,8 @@ class TrainConfig:
             raise ValueError(
                 f"learner is a setting of the SAC-based methods; {self.method} has its own"
             )
+        if not (math.isfinite(self.sac.demo_bc) and self.sac.demo_bc >= 0):
+            raise ValueError(f"demo_bc must be a finite weight >= 0, got {self.sac.demo_bc}")
         if self.hindsight_goals < 0:
             raise ValueError(f"hindsight_goals must not be negative, got {self.hindsight_goals}")
         if self.hindsight_goals and method.agent != SACAgent.build:
@@ -120,6 +123,7 @@ class TrainConfig:
             "n_step": self.sac.n_step > 1,
             "compile": self.sac.compile,
             "backup_entropy": not self.sac.backup_entropy,
+            "demo_bc": self.sac.demo_bc != 0,
         }
         for setting in (name for name, used in sac_settings.items() if used):
             if method.agent != SACAgent.build:

@@ -95,7 +95,14 @@ class ReferenceSAC:
             p.requires_grad = False
         action, log_prob = self.sample(b.observations)
         q1_pi, q2_pi = reference_q(self.critic, b.observations, action)
-        actor_loss = (alpha * log_prob - torch.min(q1_pi, q2_pi)).mean()
+        min_pi = torch.min(q1_pi, q2_pi)
+        actor_loss = (alpha * log_prob - min_pi).mean()
+        if c.demo_bc > 0 and b.demo is not None:
+            better = b.demo * (torch.min(q1, q2).detach() > min_pi.detach()).float()
+            weight = c.demo_bc * min_pi.abs().mean().detach()
+            actor_loss = (
+                actor_loss + weight * (better * (action - b.actions).square().sum(-1)).mean()
+            )
         self.actor_opt.zero_grad()
         actor_loss.backward()
         self.actor_opt.step()
@@ -167,7 +174,11 @@ def run_both(config: SACConfig, reference_config: SACConfig | None = None, batch
         batch = replay.sample(batch_size, fast_gen)
         ref_batch = reference_sample(replay, batch_size, ref_gen)
         for got, want in zip(batch, ref_batch, strict=True):
-            torch.testing.assert_close(got, want, rtol=0, atol=0)
+            if got is not None:
+                torch.testing.assert_close(got, want, rtol=0, atol=0)
+        if max(config.demo_bc, reference.config.demo_bc) > 0:
+            demo = (torch.arange(batch_size) >= batch_size - replay.demo_rows(batch_size)).float()
+            batch, ref_batch = batch._replace(demo=demo), ref_batch._replace(demo=demo.clone())
         torch.manual_seed(100 + step)
         fast_losses.append(tuple(fast.update(batch)))
         torch.manual_seed(100 + step)
@@ -204,8 +215,10 @@ CONFIGS = {
     "scaled-rewards": SACConfig(reward_scale=0.01, tau=0.05),
     "fixed-temperature": SACConfig(autotune_entropy=False, alpha=0.05),
     "no-entropy-backup": SACConfig(backup_entropy=False),
+    "demo-bc": SACConfig(demo_bc=0.4),
     "compiled": SACConfig(compile=True),
     "compiled-no-entropy-backup": SACConfig(compile=True, backup_entropy=False),
+    "compiled-demo-bc": SACConfig(compile=True, demo_bc=0.4),
     "compiled-no-layer-norm-fixed-temperature": SACConfig(
         compile=True, critic_layer_norm=False, autotune_entropy=False
     ),
@@ -234,8 +247,9 @@ def test_fast_update_matches_plain_reference(config: SACConfig):
         SACConfig(tau=0.02),
         SACConfig(learning_rate=3.3e-4),
         SACConfig(backup_entropy=False),
+        SACConfig(demo_bc=0.4),
     ],
-    ids=["gamma", "tau", "learning-rate", "entropy-backup"],
+    ids=["gamma", "tau", "learning-rate", "entropy-backup", "demo-bc"],
 )
 def test_comparison_catches_a_different_update(changed: SACConfig):
     """The check is sharp enough to fail: a reference off in one setting is told apart."""

@@ -191,6 +191,16 @@ def test_a_run_without_entropy_backup_trains_and_records_its_setting(tmp_path: P
     assert config["sac"]["backup_entropy"] is False
 
 
+def test_a_run_with_demo_cloning_trains_and_records_its_setting(tmp_path: Path):
+    args = ["train", "--inline", "--steps", "600", "--eval-every", "300", "--eval-episodes", "10"]
+    result = run_cli([*args, "--demo-bc", "0.4", "--run-dir", str(tmp_path / "r")], tmp_path)
+    assert result.returncode == 0, result.stderr
+    config = json.loads((tmp_path / "r" / "config.json").read_text())["config"]
+    assert config["sac"]["demo_bc"] == 0.4
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert summary["demos_used"] > 0 and summary["status"] == "completed"
+
+
 def test_a_compiled_run_trains_and_records_its_setting(tmp_path: Path):
     args = ["train", "--inline", "--steps", "400", "--eval-every", "200", "--eval-episodes", "10"]
     result = run_cli([*args, "--compile", "--run-dir", str(tmp_path / "r")], tmp_path)
@@ -215,6 +225,8 @@ def test_a_compiled_run_trains_and_records_its_setting(tmp_path: Path):
         (["--method", "bc", "--compile"], "compile is a setting of the SAC learner"),
         (["--method", "bc", "--no-backup-entropy"], "backup_entropy is a setting of the SAC"),
         (["--learner", "sac-value", "--no-backup-entropy"], "backup_entropy is a setting of"),
+        (["--demo-bc", "-1"], "demo_bc must be a finite weight >= 0"),
+        (["--method", "bc", "--demo-bc", "0.4"], "demo_bc is a setting of the SAC learner"),
         (["--r-query", "1.5"], "r_query must lie in [0, 1], got 1.5"),
         (["--actors", "4"], "--actors is an option of the distributed services"),
         (["--oracle-workers", "0"], "--oracle-workers must be at least 1"),
