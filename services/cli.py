@@ -9,9 +9,12 @@ services are also started one by one, on one machine or many::
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
+
+import typer
 
 import early.cli as early_cli
 from early.cli import app
@@ -34,5 +37,65 @@ app.command("learner")(learner_command)
 app.command("actor")(actor_command)
 app.command("broker")(broker_command)
 app.command("oracle")(oracle_command)
+
+
+@app.command("status")
+def status_command(
+    run_dir: Annotated[
+        Path | None, typer.Argument(help="An embedded run's directory (its services.json).")
+    ] = None,
+    connect: Annotated[
+        list[str] | None,
+        typer.Option(help="A router or hub endpoint to look at a run from the bus alone."),
+    ] = None,
+    run: Annotated[
+        str | None, typer.Option(help="The run's name on the bus (with --connect).")
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+    watch: Annotated[bool, typer.Option(help="Keep the view on screen, refreshed.")] = False,
+    every: Annotated[float, typer.Option(help="Seconds between refreshes (--watch).")] = 2.0,
+) -> None:
+    """Show what a running system is doing: services, learner, queries (see services/status.py)."""
+    from rich.console import Console
+    from rich.live import Live
+
+    from services.status import observe_remote, observe_run, render
+
+
+    def refuse(message: str) -> None:
+        typer.echo(f"error: {message}", err=True)  # one line, unwrapped, for scripts too
+        raise typer.Exit(2)
+
+    if (run_dir is None) == (not connect):
+        refuse("give a RUN_DIR, or --connect ENDPOINT with --run NAME")
+    if connect and not run:
+        refuse("--connect needs --run NAME (the run's name on the bus)")
+    if run_dir is not None and not run_dir.is_dir():
+        refuse(f"RUN_DIR {run_dir} is not a directory")
+    if every <= 0:
+        refuse(f"--every must be positive, got {every}")
+
+    def observe() -> Any:
+        if run_dir is not None:
+            return observe_run(run_dir)
+        return observe_remote(str(run), list(connect or []))
+
+    if as_json and not watch:
+        print(observe().to_json())
+        return
+    console = Console()
+    if not console.is_terminal:
+        console = Console(width=140)  # a pipe's 80 columns would wrap the table's names
+    if not watch:
+        console.print(render(observe()))
+        return
+    with Live(render(observe()), console=console, refresh_per_second=4) as live:
+        try:
+            while True:
+                time.sleep(every)
+                live.update(render(observe()))
+        except KeyboardInterrupt:
+            pass
+
 
 __all__ = ["app"]

@@ -1,0 +1,283 @@
+"""What a running system is doing, read from the bus and the services' metrics.
+
+``early status RUN_DIR`` looks at an embedded run (its ``services.json`` names the
+hub and each service's metrics page); ``early status --connect ENDPOINT --run R``
+looks at any run on a router it can reach, from the bus alone::
+
+    status = observe_run(Path("runs/nav-1-early-0"))
+    print(status.learner.env_step if status.learner else "no learner status yet")
+    for service in status.services:
+        print(service.role, service.name, service.alive)
+
+The bus gives who is alive (liveliness tokens) and the learner's progress (its
+status messages); the metrics pages give each service's counters, CPU and memory,
+and two scrapes a listening window apart give its rates.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+import time
+import urllib.request
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from prometheus_client.parser import text_string_to_metric_families
+
+from services.bus import BusConfig, Keys, RejectCounter, open_session, subscribe
+from services.launcher import run_name_for
+from services.messages import LearnerStatus
+
+SPARK = "▁▂▃▄▅▆▇█"
+
+# Per role, the counter whose rate says how busy the service is, and its unit.
+RATE_OF = {
+    "learner": ("early_learner_updates_total", "updates/s"),
+    "actor": ("early_actor_env_steps_total", "steps/s"),
+    "demonstrator": ("early_oracle_demos_sent_total", "demos/s"),
+    "broker": ("early_broker_episodes_total", "episodes/s"),
+}
+
+
+@dataclass
+class ServiceState:
+    """One service as ``services.json`` lists it, and how it answers now."""
+
+    role: str
+    name: str
+    pid: int | None
+    host: str | None
+    alive: bool
+    restarts: int = 0
+    rate: float | None = None
+    rate_unit: str = ""
+    cpu_cores: float | None = None  # CPU seconds per second over the window
+    memory_mb: float | None = None
+
+
+@dataclass
+class Queries:
+    """The broker's view: what is asked and who can answer."""
+
+    pending: int
+    budget_remaining: int
+    demonstrators_alive: int
+
+
+@dataclass
+class RunStatus:
+    run: str
+    hub: str
+    state: str  # running, completed, interrupted, failed, or not running
+    services: list[ServiceState] = field(default_factory=list)
+    on_bus: list[str] = field(default_factory=list)  # "role/id" of each liveliness token
+    learner: dict[str, Any] | None = None  # the last LearnerStatus, as a dict
+    success: list[float] = field(default_factory=list)  # every evaluation so far
+    queries: Queries | None = None
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), indent=2)
+
+
+def scrape(url: str, timeout: float = 1.0) -> dict[str, float] | None:
+    """The unlabelled samples of a /metrics page (labelled ones summed), or None if it
+    does not answer."""
+    try:
+        with urllib.request.urlopen(url, timeout=timeout) as page:
+            text = page.read().decode()
+    except OSError:
+        return None
+    values: dict[str, float] = {}
+    for family in text_string_to_metric_families(text):
+        for sample in family.samples:
+            values[sample.name] = values.get(sample.name, 0.0) + sample.value
+    return values
+
+
+def sparkline(values: list[float], width: int = 40) -> str:
+    """Success rates in [0, 1] as block characters, the last ``width`` of them."""
+    tail = values[-width:]
+    return "".join(SPARK[min(int(v * len(SPARK)), len(SPARK) - 1)] for v in tail)
+
+
+def read_success(run_dir: Path) -> list[float]:
+    path = run_dir / "metrics.csv"
+    if not path.is_file():
+        return []
+    lines = path.read_text().splitlines()
+    if not lines:
+        return []
+    column = lines[0].split(",").index("success_rate")
+    return [float(line.split(",")[column]) for line in lines[1:] if line.strip()]
+
+
+def listen_to_bus(
+    run: str, connect: list[str], seconds: float
+) -> tuple[list[str], LearnerStatus | None]:
+    """The liveliness tokens of ``run`` and its learner's last status within ``seconds``."""
+    keys = Keys(run)
+    session = open_session(BusConfig(mode="client", connect=connect))
+    last: list[LearnerStatus] = []
+    got = threading.Event()
+
+    def on_status(status: LearnerStatus) -> None:
+        last[:] = [status]
+        got.set()
+
+    try:
+        rejected = RejectCounter("status")
+        subscriber = subscribe(session, keys.status, LearnerStatus, on_status, rejected)
+        tokens = sorted(
+            "/".join(parsed)
+            for reply in session.liveliness().get(keys.alive_any(), timeout=seconds)
+            if reply.ok is not None and (parsed := keys.parse_alive(str(reply.ok.key_expr)))
+        )
+        got.wait(seconds)
+        subscriber.undeclare()
+    finally:
+        session.close()
+    return tokens, (last[0] if last else None)
+
+
+def pid_alive(pid: int | None) -> bool:
+    if pid is None:
+        return False
+    try:
+        os.kill(pid, 0)
+    except (ProcessLookupError, PermissionError):
+        return False
+    return True
+
+
+def observe_run(run_dir: Path, window: float = 1.0) -> RunStatus:
+    """The status of the embedded run in ``run_dir`` (see the module docstring)."""
+    listing_path = run_dir / "services.json"
+    summary_path = run_dir / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+    if not listing_path.is_file():
+        state = summary.get("status", "not running")
+        return RunStatus(run=run_dir.name, hub="", state=state, success=read_success(run_dir))
+    listing = json.loads(listing_path.read_text())
+    entries = listing.get("services", [])
+    run = run_name_for(run_dir)
+    first = {e["name"]: scrape(e["metrics_url"]) for e in entries if e.get("metrics_url")}
+    started = time.monotonic()
+    live = summary.get("status") is None
+    tokens, learner = (
+        listen_to_bus(run, [listing["hub"]], window) if live and listing.get("hub") else ([], None)
+    )
+    time.sleep(max(0.0, window - (time.monotonic() - started)))
+    elapsed = time.monotonic() - started
+    states, queries = [], None
+    for entry in entries:
+        role = entry["role"]
+        before, after = first.get(entry["name"]), scrape(entry.get("metrics_url", ""))
+        state = ServiceState(
+            role=role,
+            name=entry["name"],
+            pid=entry.get("pid"),
+            host=entry.get("host"),
+            alive=after is not None or (not entry.get("ray") and pid_alive(entry.get("pid"))),
+            restarts=int(entry.get("restarts", 0)),
+        )
+        if before is not None and after is not None:
+            counter, unit = RATE_OF.get(role, ("", ""))
+            if counter in after:
+                state.rate = (after[counter] - before.get(counter, 0.0)) / elapsed
+                state.rate_unit = unit
+            if "process_cpu_seconds_total" in after:
+                used = after["process_cpu_seconds_total"] - before["process_cpu_seconds_total"]
+                state.cpu_cores = used / elapsed
+            if "process_resident_memory_bytes" in after:
+                state.memory_mb = after["process_resident_memory_bytes"] / 2**20
+        if role == "broker" and after is not None:
+            queries = Queries(
+                pending=int(after.get("early_queries_pending", 0)),
+                budget_remaining=int(after.get("early_demo_budget_remaining", 0)),
+                demonstrators_alive=int(after.get("early_demonstrators_alive", 0)),
+            )
+        states.append(state)
+    return RunStatus(
+        run=run,
+        hub=listing.get("hub", ""),
+        state=summary.get("status", "running" if any(s.alive for s in states) else "not running"),
+        services=states,
+        on_bus=tokens,
+        learner=None if learner is None else _status_dict(learner),
+        success=read_success(run_dir),
+        queries=queries,
+    )
+
+
+def observe_remote(run: str, connect: list[str], window: float = 1.0) -> RunStatus:
+    """The status of ``run`` from the bus alone (a router or hub at ``connect``)."""
+    tokens, learner = listen_to_bus(run, connect, window)
+    return RunStatus(
+        run=run,
+        hub=",".join(connect),
+        state="running" if tokens else "not running",
+        on_bus=tokens,
+        learner=None if learner is None else _status_dict(learner),
+    )
+
+
+def _status_dict(status: LearnerStatus) -> dict[str, Any]:
+    fields = ("env_step", "total_steps", "updates", "success_rate", "demos_used")
+    view = {name: getattr(status, name) for name in fields}
+    view |= {
+        "demo_budget": status.demo_budget,
+        "steps_per_second": round(status.steps_per_second, 1),
+        "done": status.done,
+    }
+    return view
+
+
+def render(status: RunStatus) -> Any:
+    """A rich renderable of ``status``: the learner's line, a success sparkline, the
+    broker's queries and a table of the services."""
+    from rich.console import Group
+    from rich.table import Table
+    from rich.text import Text
+
+    lines: list[Any] = [Text(f"run {status.run}: {status.state}   hub {status.hub or '-'}")]
+    if status.learner:
+        ls = status.learner
+        success = "-" if ls["success_rate"] < 0 else f"{ls['success_rate']:.3f}"
+        lines.append(
+            Text(
+                f"learner: step {ls['env_step']:,} of {ls['total_steps']:,}, "
+                f"{ls['updates']:,} updates, {ls['steps_per_second']} steps/s, "
+                f"success {success}, demos {ls['demos_used']} of {ls['demo_budget']}"
+            )
+        )
+    if status.success:
+        lines.append(Text(f"success  {sparkline(status.success)}  last {status.success[-1]:.3f}"))
+    if status.queries:
+        q = status.queries
+        lines.append(
+            Text(
+                f"queries: {q.pending} pending, {q.budget_remaining} of budget left, "
+                f"{q.demonstrators_alive} demonstrators alive"
+            )
+        )
+    if status.services:
+        table = Table("role", "name", "host", "pid", "alive", "restarts", "rate", "cpu", "MB")
+        for s in status.services:
+            table.add_row(
+                s.role,
+                s.name,
+                s.host or "local",
+                "-" if s.pid is None else str(s.pid),
+                "[green]yes[/]" if s.alive else "[red]no[/]",
+                str(s.restarts),
+                "-" if s.rate is None else f"{s.rate:.1f} {s.rate_unit}",
+                "-" if s.cpu_cores is None else f"{s.cpu_cores:.2f}",
+                "-" if s.memory_mb is None else f"{s.memory_mb:.0f}",
+            )
+        lines.append(table)
+    if status.on_bus:
+        lines.append(Text("on the bus: " + ", ".join(status.on_bus)))
+    return Group(*lines)

@@ -1,0 +1,90 @@
+"""`early status` against a live embedded run: real processes, the real bus and metrics."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+from support import child_env, wait_for
+
+EARLY = [sys.executable, "-m", "services"]
+
+
+def status(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [*EARLY, "status", *args], capture_output=True, text=True, timeout=120, env=env
+    )
+
+
+def learner_step(run_dir: Path, env: dict[str, str]) -> int:
+    if not (run_dir / "services.json").is_file():
+        return 0
+    result = status(str(run_dir), "--json", env=env)
+    if result.returncode != 0:
+        return 0
+    learner = json.loads(result.stdout)["learner"]
+    return 0 if learner is None else learner["env_step"]
+
+
+def test_status_names_every_service_and_the_learners_step(tmp_path: Path):
+    env = child_env(tmp_path)
+    run_dir = tmp_path / "runs" / "watched"
+    command = [*EARLY, "train", "--task", "nav-1", "--actors", "1", "--steps", "100000"]
+    command += ["--eval-every", "500", "--eval-episodes", "20", "--run-dir", str(run_dir)]
+    run = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    try:
+        step = wait_for(
+            "the learner's status on the bus",
+            lambda: learner_step(run_dir, env),
+            240,
+            every=1.0,
+            alive={"run": run},
+        )
+        assert step > 0
+        view = json.loads(status(str(run_dir), "--json", env=env).stdout)
+        assert view["state"] == "running"
+        assert sorted(s["role"] for s in view["services"]) == [
+            "actor",
+            "broker",
+            "demonstrator",
+            "learner",
+        ]
+        assert all(s["alive"] and s["pid"] for s in view["services"])
+        assert {"learner/0", "broker/0", "actor/a0"} <= set(view["on_bus"])
+        assert view["queries"]["budget_remaining"] <= 60
+        # From the bus alone, as from another machine.
+        hub = json.loads((run_dir / "services.json").read_text())["hub"]
+        remote = json.loads(status("--connect", hub, "--run", "watched", "--json", env=env).stdout)
+        assert "learner/0" in remote["on_bus"] and remote["learner"]["env_step"] > 0
+        # The human view is a table with every service.
+        text = status(str(run_dir), env=env).stdout
+        assert "learner" in text and "actor-0" in text and "oracle-0" in text
+    finally:
+        run.send_signal(signal.SIGTERM)
+        run.wait(timeout=120)
+    after = json.loads(status(str(run_dir), "--json", env=env).stdout)
+    assert after["state"] == "interrupted"
+    assert not any(s["alive"] for s in after["services"])
+
+
+def test_status_refuses_what_it_cannot_look_at(tmp_path: Path):
+    env = child_env(tmp_path)
+    neither = status(env=env)
+    assert neither.returncode == 2 and "RUN_DIR" in neither.stderr
+    missing = status(str(tmp_path / "nowhere"), env=env)
+    assert missing.returncode == 2 and "not a directory" in missing.stderr
+    nameless = status("--connect", "tcp/127.0.0.1:1", env=env)
+    assert nameless.returncode == 2 and "--run" in nameless.stderr
+
+
+def test_status_of_an_inline_run_reads_its_files(tmp_path: Path):
+    env = child_env(tmp_path)
+    run_dir = tmp_path / "inline"
+    command = [*EARLY, "train", "--inline", "--steps", "600", "--eval-every", "300"]
+    command += ["--eval-episodes", "10", "--run-dir", str(run_dir)]
+    subprocess.run(command, check=True, capture_output=True, env=env, timeout=300)
+    view = json.loads(status(str(run_dir), "--json", env=env).stdout)
+    assert view["state"] == "completed" and len(view["success"]) == 2
