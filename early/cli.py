@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -12,17 +14,64 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeRemainingColumn
 
+# typer vendors its own click: its parameter sources are not the click package's.
+from typer._click.core import Parameter, ParameterSource
+
+from early import __version__
+from early.cli_input import (
+    ConfigFileError,
+    UsageErrorsOnOneLine,
+    choice,
+    flag_of,
+    name_flags,
+    read_train_file,
+    real,
+    step_count,
+    unsolvable_task_problem,
+    whole,
+)
+from early.evaluate import PROTOCOLS as PROTOCOL_NAMES
 from early.interrupts import sigterm_as_interrupt
 from early.learner import Progress as LearnerProgress
 from early.sac import SACConfig
 
 app = typer.Typer(
+    cls=UsageErrorsOnOneLine,
     help="EARLY: episodic active reinforcement learning from demonstrations.",
     no_args_is_help=True,
-    add_completion=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
 )
 console = Console(stderr=True)
 SAC_DEFAULTS = SACConfig()
+
+
+def _show_version(value: bool) -> None:
+    if value:
+        typer.echo(f"early {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version",
+            help="Print the version and exit.",
+            callback=_show_version,
+            is_eager=True,
+        ),
+    ] = False,
+) -> None:
+    """EARLY: episodic active reinforcement learning from demonstrations."""
+
+
+def port_number(text: str) -> int:
+    """A TCP port, 0 for one the system picks."""
+    value = whole(0)(text)
+    if value > 65535:
+        raise ValueError(f"not a port: {value}")
+    return value
 
 
 # How `early train` runs without --inline. The library cannot import the services
@@ -36,27 +85,43 @@ def default_run_dir(task: str, method: str, seed: int) -> Path:
     return Path("runs") / f"{Path(task).stem}-{method}-{seed}-{stamp}"
 
 
-class TrainProgress:
-    """A rich progress bar fed by the learner's :class:`early.learner.Progress` reports."""
+def _duration(seconds: float) -> str:
+    """``1h02m``, ``3m05s`` or ``42s``: an ETA that reads at a glance."""
+    seconds = max(0, round(seconds))
+    hours, rest = divmod(seconds, 3600)
+    minutes, secs = divmod(rest, 60)
+    if hours:
+        return f"{hours}h{minutes:02d}m"
+    return f"{minutes}m{secs:02d}s" if minutes else f"{secs}s"
 
-    def __init__(self) -> None:
+
+class TrainProgress:
+    """The learner's :class:`early.learner.Progress` reports, for a person or a log.
+
+    On a terminal, rich bars: the expert level's counts the test starts planned,
+    training's the environment steps. Elsewhere (a pipe, a file, a batch job) one
+    plain line per evaluation, which a log keeps and ``grep`` reads.
+    """
+
+    def __init__(self, eval_every: int = 1, plain: bool | None = None) -> None:
+        self.plain = not console.is_terminal if plain is None else plain
+        self.eval_every = max(1, eval_every)
+        self.last_line: int | None = None  # the evaluation the last plain line reported
+        self.expert_started = False
         self.bar = Progress(
             TextColumn("[bold]{task.description}"),
             BarColumn(),
             TaskProgressColumn(),
-            TextColumn("{task.completed:>7.0f}/{task.total:.0f} steps"),
-            TextColumn("success {task.fields[success]}"),
-            TextColumn("demos {task.fields[demos]}"),
-            TextColumn("{task.fields[speed]} steps/s"),
+            TextColumn("{task.completed:>7.0f}/{task.total:.0f} {task.fields[unit]}"),
+            TextColumn("{task.fields[detail]}"),
             TimeRemainingColumn(),
             console=console,
+            disable=self.plain,
         )
         self.expert = self.bar.add_task(
-            "expert level", total=1, visible=False, success="-", demos="-", speed="-"
+            "expert level", total=1, visible=False, unit="starts planned", detail=""
         )
-        self.job = self.bar.add_task(
-            "training", total=1, visible=False, success="-", demos="-", speed="-"
-        )
+        self.job = self.bar.add_task("training", total=1, visible=False, unit="steps", detail="")
 
     def __enter__(self) -> TrainProgress:
         self.bar.__enter__()
@@ -67,129 +132,307 @@ class TrainProgress:
 
     def __call__(self, report: LearnerProgress) -> None:
         if report.phase == "expert":
+            if self.plain and not self.expert_started:
+                console.print(
+                    f"expert level: planning the demonstrator's paths from "
+                    f"{report.total_steps} test starts (cached afterwards)"
+                )
+            self.expert_started = True
             self.bar.update(
                 self.expert, visible=True, total=report.total_steps, completed=report.env_step
             )
             return
         success = "-" if report.success_rate is None else f"{report.success_rate:.3f}"
+        demos = f"{report.demos_used}/{report.demo_budget}"
+        speed = f"{report.steps_per_second:.0f}"
         self.bar.update(
             self.job,
             visible=True,
             total=report.total_steps,
             completed=report.env_step,
-            success=success,
-            demos=f"{report.demos_used}/{report.demo_budget}",
-            speed=f"{report.steps_per_second:.0f}",
+            detail=f"success {success}  demos {demos}  {speed} steps/s",
+        )
+        if self.plain:
+            self._line(report, success, demos)
+
+    def _line(self, report: LearnerProgress, success: str, demos: str) -> None:
+        """One line per evaluation: distributed runs report more often than they evaluate."""
+        evaluation = report.env_step // self.eval_every
+        if report.success_rate is None or evaluation == self.last_line:
+            return
+        self.last_line = evaluation
+        left = report.total_steps - report.env_step
+        eta = _duration(left / report.steps_per_second) if report.steps_per_second > 0 else "?"
+        console.print(
+            f"step {report.env_step}/{report.total_steps}  success {success}  demos {demos}  "
+            f"{report.steps_per_second:.0f} steps/s  ETA {eta}",
+            soft_wrap=True,
+            highlight=False,
         )
 
 
 def _fail(message: str) -> None:
-    console.print(f"[red]error:[/red] {message}", soft_wrap=True)
+    """A usage error: one line naming the option, exit code 2, before anything is written."""
+    console.print(f"[red]error:[/red] {message}", soft_wrap=True, markup=True, highlight=False)
     raise typer.Exit(code=2)
 
 
-@app.command()
+CORE = "Core"
+SAC_PANEL = "SAC"
+DISTRIBUTED = "Distributed (without --inline)"
+TEACHING = "Teaching (--demonstrator human or mixed)"
+
+# The nested settings `early train --config FILE` takes as TOML tables ([sac], [gail], ...),
+# besides the options themselves.
+CONFIG_SECTIONS = ("sac", "sac_value", "oracle", "ddpg_lfd", "i_arld", "gail", "bc")
+# TrainConfig settings with no flag, which a config file may set at its top level.
+FILE_ONLY_SETTINGS = {"buffer_capacity": 1}
+CONFIG_META = "early.train_file"  # where --config leaves the file's tables for the command
+
+
+def _section_classes() -> dict[str, type]:
+    from early.train import TrainConfig
+
+    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    return {name: fields[name].default_factory().__class__ for name in CONFIG_SECTIONS}  # type: ignore[misc]
+
+
+def _read_config_file(ctx: typer.Context, param: Parameter, path: Path | None) -> Path | None:
+    """Eager: the file's options become the command's defaults, so flags given override them."""
+    if path is None:
+        return None
+    flags = {p.name for p in ctx.command.params if p.name and p.name != "config"}
+    try:
+        options, nested = read_train_file(path, flags | set(FILE_ONLY_SETTINGS), _section_classes())
+    except ConfigFileError as err:
+        raise typer.BadParameter(str(err), param_hint="--config") from None
+    extra = {name: options.pop(name) for name in FILE_ONLY_SETTINGS if name in options}
+    for name, value in extra.items():
+        try:
+            extra[name] = whole(FILE_ONLY_SETTINGS[name])(value)
+        except ValueError as err:
+            raise typer.BadParameter(f"{path}: {name}: {err}", param_hint="--config") from None
+    ctx.default_map = {**(ctx.default_map or {}), **options}
+    ctx.meta[CONFIG_META] = (nested, extra)
+    return path
+
+
+def _given(ctx: typer.Context, name: str) -> bool:
+    """Whether the user set option ``name``, on the command line or in the --config file."""
+    source = ctx.get_parameter_source(name)
+    return source in (ParameterSource.COMMANDLINE, ParameterSource.DEFAULT_MAP)
+
+
+@app.command(epilog="Step counts may be written 100000, 100_000 or 1e5.")
 def train(
+    ctx: typer.Context,
+    config_file: Annotated[
+        Path | None,
+        typer.Option(
+            "--config",
+            help="A TOML file of train options (eval_every = 500), and the settings with no "
+            "flag in tables (\\[sac], \\[gail], \\[bc], ...); flags given override it.",
+            is_eager=True,
+            callback=_read_config_file,
+            rich_help_panel=CORE,
+            show_default=False,
+        ),
+    ] = None,
     task: Annotated[
-        str, typer.Option(help="Built-in task (nav-1, nav-2, nav-3) or a task TOML file.")
+        str,
+        typer.Option(
+            help="Built-in task (nav-1, nav-2, nav-3) or a task TOML file.", rich_help_panel=CORE
+        ),
     ] = "nav-1",
     method: Annotated[
         str,
         typer.Option(
             help="Learning method: early, sac, sac-lfd, ddpg-lfd, i-arld, gail, bc,"
-            " early-bernoulli or early-current (docs/methods.md)."
+            " early-bernoulli or early-current (docs/methods.md).",
+            rich_help_panel=CORE,
         ),
     ] = "early",
-    steps: Annotated[int, typer.Option(help="Environment steps to train for.")] = 100_000,
-    seed: Annotated[int, typer.Option(help="Seed of the run (policy, env and demonstrator).")] = 0,
+    steps: Annotated[
+        int,
+        typer.Option(
+            help="Environment steps to train for.", parser=step_count(1), rich_help_panel=CORE
+        ),
+    ] = 100_000,
+    seed: Annotated[
+        int,
+        typer.Option(
+            help="Seed of the run (policy, env and demonstrator).",
+            parser=whole(0),
+            rich_help_panel=CORE,
+        ),
+    ] = 0,
     run_dir: Annotated[
         Path | None,
-        typer.Option(help="Where the run is written; default runs/<task>-<method>-<seed>-<time>/."),
+        typer.Option(
+            help="Where the run is written; default runs/<task>-<method>-<seed>-<time>/.",
+            rich_help_panel=CORE,
+            show_default=False,
+        ),
     ] = None,
     inline: Annotated[
-        bool, typer.Option("--inline", help="Run every piece in this one process.")
+        bool,
+        typer.Option("--inline", help="Run every piece in this one process.", rich_help_panel=CORE),
     ] = False,
     eval_every: Annotated[
-        int, typer.Option(help="Evaluate every this many environment steps.")
+        int,
+        typer.Option(
+            help="Evaluate every this many environment steps.",
+            parser=step_count(1),
+            rich_help_panel=CORE,
+        ),
     ] = 1000,
-    eval_episodes: Annotated[int, typer.Option(help="Test episodes per evaluation.")] = 1000,
-    demo_budget: Annotated[int, typer.Option(help="Most demos the run may ask for.")] = 60,
-    r_query: Annotated[float | None, typer.Option(help="Query ratio; default: the task's.")] = None,
-    history: Annotated[
-        int, typer.Option(help="Roll-outs the query rule's shifting history holds.")
-    ] = 20,
-    distinct_queries: Annotated[
-        bool,
-        typer.Option(help="Variant: a queried start leaves the history (never asked twice)."),
-    ] = False,
-    autotune_entropy: Annotated[
-        bool, typer.Option(help="Learn SAC's temperature.")
-    ] = SAC_DEFAULTS.autotune_entropy,
-    alpha: Annotated[
-        float, typer.Option(help="SAC temperature (the start value if learned).")
-    ] = SAC_DEFAULTS.alpha,
-    target_entropy: Annotated[
-        float | None, typer.Option(help="Entropy the tuned temperature aims for; default -2.")
-    ] = None,
-    random_steps: Annotated[int, typer.Option(help="Uniform random actions first.")] = 0,
+    eval_episodes: Annotated[
+        int,
+        typer.Option(help="Test episodes per evaluation.", parser=whole(1), rich_help_panel=CORE),
+    ] = 1000,
     eval_protocol: Annotated[
         str,
         typer.Option(
             help="What scores the run: task (the task's own starts, the policy's mean "
             "action) or reference (the paper's code's test starts, sampled actions; "
-            "nav-1/2/3). Both are logged where the task has both."
+            "nav-1/2/3). Both are logged where the task has both.",
+            parser=choice(PROTOCOL_NAMES),
+            rich_help_panel=CORE,
         ),
     ] = "task",
-    learner: Annotated[
-        str,
+    demo_budget: Annotated[
+        int,
+        typer.Option(help="Most demos the run may ask for.", parser=whole(0), rich_help_panel=CORE),
+    ] = 60,
+    r_query: Annotated[
+        float | None,
         typer.Option(
-            help="SAC-based methods' learner: sac (twin Q, tuned temperature) or sac-value "
-            "(the paper's code: a state-value network, temperature 1; inline only)."
+            help="Query ratio; default: the task's.",
+            parser=real(least=0.0),
+            rich_help_panel=CORE,
+            show_default=False,
         ),
-    ] = "sac",
-    count_demo_steps: Annotated[
-        bool,
-        typer.Option(
-            help="A queried demo's steps count as env steps, each with an update "
-            "(the paper's code; inline only)."
-        ),
-    ] = False,
-    hindsight_goals: Annotated[
+    ] = None,
+    history: Annotated[
         int,
         typer.Option(
-            help="SAC-based methods: each roll-out step is also stored with this many goals "
-            "it reached later in its episode (hindsight relabelling; 0: off)."
+            help="Roll-outs the query rule's shifting history holds.",
+            parser=whole(1),
+            rich_help_panel=CORE,
         ),
-    ] = 0,
+    ] = 20,
+    distinct_queries: Annotated[
+        bool,
+        typer.Option(
+            help="Variant: a queried start leaves the history (never asked twice).",
+            rich_help_panel=CORE,
+        ),
+    ] = False,
     threshold_rule: Annotated[
         str,
         typer.Option(
             help="The query threshold: history (among the history and this roll-out) or "
-            "reference (the paper's code: among the roll-outs before it)."
+            "reference (the paper's code: among the roll-outs before it).",
+            parser=choice(("history", "reference")),
+            rich_help_panel=CORE,
         ),
     ] = "history",
+    count_demo_steps: Annotated[
+        bool,
+        typer.Option(
+            help="A queried demo's steps count as env steps, each with an update "
+            "(the paper's code; inline only).",
+            rich_help_panel=CORE,
+        ),
+    ] = False,
+    random_steps: Annotated[
+        int,
+        typer.Option(
+            help="Uniform random actions first.", parser=step_count(0), rich_help_panel=CORE
+        ),
+    ] = 0,
+    learner: Annotated[
+        str,
+        typer.Option(
+            help="SAC-based methods' learner: sac (twin Q, tuned temperature) or sac-value "
+            "(the paper's code: a state-value network, temperature 1; inline only).",
+            parser=choice(("sac", "sac-value")),
+            rich_help_panel=SAC_PANEL,
+        ),
+    ] = "sac",
+    autotune_entropy: Annotated[
+        bool, typer.Option(help="Learn SAC's temperature.", rich_help_panel=SAC_PANEL)
+    ] = SAC_DEFAULTS.autotune_entropy,
+    alpha: Annotated[
+        float,
+        typer.Option(
+            help="SAC temperature (the start value if learned).",
+            parser=real(positive=True),
+            rich_help_panel=SAC_PANEL,
+        ),
+    ] = SAC_DEFAULTS.alpha,
+    target_entropy: Annotated[
+        float | None,
+        typer.Option(
+            help="Entropy the tuned temperature aims for; default -2.",
+            parser=real(),
+            rich_help_panel=SAC_PANEL,
+            show_default=False,
+        ),
+    ] = None,
+    reward_scale: Annotated[
+        float,
+        typer.Option(
+            help="Multiply rewards by this for learning.",
+            parser=real(positive=True),
+            rich_help_panel=SAC_PANEL,
+        ),
+    ] = SAC_DEFAULTS.reward_scale,
+    hindsight_goals: Annotated[
+        int,
+        typer.Option(
+            help="SAC-based methods: each roll-out step is also stored with this many goals "
+            "it reached later in its episode (hindsight relabelling; 0: off).",
+            parser=whole(0),
+            rich_help_panel=SAC_PANEL,
+        ),
+    ] = 0,
     critic_layer_norm: Annotated[
-        bool, typer.Option(help="Layer norm in the critics' hidden layers.")
+        bool,
+        typer.Option(help="Layer norm in the critics' hidden layers.", rich_help_panel=SAC_PANEL),
     ] = SAC_DEFAULTS.critic_layer_norm,
     backup_entropy: Annotated[
         bool,
         typer.Option(
             help="Keep the entropy bonus in the critics' target (soft Q); "
-            "--no-backup-entropy: the critics value rewards alone."
+            "--no-backup-entropy: the critics value rewards alone.",
+            rich_help_panel=SAC_PANEL,
         ),
     ] = SAC_DEFAULTS.backup_entropy,
     demo_bc: Annotated[
         float,
         typer.Option(
             help="Weight of Q-filtered behaviour cloning on demo rows in the policy's loss "
-            "(0: off; 0.4 is TD3+BC's weight)."
+            "(0: off; 0.4 is TD3+BC's weight).",
+            parser=real(least=0.0),
+            rich_help_panel=SAC_PANEL,
         ),
     ] = SAC_DEFAULTS.demo_bc,
     initial_std: Annotated[
-        float | None, typer.Option(help="The untrained policy's action std.")
+        float | None,
+        typer.Option(
+            help="The untrained policy's action std.",
+            parser=real(positive=True),
+            rich_help_panel=SAC_PANEL,
+        ),
     ] = SAC_DEFAULTS.initial_std,
     n_step: Annotated[
-        int, typer.Option(help="SAC bootstraps after this many steps' rewards (1: textbook).")
+        int,
+        typer.Option(
+            help="SAC bootstraps after this many steps' rewards (1: textbook).",
+            parser=whole(1),
+            rich_help_panel=SAC_PANEL,
+        ),
     ] = SAC_DEFAULTS.n_step,
     compile_updates: Annotated[
         bool | None,
@@ -198,62 +441,106 @@ def train(
             help="torch.compile SAC's update: about 1.7x faster updates after a compile "
             "of 10-80 s at the first one. Default: on from 20 000 steps (SAC methods).",
             show_default=False,
+            rich_help_panel=SAC_PANEL,
         ),
     ] = None,
     actors: Annotated[
-        int | None, typer.Option(help="Actor processes (distributed runs; default 2).")
+        int | None,
+        typer.Option(
+            help="Actor processes (default 2).",
+            parser=whole(1),
+            rich_help_panel=DISTRIBUTED,
+            show_default=False,
+        ),
     ] = None,
     oracle_workers: Annotated[
-        int | None, typer.Option(help="RRT* demonstrator processes (distributed runs; default 1).")
+        int | None,
+        typer.Option(
+            help="RRT* demonstrator processes (default 1).",
+            parser=whole(1),
+            rich_help_panel=DISTRIBUTED,
+            show_default=False,
+        ),
     ] = None,
     ray: Annotated[
-        bool, typer.Option("--ray", help="Actors and RRT* workers as Ray actors (local Ray).")
+        bool,
+        typer.Option(
+            "--ray",
+            help="Actors and RRT* workers as Ray actors (local Ray).",
+            rich_help_panel=DISTRIBUTED,
+        ),
     ] = False,
     ray_address: Annotated[
-        str | None, typer.Option(help="An existing Ray cluster, HOST:PORT (implies --ray).")
+        str | None,
+        typer.Option(
+            help="An existing Ray cluster, HOST:PORT (implies --ray).",
+            rich_help_panel=DISTRIBUTED,
+            show_default=False,
+        ),
     ] = None,
-    reward_scale: Annotated[
-        float, typer.Option(help="Multiply rewards by this for learning.")
-    ] = SAC_DEFAULTS.reward_scale,
-    demonstrator: Annotated[
-        str,
-        typer.Option(
-            help="Who answers queries (distributed runs): rrt (the oracle), human (a teaching "
-            "station; prints its URL) or mixed (people first, the oracle as fallback)."
-        ),
-    ] = "rrt",
-    teach_port: Annotated[
-        int, typer.Option(help="The teaching station's web port (human, mixed); 0 picks one.")
-    ] = 0,
-    human_timeout: Annotated[
-        float,
-        typer.Option(
-            help="Seconds a person has per request; in mixed runs also how long a query waits "
-            "for a person before the oracle takes it."
-        ),
-    ] = 600.0,
-    teach_rate: Annotated[
-        float, typer.Option(help="Env steps per second while a person drives (human, mixed).")
-    ] = 10.0,
     window: Annotated[
         int | None,
         typer.Option(
             help="Env steps an actor may run ahead of what the learner trained on "
-            "(distributed runs; default: the learner's, 1: in lockstep, as inline)."
+            "(default: the learner's, 1: in lockstep, as inline).",
+            parser=whole(1),
+            rich_help_panel=DISTRIBUTED,
+            show_default=False,
         ),
     ] = None,
     publish_every: Annotated[
         int | None,
-        typer.Option(help="Learner updates between weights messages (distributed; default 1)."),
+        typer.Option(
+            help="Learner updates between weights messages (default 1).",
+            parser=whole(1),
+            rich_help_panel=DISTRIBUTED,
+            show_default=False,
+        ),
     ] = None,
     train_ahead: Annotated[
         int | None,
         typer.Option(
             help="Updates the learner may run for steps an actor was granted and has not "
-            "sent yet, so it trains while the actor steps (distributed; default: the "
-            "learner's)."
+            "sent yet, so it trains while the actor steps (default: the learner's).",
+            parser=whole(0),
+            rich_help_panel=DISTRIBUTED,
+            show_default=False,
         ),
     ] = None,
+    demonstrator: Annotated[
+        str,
+        typer.Option(
+            help="Who answers queries (distributed runs): rrt (the oracle), human (a teaching "
+            "station; prints its URL) or mixed (people first, the oracle as fallback).",
+            parser=choice(("rrt", "human", "mixed")),
+            rich_help_panel=TEACHING,
+        ),
+    ] = "rrt",
+    teach_port: Annotated[
+        int,
+        typer.Option(
+            help="The teaching station's web port; 0 picks one.",
+            parser=port_number,
+            rich_help_panel=TEACHING,
+        ),
+    ] = 0,
+    human_timeout: Annotated[
+        float,
+        typer.Option(
+            help="Seconds a person has per request; in mixed runs also how long a query waits "
+            "for a person before the oracle takes it.",
+            parser=real(positive=True),
+            rich_help_panel=TEACHING,
+        ),
+    ] = 600.0,
+    teach_rate: Annotated[
+        float,
+        typer.Option(
+            help="Env steps per second while a person drives.",
+            parser=real(positive=True),
+            rich_help_panel=TEACHING,
+        ),
+    ] = 10.0,
 ) -> None:
     """Train an agent and write its run directory."""
     from early.envs import TaskError, load_task
@@ -261,18 +548,42 @@ def train(
     from early.train import DISTRIBUTED_METHODS, METHODS, TrainConfig, compiles_by_default
     from early.train import train as run_training
 
+    # Every option is checked before the run directory is named or anything is started.
     try:
-        load_task(task)
+        chosen_task = load_task(task)
     except TaskError as error:
-        _fail(str(error))
+        _fail(f"--task: {error}")
     if method not in METHODS:
-        _fail(f"unknown method '{method}'; choose one of {', '.join(METHODS)}")
+        _fail(f"--method: unknown method '{method}'; choose one of {', '.join(METHODS)}")
     from early.evaluate import protocol_problem
 
-    if problem := protocol_problem(eval_protocol, load_task(task), eval_episodes):
+    if problem := protocol_problem(eval_protocol, chosen_task, eval_episodes):
         _fail(f"--eval-protocol {eval_protocol}: {problem}")
+    if steps < eval_every:
+        _fail(
+            f"--steps {steps} is shorter than one evaluation (--eval-every {eval_every}): "
+            "the run would end unscored"
+        )
+    if METHODS[method].rule is None:
+        for name in ("r_query", "history", "distinct_queries"):
+            if _given(ctx, name):
+                _fail(f"{flag_of(name)} is a setting of the episode query rule; {method} has none")
+    nested, file_settings = ctx.meta.get(CONFIG_META, ({}, {}))
     if compile_updates is None:
         compile_updates = compiles_by_default(method, steps) and learner == "sac"
+    sections = _section_classes()
+    sac_settings = {
+        "autotune_entropy": autotune_entropy,
+        "alpha": alpha,
+        "reward_scale": reward_scale,
+        "target_entropy": target_entropy,
+        "initial_std": initial_std,
+        "critic_layer_norm": critic_layer_norm,
+        "backup_entropy": backup_entropy,
+        "demo_bc": demo_bc,
+        "n_step": n_step,
+        "compile": compile_updates,
+    }
     config = TrainConfig(
         task=task,
         method=method,
@@ -290,37 +601,36 @@ def train(
         count_demo_steps=count_demo_steps,
         threshold_rule=threshold_rule,
         hindsight_goals=hindsight_goals,
-        sac=SACConfig(
-            autotune_entropy=autotune_entropy,
-            alpha=alpha,
-            reward_scale=reward_scale,
-            target_entropy=target_entropy,
-            initial_std=initial_std,
-            critic_layer_norm=critic_layer_norm,
-            backup_entropy=backup_entropy,
-            demo_bc=demo_bc,
-            n_step=n_step,
-            compile=compile_updates,
-        ),
+        **file_settings,
+        sac=SACConfig(**(nested.get("sac", {}) | sac_settings)),
+        **{name: sections[name](**settings) for name, settings in nested.items() if name != "sac"},
     )
     try:
         config.validate()
         threads_from_environment()
     except ValueError as error:
-        _fail(str(error))
-    # Every option is checked before the run directory is named or anything is started.
-    for flag, count in (("--actors", actors), ("--oracle-workers", oracle_workers)):
-        if count is not None and count < 1:
-            _fail(f"{flag} must be at least 1, got {count}")
-    service_options = {
-        "--actors": actors is not None,
-        "--oracle-workers": oracle_workers is not None,
-        "--ray": ray,
-        "--ray-address": ray_address is not None,
-    }
-    for flag in (flag for flag, given in service_options.items() if given and inline):
-        _fail(f"{flag} is an option of the distributed services (no --inline)")
+        fields = [f.name for f in dataclasses.fields(TrainConfig) if f.name not in CONFIG_SECTIONS]
+        _fail(name_flags(str(error), [*fields, *sac_settings]))
     distributed = not inline and DISTRIBUTED_RUNNER is not None
+    service_flags = {
+        "--actors": "actors",
+        "--oracle-workers": "oracle_workers",
+        "--ray": "ray",
+        "--ray-address": "ray_address",
+        "--window": "window",
+        "--publish-every": "publish_every",
+        "--train-ahead": "train_ahead",
+    }
+    for flag, name in service_flags.items():
+        if not _given(ctx, name):
+            continue
+        if inline:
+            _fail(f"{flag} is an option of the distributed services (no --inline)")
+        if method not in DISTRIBUTED_METHODS:
+            _fail(
+                f"{flag} is an option of the distributed services, which run "
+                f"{', '.join(DISTRIBUTED_METHODS)}; {method} trains inline (--inline)"
+            )
     if not inline and DISTRIBUTED_RUNNER is None:
         console.print("note: the distributed services are not installed here; running inline")
     if distributed and method not in DISTRIBUTED_METHODS:
@@ -335,29 +645,25 @@ def train(
     }
     for setting in (name for name, used in inline_settings.items() if used and distributed):
         _fail(f"{setting} runs inline only (add --inline)")
-    if demonstrator not in ("rrt", "human", "mixed"):
-        _fail(f"unknown demonstrator '{demonstrator}'; choose rrt, human or mixed")
     if demonstrator != "rrt" and not distributed:
         _fail(
             f"--demonstrator {demonstrator} needs the distributed services (no --inline), "
             f"which run {', '.join(DISTRIBUTED_METHODS)}"
         )
-    if human_timeout <= 0:
-        _fail(f"--human-timeout must be positive, got {human_timeout}")
-    if teach_rate <= 0:
-        _fail(f"--teach-rate must be positive, got {teach_rate}")
+    if demonstrator == "rrt":
+        for name in ("teach_port", "human_timeout", "teach_rate"):
+            if _given(ctx, name):
+                _fail(f"{flag_of(name)} is an option of --demonstrator human or mixed")
     learner_args: list[str] = []
-    for flag, value, least in (
-        ("--window", window, 1),
-        ("--publish-every", publish_every, 1),
-        ("--train-ahead", train_ahead, 0),
+    for flag, value in (
+        ("--window", window),
+        ("--publish-every", publish_every),
+        ("--train-ahead", train_ahead),
     ):
         if value is not None:
-            if value < least:
-                _fail(f"{flag} must be at least {least}, got {value}")
-            if not distributed:
-                _fail(f"{flag} is an option of the distributed services (no --inline)")
             learner_args += [flag, str(value)]
+    if demonstrator != "human" and (problem := unsolvable_task_problem(chosen_task)):
+        _fail(f"--task {task}: {problem}")
     run_dir = run_dir or default_run_dir(task, method, seed)
     console.print(f"run directory: [bold]{run_dir}[/bold]")
     if compile_updates:
@@ -367,7 +673,7 @@ def train(
         )
     # A SIGTERM (kill, a batch scheduler) stops the run as Ctrl-C does: services stopped,
     # an "interrupted" summary written.
-    with sigterm_as_interrupt(), TrainProgress() as progress:
+    with sigterm_as_interrupt(), TrainProgress(eval_every) as progress:
         if distributed:
             options = {
                 "ray": ray or ray_address is not None,
@@ -391,13 +697,23 @@ def train(
 
 @app.command("eval")
 def evaluate(
-    run_dir: Annotated[Path, typer.Option(help="A run directory with a policy.pt checkpoint.")],
-    episodes: Annotated[int | None, typer.Option(help="Test episodes; default: the run's.")] = None,
+    run_dir: Annotated[
+        Path | None,
+        typer.Argument(help="A run directory with a policy.pt checkpoint.", show_default=False),
+    ] = None,
+    run_dir_option: Annotated[
+        Path | None, typer.Option("--run-dir", hidden=True, help="The same as RUN_DIR.")
+    ] = None,
+    episodes: Annotated[
+        int | None,
+        typer.Option(help="Test episodes; default: the run's.", parser=whole(1)),
+    ] = None,
     eval_protocol: Annotated[
         str | None,
         typer.Option(
             help="task (the task's starts, mean action) or reference (the paper's code's "
-            "starts, sampled actions); default: the run's."
+            "starts, sampled actions); default: the run's.",
+            parser=choice(PROTOCOL_NAMES),
         ),
     ] = None,
     best: Annotated[
@@ -415,6 +731,12 @@ def evaluate(
     Writes eval.json (the success rate, and how many episodes reached the goal,
     crashed or ran out of time) and with --plot a map of the failures.
     """
+    # RUN_DIR is positional, as for `early report`; --run-dir stays for older scripts.
+    if run_dir is not None and run_dir_option is not None:
+        _fail("give the run directory once: RUN_DIR or --run-dir")
+    run_dir = run_dir or run_dir_option
+    if run_dir is None:
+        _fail("RUN_DIR is missing: early eval RUN_DIR")
     import torch
 
     from early.envs import parse_task
@@ -429,12 +751,11 @@ def evaluate(
     path = run.best_checkpoint_path if best else run.checkpoint_path
     if not path.is_file():
         _fail(f"{run_dir} holds no {name} checkpoint")
-    if episodes is not None and episodes < 1:
-        _fail(f"--episodes must be at least 1, got {episodes}")
     checkpoint = torch.load(path, weights_only=False)
     task = parse_task(checkpoint["task"], where=str(path))
     config = run.read_json("config.json")["config"] if (run.path / "config.json").is_file() else {}
-    episodes = episodes or int(config.get("eval_episodes", 1000))
+    if episodes is None:
+        episodes = int(config.get("eval_episodes", 1000))
     protocol = eval_protocol or config.get("eval_protocol", "task")
     try:
         evaluator = Evaluator(task, episodes=episodes, protocol=protocol)
@@ -526,15 +847,25 @@ def experiment(
         str, typer.Option(help="Methods, comma-separated (any of `early train --method`).")
     ] = "early,sac-lfd,ddpg-lfd,i-arld,gail,bc",
     seeds: Annotated[str, typer.Option(help="Seeds, comma-separated.")] = "0,1,2,3,4",
-    steps: Annotated[int, typer.Option(help="Environment steps per run.")] = 100_000,
-    jobs: Annotated[int, typer.Option(help="Runs at once (processes, or Ray tasks).")] = 1,
+    steps: Annotated[
+        int, typer.Option(help="Environment steps per run.", parser=step_count(1))
+    ] = 100_000,
+    jobs: Annotated[
+        int, typer.Option(help="Runs at once (processes, or Ray tasks).", parser=whole(1))
+    ] = 1,
     ray_address: Annotated[
         str | None,
         typer.Option(help="Run each run as a Ray task on this cluster (HOST:PORT, or 'local')."),
     ] = None,
-    eval_every: Annotated[int, typer.Option(help="Evaluate every this many env steps.")] = 1000,
-    eval_episodes: Annotated[int, typer.Option(help="Test episodes per evaluation.")] = 1000,
-    demo_budget: Annotated[int, typer.Option(help="Most demos a run may use.")] = 60,
+    eval_every: Annotated[
+        int, typer.Option(help="Evaluate every this many env steps.", parser=step_count(1))
+    ] = 1000,
+    eval_episodes: Annotated[
+        int, typer.Option(help="Test episodes per evaluation.", parser=whole(1))
+    ] = 1000,
+    demo_budget: Annotated[
+        int, typer.Option(help="Most demos a run may use.", parser=whole(0))
+    ] = 60,
     torch_threads: Annotated[
         int | None,
         typer.Option(help="Torch threads per run; default: the machine's split between jobs."),
@@ -545,7 +876,6 @@ def experiment(
 ) -> None:
     """Train every (task, method, seed) of a grid, resuming what is done, then report it."""
     import shlex
-    import sys
 
     from early.experiment import (
         ExperimentConfig,
@@ -615,18 +945,24 @@ def report(
 ) -> None:
     """Tables and figures (the paper's Figures 3 and 5, steps-to-converge) for any runs."""
     import shlex
-    import sys
 
     from early.report import ReportConfig, write_report
 
     paths: list[Path] = []
     for path in run_dirs:
         if not path.is_dir():
-            _fail(f"{path} is not a directory")
+            _fail(f"RUN_DIR {path} is not a directory")
         if (path / "config.json").is_file():
             paths.append(path)
-        else:  # a folder of runs, such as an experiment's runs/
-            paths.extend(sorted(p for p in path.iterdir() if (p / "config.json").is_file()))
+            continue
+        # A folder of runs, such as an experiment's runs/.
+        found = sorted(p for p in path.iterdir() if (p / "config.json").is_file())
+        if not found:
+            _fail(
+                f"RUN_DIR {path} is not a run directory (no config.json) and holds none; "
+                "give run directories or folders of them, such as an experiment's runs/"
+            )
+        paths.extend(found)
     command = "early " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     config = ReportConfig(out=out, title=title, methods=_split(methods), command=command)
     try:

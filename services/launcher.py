@@ -129,7 +129,7 @@ def plan_services(
             "services.oracle",
             *("--kind", "human", "--worker-id", "human-0"),
             *("--host", options.teach_host, "--port", str(options.teach_port)),
-            *("--steps-per-second", str(options.teach_rate)),
+            *("--teach-rate", str(options.teach_rate)),
         )
     if options.ray:
         return services

@@ -12,6 +12,9 @@ same option reads and checks the same way everywhere::
 from __future__ import annotations
 
 import json
+import re
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -22,11 +25,62 @@ from services.bus import check_chunk
 if TYPE_CHECKING:
     from early.train import TrainConfig
 
+# zenoh's endpoints: PROTOCOL/HOST:PORT (IPv6 hosts in brackets), a Unix socket by path.
+_ENDPOINT = re.compile(
+    r"^(?:(?:tcp|udp|tls|quic|ws|wss)/(?:\[[0-9A-Fa-f:.%\w]+\]|[\w.-]+):(\d{1,5})"
+    r"|unixsock-stream/.+)(?:[?#].*)?$"
+)
+
+
+def check_endpoints(endpoints: list[str]) -> list[str]:
+    """``--connect``'s values, refused unless each reads as a zenoh endpoint."""
+    for endpoint in endpoints:
+        match = _ENDPOINT.match(endpoint)
+        port = match.group(1) if match else None
+        if match is None or (port is not None and not 0 < int(port) < 65536):
+            raise typer.BadParameter(
+                f"{endpoint!r} is not an endpoint; write PROTOCOL/HOST:PORT, "
+                "e.g. tcp/127.0.0.1:7447",
+                param_hint="--connect",
+            )
+    return endpoints
+
+
+def _positive_seconds(value: float) -> float:
+    if not value > 0:
+        raise typer.BadParameter(f"must be positive, got {value:g}", param_hint="--connect-timeout")
+    return value
+
+
 RunOption = Annotated[str, typer.Option(help="Run name: every key of the run is early/<run>/...")]
 ConnectOption = Annotated[
     list[str],
-    typer.Option(help="Endpoint of the hub or zenoh router, e.g. tcp/127.0.0.1:7447 (repeat)."),
+    typer.Option(
+        help="Endpoint of the hub or zenoh router, e.g. tcp/127.0.0.1:7447 (repeat).",
+        callback=check_endpoints,
+    ),
 ]
+ConnectTimeoutOption = Annotated[
+    float,
+    typer.Option(
+        help="Seconds to keep trying to reach the hub or router before giving up.",
+        callback=_positive_seconds,
+    ),
+]
+CONNECT_TIMEOUT = 5.0  # a hub that is up answers at once; one that is not should be said fast
+
+
+@contextmanager
+def hub_errors() -> Iterator[None]:
+    """A hub or router that does not answer, as a usage error naming ``--connect``."""
+    from services.service import HubUnreachable
+
+    try:
+        yield
+    except HubUnreachable as err:
+        raise typer.BadParameter(str(err), param_hint="--connect") from None
+
+
 MetricsPortOption = Annotated[
     int, typer.Option(help="Port of the Prometheus /metrics page; 0 picks a free one.")
 ]

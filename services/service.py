@@ -60,19 +60,32 @@ class ServiceOptions:
         return BusConfig(mode=self.mode, listen=list(self.listen), connect=list(self.connect))
 
 
+class HubUnreachable(ConnectionError):
+    """No hub or zenoh router answered at the endpoints a service was given."""
+
+
 def open_session_retrying(config: BusConfig, timeout: float) -> zenoh.Session:
     """Open a session, retrying while the hub or router is not up yet.
 
     A zenoh client fails at once when nothing listens; services started side by
-    side must not depend on which process wins the race.
+    side must not depend on which process wins the race. After ``timeout``
+    seconds it raises :class:`HubUnreachable`, which names the endpoints.
     """
     deadline = time.monotonic() + timeout
+    warned = False
     while True:
         try:
             return open_session(config)
-        except zenoh.ZError:
+        except zenoh.ZError as err:
+            where = ", ".join(config.connect) or "the bus"
             if time.monotonic() > deadline:
-                raise
+                raise HubUnreachable(
+                    f"nothing answers at {where} (tried for {timeout:g} s): start the hub "
+                    "or zenoh router there first, or point --connect at it"
+                ) from err
+            if not warned:  # said at once, so a wrong address is not a silent wait
+                log.warning("nothing answers at %s yet; trying for up to %g s", where, timeout)
+                warned = True
             time.sleep(0.2)
 
 

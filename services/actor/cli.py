@@ -18,11 +18,14 @@ from typing import Annotated
 import typer
 
 from services.options import (
+    CONNECT_TIMEOUT,
     ConfigOption,
     ConnectOption,
+    ConnectTimeoutOption,
     MetricsPortOption,
     RunOption,
     check_names,
+    hub_errors,
     read_train_config,
 )
 
@@ -43,6 +46,7 @@ def actor_command(
         int | None, typer.Option(help="Seed of the env and the policy; default from run and id.")
     ] = None,
     metrics_port: MetricsPortOption = 0,
+    connect_timeout: ConnectTimeoutOption = CONNECT_TIMEOUT,
 ) -> None:
     """Roll out episodes for the run's learner, within its credit, until the run is done."""
     from services.actor.service import run_actor
@@ -52,10 +56,16 @@ def actor_command(
     check_names(run=run, actor_id=actor_id)
     train_config = read_train_config(config)
     setup_logging()
-    options = ServiceOptions(run=run, connect=list(connect), metrics_port=metrics_port)
+    options = ServiceOptions(
+        run=run,
+        connect=list(connect),
+        metrics_port=metrics_port,
+        connect_timeout=connect_timeout,
+    )
     if seed is None:
         seed = default_seed(train_config.seed, actor_id)
-    run_actor(options, train_config, actor_id, seed)
+    with hub_errors():
+        run_actor(options, train_config, actor_id, seed)
 
 
 def main() -> None:

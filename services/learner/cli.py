@@ -18,11 +18,14 @@ import typer
 
 from services.learner.flow import DEFAULT_PUBLISH_EVERY, DEFAULT_TRAIN_AHEAD, DEFAULT_WINDOW
 from services.options import (
+    CONNECT_TIMEOUT,
     ConfigOption,
     ConnectOption,
+    ConnectTimeoutOption,
     MetricsPortOption,
     RunOption,
     check_names,
+    hub_errors,
     read_train_config,
 )
 
@@ -35,6 +38,7 @@ def learner_command(
     ],
     connect: ConnectOption,
     metrics_port: MetricsPortOption = 0,
+    connect_timeout: ConnectTimeoutOption = CONNECT_TIMEOUT,
     utd: Annotated[float, typer.Option(help="SAC updates per env step received.")] = 1.0,
     publish_every: Annotated[
         int, typer.Option(help="Updates between two weights messages.")
@@ -72,17 +76,23 @@ def learner_command(
     except ValueError as err:
         raise typer.BadParameter(str(err)) from None
     setup_logging()
-    options = ServiceOptions(run=run, connect=list(connect), metrics_port=metrics_port)
-    run_learner(
-        options,
-        train_config,
-        run_dir,
-        utd=utd,
-        publish_every=publish_every,
-        window=window,
-        task_load_wait=task_load_wait,
-        train_ahead=train_ahead,
+    options = ServiceOptions(
+        run=run,
+        connect=list(connect),
+        metrics_port=metrics_port,
+        connect_timeout=connect_timeout,
     )
+    with hub_errors():
+        run_learner(
+            options,
+            train_config,
+            run_dir,
+            utd=utd,
+            publish_every=publish_every,
+            window=window,
+            task_load_wait=task_load_wait,
+            train_ahead=train_ahead,
+        )
 
 
 def main() -> None:

@@ -22,10 +22,13 @@ from typing import Annotated
 import typer
 
 from services.options import (
+    CONNECT_TIMEOUT,
     ConnectOption,
+    ConnectTimeoutOption,
     MetricsPortOption,
     RunOption,
     check_names,
+    hub_errors,
     read_train_config,
 )
 
@@ -48,6 +51,7 @@ def oracle_command(
         typer.Option(help="This worker's id on the bus; default <kind>-<pid>."),
     ] = None,
     metrics_port: MetricsPortOption = 0,
+    connect_timeout: ConnectTimeoutOption = CONNECT_TIMEOUT,
     min_seconds: Annotated[
         float, typer.Option(help="rrt: hold each answer at least this long (a slow teacher).")
     ] = 0.0,
@@ -65,9 +69,13 @@ def oracle_command(
             "or auto (unguided for demo-then-train methods such as sac-lfd)."
         ),
     ] = "auto",
-    steps_per_second: Annotated[
-        float, typer.Option(help="human: env steps per second while driving.")
+    teach_rate: Annotated[
+        float, typer.Option(help="human: env steps per second while a person drives.")
     ] = 10.0,
+    steps_per_second: Annotated[
+        float | None,
+        typer.Option(hidden=True, help="The former name of --teach-rate (deprecated)."),
+    ] = None,
     grace: Annotated[
         float,
         typer.Option(help="human: seconds the station stays available after its page closes."),
@@ -90,8 +98,12 @@ def oracle_command(
             )
         if mode not in MODES:
             raise typer.BadParameter(f"choose {', '.join(MODES)}", param_hint="--mode")
-        if steps_per_second <= 0:
-            raise typer.BadParameter("must be positive", param_hint="--steps-per-second")
+        if steps_per_second is not None:
+            # One name per setting, as on `early train`; the old one still reads for now.
+            typer.echo("note: --steps-per-second is now --teach-rate", err=True)
+            teach_rate = steps_per_second
+        if teach_rate <= 0:
+            raise typer.BadParameter("must be positive", param_hint="--teach-rate")
         if grace < 0:
             raise typer.BadParameter("must not be negative", param_hint="--grace")
         if not 0 <= port <= 65535:
@@ -101,23 +113,30 @@ def oracle_command(
     from services.service import ServiceOptions, setup_logging
 
     setup_logging()
-    options = ServiceOptions(run=run, connect=list(connect), metrics_port=metrics_port)
+    options = ServiceOptions(
+        run=run,
+        connect=list(connect),
+        metrics_port=metrics_port,
+        connect_timeout=connect_timeout,
+    )
     if kind == "human":
         from services.teaching.server import run_station
 
         guided = None if mode == "auto" else mode == "guided"
-        run_station(
-            options,
-            train_config,
-            ident,
-            host=host,
-            port=port,
-            guided=guided,
-            rate=steps_per_second,
-            grace=grace,
-        )
+        with hub_errors():
+            run_station(
+                options,
+                train_config,
+                ident,
+                host=host,
+                port=port,
+                guided=guided,
+                rate=teach_rate,
+                grace=grace,
+            )
         return
 
     from services.oracle.rrt_worker import run_rrt_worker
 
-    run_rrt_worker(options, train_config, ident, min_seconds)
+    with hub_errors():
+        run_rrt_worker(options, train_config, ident, min_seconds)

@@ -17,11 +17,14 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from services.options import (
+    CONNECT_TIMEOUT,
     ConnectOption,
+    ConnectTimeoutOption,
     MetricsPortOption,
     OptionalConfigOption,
     RunOption,
     check_names,
+    hub_errors,
     read_train_config,
 )
 
@@ -37,6 +40,7 @@ def broker_command(
     connect: ConnectOption,
     config: OptionalConfigOption = None,
     metrics_port: MetricsPortOption = 0,
+    connect_timeout: ConnectTimeoutOption = CONNECT_TIMEOUT,
     request_timeout: Annotated[
         float, typer.Option(help="Seconds a demonstrator has before a request is resent.")
     ] = 30.0,
@@ -64,12 +68,18 @@ def broker_command(
         raise typer.BadParameter("must be positive", param_hint="--fallback-after")
     train_config = read_train_config(config)
     setup_logging()
-    options = ServiceOptions(run=run, connect=list(connect), metrics_port=metrics_port)
-    run_broker(
-        options,
-        train_config,
-        run_dir,
-        request_timeout,
-        human_timeout=human_timeout,
-        fallback_after=fallback_after,
+    options = ServiceOptions(
+        run=run,
+        connect=list(connect),
+        metrics_port=metrics_port,
+        connect_timeout=connect_timeout,
     )
+    with hub_errors():
+        run_broker(
+            options,
+            train_config,
+            run_dir,
+            request_timeout,
+            human_timeout=human_timeout,
+            fallback_after=fallback_after,
+        )
