@@ -135,7 +135,8 @@ class TrainProgress:
             if self.plain and not self.expert_started:
                 console.print(
                     f"expert level: planning the demonstrator's paths from "
-                    f"{report.total_steps} test starts (cached afterwards)"
+                    f"{report.total_steps} test starts (cached afterwards)",
+                    soft_wrap=True,
                 )
             self.expert_started = True
             self.bar.update(
@@ -568,6 +569,18 @@ def train(
         for name in ("r_query", "history", "distinct_queries"):
             if _given(ctx, name):
                 _fail(f"{flag_of(name)} is a setting of the episode query rule; {method} has none")
+    from early.agent import SACAgent
+    from early.baselines.gail import GAILAgent
+
+    # The twin-Q SAC's own settings: DDPG-LfD and BC learn otherwise, sac-value has its own.
+    sac_only = ("autotune_entropy", "alpha", "target_entropy", "reward_scale")
+    sac_only += ("critic_layer_norm", "initial_std")
+    uses_sac = METHODS[method].agent in (SACAgent.build, GAILAgent.build)
+    for name in (n for n in sac_only if _given(ctx, n)):
+        if not uses_sac:
+            _fail(f"{flag_of(name)} is a setting of SAC; {method} does not use it")
+        if learner == "sac-value":
+            _fail(f"{flag_of(name)} is a setting of the sac learner, not of sac-value")
     nested, file_settings = ctx.meta.get(CONFIG_META, ({}, {}))
     if compile_updates is None:
         compile_updates = compiles_by_default(method, steps) and learner == "sac"
@@ -673,7 +686,9 @@ def train(
         )
     # A SIGTERM (kill, a batch scheduler) stops the run as Ctrl-C does: services stopped,
     # an "interrupted" summary written.
-    with sigterm_as_interrupt(), TrainProgress(eval_every) as progress:
+    from early.provenance import command_for_children
+
+    with sigterm_as_interrupt(), command_for_children(), TrainProgress(eval_every) as progress:
         if distributed:
             options = {
                 "ray": ray or ray_address is not None,

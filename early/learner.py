@@ -43,7 +43,9 @@ from early.evaluate import (
     samples_actions,
     steps_to_converge,
 )
+from early.events import EventLog
 from early.oracle import RRTStarOracle
+from early.provenance import provenance
 from early.run_dir import RunDirectory
 from early.sac import SAC, Losses
 from early.sac_value import ValueSAC
@@ -133,6 +135,7 @@ class Learner:
                 "task": self.task.to_dict(),
                 "mode": mode,
                 "host": platform.node(),
+                "provenance": provenance(),
             },
         )
         torch.manual_seed(config.seed)
@@ -168,6 +171,7 @@ class Learner:
         self.best: tuple[int, float] | None = None  # (env step, success) of policy_best.pt
         self.recent_success: list[bool] = []
         self.next_eval = config.eval_every
+        self.events = EventLog(run.path)
         self.started = time.perf_counter()
 
     @property
@@ -208,6 +212,15 @@ class Learner:
     def end_episode(self, success: bool) -> None:
         self.episodes += 1
         self.recent_success = [*self.recent_success[-99:], success]
+
+    def record_episode(
+        self,
+        episode_return: float,
+        uncertainty: float | None = None,
+        threshold: float | None = None,
+    ) -> None:
+        """A finished roll-out's return (and the query rule's view of it) for TensorBoard."""
+        self.events.episode(self.env_steps, episode_return, uncertainty, threshold)
 
     def add_demo(
         self, query_id: str, demo: Trajectory, source: str, meta: dict[str, Any] | None = None
@@ -300,24 +313,39 @@ class Learner:
             self.checkpoint(self.run.best_checkpoint_path)
         elapsed = time.perf_counter() - self.started
         losses = self.losses
-        self.run.metrics.append(
-            {
-                **{f"{p}_success_rate": r.success_rate for p, r in results.items()},
-                "env_step": self.env_steps,
-                "success_rate": result.success_rate,
-                "mean_return": result.mean_return,
-                "mean_length": result.mean_length,
-                "demos_used": self.demos_used,
-                "episodes": self.episodes,
-                "train_success_rate": (
-                    float(np.mean(self.recent_success)) if self.recent_success else None
-                ),
-                "updates": self.agent.updates,
-                "critic_loss": None if losses is None else losses.critic,
-                "actor_loss": None if losses is None else losses.actor,
-                "alpha": None if losses is None else losses.alpha,
-                "wall_seconds": elapsed,
-            }
+        row = {
+            **{f"{p}_success_rate": r.success_rate for p, r in results.items()},
+            "env_step": self.env_steps,
+            "success_rate": result.success_rate,
+            "mean_return": result.mean_return,
+            "mean_length": result.mean_length,
+            "demos_used": self.demos_used,
+            "episodes": self.episodes,
+            "train_success_rate": (
+                float(np.mean(self.recent_success)) if self.recent_success else None
+            ),
+            "updates": self.agent.updates,
+            "critic_loss": None if losses is None else losses.critic,
+            "actor_loss": None if losses is None else losses.actor,
+            "alpha": None if losses is None else losses.alpha,
+            "wall_seconds": elapsed,
+        }
+        self.run.metrics.append(row)
+        self.events.evaluation(
+            self.env_steps,
+            {f"eval/{name}": row[name] for name in ("success_rate", "mean_return", "mean_length")}
+            | {f"eval/{p}_success_rate": r.success_rate for p, r in results.items()}
+            | {
+                "train/success_rate": row["train_success_rate"],
+                "train/episodes": self.episodes,
+                "train/updates": row["updates"],
+                "train/steps_per_second": self.env_steps / max(elapsed, 1e-9),
+                "demos/used": self.demos_used,
+                "demos/steps": self.demo_steps,
+                "loss/critic": row["critic_loss"],
+                "loss/actor": row["actor_loss"],
+                "sac/temperature": row["alpha"],
+            },
         )
         if self.progress is not None:
             self.progress(
@@ -377,6 +405,7 @@ class Learner:
             },
         }
         self.run.write_json("summary.json", summary)
+        self.events.close()
         self.run.close()
         self.store.close()
         from early.plots import plot_learning_curve

@@ -415,10 +415,13 @@ def train(
             if ended:
                 rollout = recorder.finish(terminated, truncated)
                 learner.end_episode(rollout.success)
-                if rule is not None:
+                if rule is None:
+                    learner.record_episode(float(rollout.rewards.sum()))
+                else:
                     u = learner.uncertainty(rollout)
                     may_ask = config.threshold_rule != "reference" or learner.can_update()
                     decision = rule.decide(rollout.initial_state, u, may_ask)
+                    learner.record_episode(float(rollout.rewards.sum()), u, decision.threshold)
                     if decision.feature is not None:
                         query_id = f"q{rule.used:04d}"
                         demo = take_demo(query_id, decision.feature)

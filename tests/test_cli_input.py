@@ -73,6 +73,8 @@ def refused(result: Any, flag: str) -> str:
         (["--task", "nav-9"], "--task"),
         (["--n-step", "0"], "--n-step"),
         (["--method", "bc", "--n-step", "3"], "--n-step"),
+        (["--method", "ddpg-lfd", "--alpha", "0.1"], "--alpha"),
+        (["--inline", "--learner", "sac-value", "--no-autotune-entropy"], "--autotune-entropy"),
         (["--no-such-flag"], "--no-such-flag"),
     ],
 )

@@ -158,6 +158,7 @@ class LearnerService:
         self.arrived: deque[Arrival] = deque()
         self.current: Arrival | None = None  # the batch being trained on
         self.skipped = 0  # updates owed that could not run (no batch in the buffer)
+        self.episode_returns: dict[str, float] = {}  # each actor's episode so far, for TensorBoard
         self.version = -1
         self.weights: zenoh.ZBytes | None = None  # the last version published, for re-sends
         self.wires: dict[tuple[str, ...], WeightsWire] = {}  # by the parts they carry
@@ -370,8 +371,11 @@ class LearnerService:
             ended,
             stream=batch.actor_id,  # n-step returns chain each actor's steps apart
         )
+        so_far = self.episode_returns.get(batch.actor_id, 0.0) + float(np.sum(batch.rewards))
+        self.episode_returns[batch.actor_id] = so_far
         if batch.episode_end:
             self.learner.end_episode(batch_trajectory(batch).success)
+            self.learner.record_episode(self.episode_returns.pop(batch.actor_id))
         self.metrics.env_steps.inc(len(batch.rewards))
         self.current = arrival
 
