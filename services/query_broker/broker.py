@@ -38,6 +38,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from early.envs import load_task
 from early.envs.dynamics import invalid_start_reason
+from early.events import EventLog
 from early.query import EarlyQuery
 from early.run_dir import RunDirectory
 from early.train import UPFRONT_METHODS, TrainConfig, make_query_rule, upfront_demo_starts
@@ -147,6 +148,8 @@ class Broker:
             budget, request_timeout, record_grace, human_timeout, fallback_after
         )
         self.run = RunDirectory(run_dir)
+        # The rule's view of each episode, beside the learner's curves in TensorBoard.
+        self.tensorboard = EventLog(self.run.path) if self.rule is not None else None
         self.metrics = BrokerMetrics(runtime.registry)
         self.events: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
         self.episodes = 0
@@ -220,6 +223,8 @@ class Broker:
         if self._status_out is not None:
             self._status_out.close()
         self.run.close()
+        if self.tensorboard is not None:
+            self.tensorboard.close()
 
     # ----------------------------------------------------------------- events
 
@@ -271,6 +276,10 @@ class Broker:
             return
         decision = self.rule.decide(msg.phi, msg.uncertainty)
         self._dirty = True
+        if self.tensorboard is not None:
+            step = self.learner_step if self.learner_step is not None else msg.env_steps
+            seen = {"episode/uncertainty": msg.uncertainty, "query/threshold": decision.threshold}
+            self.tensorboard.scalars(step, seen)
         if decision.threshold is not None:
             self.metrics.threshold.set(decision.threshold)
         if decision.feature is None:
