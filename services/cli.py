@@ -20,6 +20,7 @@ import early.cli as early_cli
 from early.cli import app
 from services.actor.cli import actor_command
 from services.learner.cli import learner_command
+from services.options import check_endpoints
 from services.oracle.cli import oracle_command
 from services.query_broker.cli import broker_command
 
@@ -46,7 +47,10 @@ def status_command(
     ] = None,
     connect: Annotated[
         list[str] | None,
-        typer.Option(help="A router or hub endpoint to look at a run from the bus alone."),
+        typer.Option(
+            help="A router or hub endpoint to look at a run from the bus alone.",
+            callback=lambda endpoints: check_endpoints(endpoints or []) or None,
+        ),
     ] = None,
     run: Annotated[
         str | None, typer.Option(help="The run's name on the bus (with --connect).")
@@ -60,7 +64,6 @@ def status_command(
     from rich.live import Live
 
     from services.status import observe_remote, observe_run, render
-
 
     def refuse(message: str) -> None:
         typer.echo(f"error: {message}", err=True)  # one line, unwrapped, for scripts too

@@ -108,6 +108,7 @@ def test_a_service_refuses_an_endpoint_that_is_not_one(tmp_path: Path):
     result = invoke(["broker", "--run", "r", "--run-dir", str(tmp_path / "b"), "--connect", "foo"])
     assert "'foo' is not an endpoint" in refused(result, "--connect")
     assert not (tmp_path / "b").exists()
+    refused(invoke(["status", "--connect", "tcp/host-without-port", "--run", "r"]), "--connect")
 
 
 def test_an_actor_whose_hub_does_not_answer_says_so_fast(tmp_path: Path):

@@ -19,9 +19,8 @@ import urllib.request
 from pathlib import Path
 
 import pytest
-import zenoh
 
-from services.service import ServiceOptions, ServiceRuntime
+from services.service import HubUnreachable, ServiceOptions, ServiceRuntime
 from support import child_env, wait_for
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
@@ -174,7 +173,7 @@ def test_a_service_that_cannot_reach_its_hub_frees_its_metrics_port():
         metrics_port=metrics_port,
         connect_timeout=0.5,
     )
-    with pytest.raises(zenoh.ZError), ServiceRuntime(options, role="actor", ident="a0"):
+    with pytest.raises(HubUnreachable), ServiceRuntime(options, role="actor", ident="a0"):
         pass
     with socket.socket() as probe:  # raises OSError if the HTTP server still holds it
         probe.bind(("127.0.0.1", metrics_port))
