@@ -204,9 +204,10 @@ def test_a_config_file_with_a_bad_key_is_refused(text: str, words: str, tmp_path
 
 def test_a_task_no_demonstrator_can_solve_is_refused_in_seconds(tmp_path: Path):
     task = walled_task(tmp_path)
-    started = time.monotonic()
+    # CPU time: a few seconds of planning, however busy the machine is with other work.
+    started = time.process_time()
     assert "none of" in (unsolvable_task_problem(load_task(str(task))) or "")
-    assert time.monotonic() - started < 20
+    assert time.process_time() - started < 20
     assert unsolvable_task_problem(load_task("nav-1")) is None
     run_dir = tmp_path / "r"
     result = invoke(["train", "--inline", "--task", str(task), "--run-dir", str(run_dir)])
