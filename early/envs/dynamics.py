@@ -7,13 +7,30 @@ env a batch of B, so both follow exactly the same arithmetic. State is float32
 
 from __future__ import annotations
 
-import numpy as np
+from typing import Protocol
 
-from early.envs.task import Task
+import numpy as np
 
 GOAL_REWARD = 1000.0
 COLLISION_REWARD = -1000.0
 STEP_REWARD = -1.0
+
+
+class TaskGeometry(Protocol):
+    """What the dynamics read of a task (:class:`early.envs.task.Task`, which builds its
+    start sampler on these functions and so cannot be imported here)."""
+
+    @property
+    def size(self) -> tuple[float, float]: ...
+
+    @property
+    def goal_radius(self) -> float: ...
+
+    @property
+    def max_steps(self) -> int: ...
+
+    @property
+    def wall_array(self) -> np.ndarray: ...
 
 
 def _orientation(ax, ay, bx, by, cx, cy) -> np.ndarray:
@@ -68,7 +85,11 @@ def outside_map(q: np.ndarray, size: tuple[float, float]) -> np.ndarray:
 
 
 def step(
-    task: Task, walls: np.ndarray, states: np.ndarray, actions: np.ndarray, steps: np.ndarray
+    task: TaskGeometry,
+    walls: np.ndarray,
+    states: np.ndarray,
+    actions: np.ndarray,
+    steps: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Advance B episodes by one step.
 
@@ -98,7 +119,7 @@ def step(
     return next_states, rewards.astype(np.float64), terminated, truncated
 
 
-def invalid_start_reason(task: Task, state: np.ndarray) -> str | None:
+def invalid_start_reason(task: TaskGeometry, state: np.ndarray) -> str | None:
     """Why ``state`` cannot start an episode of ``task``, or ``None`` if it can."""
     state = np.asarray(state, dtype=np.float64)
     if state.shape != (4,) or not np.all(np.isfinite(state)):
@@ -115,7 +136,7 @@ def invalid_start_reason(task: Task, state: np.ndarray) -> str | None:
     return None
 
 
-def valid_starts(task: Task, states: np.ndarray) -> np.ndarray:
+def valid_starts(task: TaskGeometry, states: np.ndarray) -> np.ndarray:
     """For each row of ``states`` ``(N, 4)``: ``invalid_start_reason(task, row) is None``.
 
     The same tests as :func:`invalid_start_reason`, for a whole batch at once:

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from early.envs.dynamics import invalid_start_reason, valid_starts
 from early.query import ratio_problem
 
 BUILTIN_TASKS = ("nav-1", "nav-2", "nav-3")
@@ -101,8 +102,6 @@ class Task:
         Draws that land exactly on a wall (possible only in maps whose walls cross
         the start region) are drawn again.
         """
-        from early.envs.dynamics import invalid_start_reason, valid_starts
-
         states = np.concatenate([self.start.sample(rng, n), self.goal.sample(rng, n)], axis=1)
         states = states.astype(np.float32)
         # All checked at once, the few bad ones redrawn in order: the same draws as
