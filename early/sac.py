@@ -28,6 +28,7 @@ from early.sac_update import (
     AdamSettings,
     AdamState,
     AdamStates,
+    Batch,
     CriticParams,
     UpdateInputs,
     UpdateSettings,
@@ -84,21 +85,6 @@ class SACConfig:
     # is drawn by eager's generator). It costs a compile of 10-80 s at the first update,
     # so it pays on long runs (docs/performance.md).
     compile: bool = False
-
-
-class Batch(NamedTuple):
-    """A batch of transitions as float32 tensors; ``terminated`` is 1.0 where the episode ended."""
-
-    observations: torch.Tensor  # (B, obs_dim)
-    actions: torch.Tensor  # (B, action_dim)
-    rewards: torch.Tensor  # (B,)
-    next_observations: torch.Tensor  # (B, obs_dim)
-    terminated: torch.Tensor  # (B,)
-    # The factor of next_observations' value in the target: gamma, gamma^m for an m-step
-    # return, 0 after a terminal step.
-    discount: torch.Tensor  # (B,)
-    # 1.0 on rows drawn from the demo buffer; only set where an update uses it (demo_bc).
-    demo: torch.Tensor | None = None  # (B,)
 
 
 class Losses(NamedTuple):

@@ -24,13 +24,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import torch
+from torch import nn
 from torch.nn import functional as F
-
-if TYPE_CHECKING:
-    from early.sac import Actor, Batch, TwinQ
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 LOG_STD_HALF_RANGE = 0.5 * (LOG_STD_MAX - LOG_STD_MIN)
@@ -40,6 +38,21 @@ _LAYER_NORM_EPS = 1e-5  # F.layer_norm's default
 
 _relu_backward = torch.ops.aten.threshold_backward
 _layer_norm_backward = torch.ops.aten.native_layer_norm_backward
+
+
+class Batch(NamedTuple):
+    """A batch of transitions as float32 tensors; ``terminated`` is 1.0 where the episode ended."""
+
+    observations: torch.Tensor  # (B, obs_dim)
+    actions: torch.Tensor  # (B, action_dim)
+    rewards: torch.Tensor  # (B,)
+    next_observations: torch.Tensor  # (B, obs_dim)
+    terminated: torch.Tensor  # (B,)
+    # The factor of next_observations' value in the target: gamma, gamma^m for an m-step
+    # return, 0 after a terminal step.
+    discount: torch.Tensor  # (B,)
+    # 1.0 on rows drawn from the demo buffer; only set where an update uses it (demo_bc).
+    demo: torch.Tensor | None = None  # (B,)
 
 
 # --- Matmuls ------------------------------------------------------------------------
@@ -88,7 +101,8 @@ class ActorParams(NamedTuple):
     b_log_std: torch.Tensor
 
     @classmethod
-    def of(cls, actor: Actor) -> ActorParams:
+    def of(cls, actor: nn.Module) -> ActorParams:
+        """The tensors of an :class:`early.sac.Actor`."""
         body, mean, log_std = actor.body, actor.mean, actor.log_std
         return cls(
             body[0].weight,
@@ -221,7 +235,8 @@ class CriticParams(NamedTuple):
     b3: torch.Tensor
 
     @classmethod
-    def of(cls, critic: TwinQ) -> CriticParams:
+    def of(cls, critic: nn.Module) -> CriticParams:
+        """The tensors of an :class:`early.sac.TwinQ`."""
         return cls(*critic.weights, *critic.biases)
 
 
