@@ -35,11 +35,11 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
 from early.learner import Progress
-from early.torch_setup import THREADS_ENV, threads_from_environment, usable_cores
+from early.torch_setup import THREADS_ENV
 from early.train import TrainConfig
 from services.bus import BusConfig, Keys, RejectCounter, free_port, open_session, subscribe
 from services.messages import LearnerStatus
-from services.service import LAUNCHER_PID_ENV
+from services.service import LAUNCHER_PID_ENV, torch_threads
 
 if TYPE_CHECKING:
     from services.ray_pool import RayPool
@@ -239,25 +239,6 @@ def stop_all(services: list[ServiceProcess], timeout: float) -> None:
             service.process.wait()
         if service.log is not None:
             service.log.close()
-
-
-def torch_threads(role: str) -> int:
-    """Torch threads for a local service of ``role``: ``$EARLY_TORCH_THREADS`` if set, else
-    half the cores for the learner and one for every other service.
-
-    The learner's update is the one piece of torch work big enough to split. An actor's
-    single-row actions never are, and its episode scoring is short; with more threads
-    it would keep OpenMP threads spinning after each of those short loops, on the
-    cores the learner trains on. On two cores, two threads for every service made the
-    embedded run 1.6-1.7x slower than two for the learner alone (docs/performance.md)::
-
-        torch_threads("learner")   # 4 on an 8-core machine, 1 on 2 cores
-        torch_threads("actor")     # 1
-    """
-    chosen = threads_from_environment()
-    if chosen is not None:
-        return chosen
-    return max(1, usable_cores() // 2) if role == "learner" else 1
 
 
 def run_embedded(

@@ -26,7 +26,7 @@ import ray
 from early.torch_setup import THREADS_ENV
 from early.train import TrainConfig
 from services.bus import free_port
-from services.service import ServiceOptions, setup_logging
+from services.service import ServiceOptions, setup_logging, torch_threads
 
 
 @ray.remote(max_restarts=-1, max_task_retries=-1, num_cpus=0.5, max_concurrency=4)
@@ -79,8 +79,6 @@ class RayPool:
 
     def __init__(self, address: str | None = None):
         if not ray.is_initialized():
-            from services.launcher import torch_threads
-
             ray.init(
                 address=address,
                 include_dashboard=False,

@@ -244,16 +244,16 @@ def test_the_learner_gets_half_the_cores_and_every_other_service_one_thread(tmp_
 
 
 def test_torch_threads_split_the_cores_for_the_learner_alone(monkeypatch: pytest.MonkeyPatch):
-    import services.launcher as launcher
+    import services.service as service
 
     roles = ("learner", "broker", "demonstrator", "actor")
     monkeypatch.delenv("EARLY_TORCH_THREADS", raising=False)
-    monkeypatch.setattr(launcher, "usable_cores", lambda: 8)
-    assert [launcher.torch_threads(role) for role in roles] == [4, 1, 1, 1]
-    monkeypatch.setattr(launcher, "usable_cores", lambda: 1)
-    assert [launcher.torch_threads(role) for role in roles] == [1, 1, 1, 1]
+    monkeypatch.setattr(service, "usable_cores", lambda: 8)
+    assert [service.torch_threads(role) for role in roles] == [4, 1, 1, 1]
+    monkeypatch.setattr(service, "usable_cores", lambda: 1)
+    assert [service.torch_threads(role) for role in roles] == [1, 1, 1, 1]
     monkeypatch.setenv("EARLY_TORCH_THREADS", "3")  # the user's choice, for every service
-    assert [launcher.torch_threads(role) for role in roles] == [3, 3, 3, 3]
+    assert [service.torch_threads(role) for role in roles] == [3, 3, 3, 3]
 
 
 def environment_of(pid: int) -> dict[str, str]:
