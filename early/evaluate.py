@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from early.demonstrator import OracleError
 from early.envs import BatchedNavEnv, Task
-from early.oracle import OracleError
 from early.trajectory import Trajectory
 
 EVAL_SEED = 20_240_613  # fixed, and never used for training

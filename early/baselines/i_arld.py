@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from early.oracle import Demonstrator, OracleError
+from early.demonstrator import Demonstrator, OracleError
 from early.sac import Actor
 
 
