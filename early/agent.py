@@ -16,11 +16,13 @@ its SAC baselines use :class:`SACAgent`; the other baselines bring their own
 from __future__ import annotations
 
 import dataclasses
-from typing import TYPE_CHECKING, Any, Protocol
+from collections.abc import Callable
+from typing import Any, Protocol
 
 import numpy as np
 import torch
 
+from early.config import TrainConfig
 from early.envs import NavEnv, Task
 from early.hindsight import HindsightRelabeller
 from early.replay import DualReplay
@@ -29,15 +31,7 @@ from early.sac_value import ValueSAC
 from early.trajectory import Trajectory
 from early.uncertainty import td_errors
 
-if TYPE_CHECKING:
-    from early.train import TrainConfig
-
 OBS_DIM, ACTION_DIM = 4, 2
-
-
-LEARNERS = ("sac", "sac-value")
-"""SAC-based methods' learner: ``sac`` (twin Q with target critics, :class:`early.sac.SAC`)
-or ``sac-value`` (the paper's code: a state-value network, :class:`early.sac_value.ValueSAC`)."""
 
 
 class Agent(Protocol):
@@ -86,6 +80,10 @@ class Agent(Protocol):
     def checkpoint(self) -> dict[str, Any]:
         """What ``policy.pt`` holds of the agent (merged with the task and env step)."""
         ...
+
+
+AgentFactory = Callable[[TrainConfig, Task], Agent]
+"""Builds a method's agent from the run's config (``SACAgent.build``, ``BCAgent.build``...)."""
 
 
 class SACAgent:

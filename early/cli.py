@@ -544,9 +544,10 @@ def train(
     ] = 10.0,
 ) -> None:
     """Train an agent and write its run directory."""
+    from early.config import TrainConfig
     from early.envs import TaskError, load_task
+    from early.methods import DISTRIBUTED_METHODS, METHODS, compiles_by_default, validate
     from early.torch_setup import threads_from_environment
-    from early.train import DISTRIBUTED_METHODS, METHODS, TrainConfig, compiles_by_default
     from early.train import train as run_training
 
     # Every option is checked before the run directory is named or anything is started.
@@ -619,7 +620,7 @@ def train(
         **{name: sections[name](**settings) for name, settings in nested.items() if name != "sac"},
     )
     try:
-        config.validate()
+        validate(config)
         threads_from_environment()
     except ValueError as error:
         fields = [f.name for f in dataclasses.fields(TrainConfig) if f.name not in CONFIG_SECTIONS]
@@ -756,8 +757,8 @@ def evaluate(
 
     from early.envs import parse_task
     from early.evaluate import Evaluator, ProtocolError, samples_actions
+    from early.methods import load_agent_policy
     from early.run_dir import RunDirectory
-    from early.train import load_agent_policy
 
     run = RunDirectory(run_dir) if run_dir.is_dir() else None
     name = "policy_best.pt" if best else "policy.pt"

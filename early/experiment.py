@@ -106,7 +106,7 @@ class ExperimentConfig:
         :class:`ExperimentError` names every problem at once, so one fix-and-retry does.
         """
         from early.envs import TaskError, load_task
-        from early.train import METHODS
+        from early.methods import METHODS
 
         problems = []
         for name, values in (

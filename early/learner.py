@@ -25,14 +25,15 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
 
-from early.agent import Agent, SACAgent
+from early.agent import Agent, AgentFactory, SACAgent
+from early.config import TrainConfig
 from early.demo_store import DemoStore
-from early.envs import Task, load_task
+from early.envs import load_task
 from early.evaluate import (
     PROTOCOLS,
     EvalResult,
@@ -52,9 +53,6 @@ from early.sac_value import ValueSAC
 from early.torch_setup import configure_torch
 from early.trajectory import Trajectory
 
-if TYPE_CHECKING:
-    from early.train import TrainConfig
-
 
 @dataclass
 class Progress:
@@ -70,7 +68,6 @@ class Progress:
 
 
 ProgressCallback = Callable[[Progress], None]
-AgentFactory = Callable[["TrainConfig", Task], Agent]
 
 
 def expert_level(

@@ -66,3 +66,26 @@ def replay(task: Task, initial_state: np.ndarray, actions: np.ndarray) -> Trajec
         terminated=terminated,
         truncated=truncated,
     )
+
+
+class EpisodeRecorder:
+    """Collects one roll-out step by step into a :class:`Trajectory`."""
+
+    def __init__(self, first_observation: np.ndarray):
+        self.observations = [first_observation]
+        self.actions: list[np.ndarray] = []
+        self.rewards: list[float] = []
+
+    def record(self, action: np.ndarray, reward: float, next_observation: np.ndarray) -> None:
+        self.actions.append(action)
+        self.rewards.append(reward)
+        self.observations.append(next_observation)
+
+    def finish(self, terminated: bool, truncated: bool) -> Trajectory:
+        return Trajectory(
+            observations=np.asarray(self.observations, dtype=np.float32),
+            actions=np.asarray(self.actions, dtype=np.float32),
+            rewards=np.asarray(self.rewards, dtype=np.float32),
+            terminated=terminated,
+            truncated=truncated,
+        )

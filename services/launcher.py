@@ -34,9 +34,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
+from early.config import TrainConfig
 from early.learner import Progress
+from early.methods import validate
 from early.torch_setup import THREADS_ENV
-from early.train import TrainConfig
 from services.bus import BusConfig, Keys, RejectCounter, free_port, open_session, subscribe
 from services.messages import LearnerStatus
 from services.service import LAUNCHER_PID_ENV, torch_threads
@@ -249,7 +250,7 @@ def run_embedded(
 ) -> dict[str, Any]:
     """Run one training job as local services; return the learner's summary."""
     options = options or EmbeddedOptions()
-    config.validate()
+    validate(config)
     if options.actors < 1:
         raise ValueError(f"an embedded run needs at least one actor, got {options.actors}")
     if options.demonstrator not in DEMONSTRATORS:

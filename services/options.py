@@ -23,7 +23,7 @@ import typer
 from services.bus import check_chunk
 
 if TYPE_CHECKING:
-    from early.train import TrainConfig
+    from early.config import TrainConfig
 
 # zenoh's endpoints: PROTOCOL/HOST:PORT (IPv6 hosts in brackets), a Unix socket by path.
 _ENDPOINT = re.compile(
@@ -96,7 +96,8 @@ def read_train_config(path: Path | None) -> TrainConfig:
 
     A file that cannot be used is a usage error naming ``--config``.
     """
-    from early.train import DISTRIBUTED_METHODS, TrainConfig
+    from early.config import TrainConfig
+    from early.methods import DISTRIBUTED_METHODS, validate
 
     if path is None:
         return TrainConfig()
@@ -105,7 +106,7 @@ def read_train_config(path: Path | None) -> TrainConfig:
         if isinstance(data, dict) and isinstance(data.get("config"), dict):
             data = data["config"]  # a run directory's config.json
         config = TrainConfig.from_dict(data)
-        config.validate()
+        validate(config)
     except (OSError, ValueError, TypeError, AttributeError) as err:
         raise typer.BadParameter(f"{path}: {err}", param_hint="--config") from None
     if config.method not in DISTRIBUTED_METHODS:

@@ -23,8 +23,8 @@ from typing import Any
 
 import ray
 
+from early.config import TrainConfig
 from early.torch_setup import THREADS_ENV
-from early.train import TrainConfig
 from services.bus import free_port
 from services.service import ServiceOptions, setup_logging, torch_threads
 

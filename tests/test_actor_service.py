@@ -26,9 +26,9 @@ import torch
 import zenoh
 from prometheus_client import CollectorRegistry
 
+from early.config import TrainConfig
 from early.envs import NavEnv, load_task
 from early.sac import SAC
-from early.train import TrainConfig
 from early.uncertainty import trajectory_uncertainty
 from services.actor.episodes import (
     DEFAULT_BATCH_STEPS,

@@ -15,14 +15,16 @@ import torch
 
 from early.baselines.ddpg_lfd import DDPGLfD, DDPGLfDConfig, PrioritisedReplay
 from early.baselines.i_arld import IARLDConfig, IARLDTeacher, StateQuery
+from early.config import TrainConfig
 from early.demo_store import DemoStore
 from early.envs import NavEnv, load_task
 from early.evaluate import Evaluator
+from early.methods import METHODS, load_policy, upfront_demo_starts
 from early.n_step import NStepAdder, n_step_transitions
 from early.oracle import RRTStarOracle
 from early.query import BernoulliQuery, CurrentQuery, EarlyQuery
 from early.sac import SAC, SACConfig
-from early.train import METHODS, TrainConfig, load_policy, train, upfront_demo_starts
+from early.train import train
 from early.trajectory import Trajectory, replay
 from support import child_env
 

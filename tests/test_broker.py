@@ -26,10 +26,11 @@ import pytest
 import zenoh
 from prometheus_client import CollectorRegistry
 
+from early.config import TrainConfig
 from early.demo_store import DemoStore
 from early.envs import load_task
+from early.methods import upfront_demo_starts
 from early.run_dir import QUERIES_FIELDS, read_csv
-from early.train import TrainConfig, upfront_demo_starts
 from services.bus import (
     BusConfig,
     Keys,

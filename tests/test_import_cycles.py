@@ -27,6 +27,10 @@ with an edge to itself (a package ``__init__`` importing a name from itself).
 from __future__ import annotations
 
 import ast
+import json
+import os
+import subprocess
+import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -163,6 +167,32 @@ def test_no_import_cycles() -> None:
     edges = import_edges(modules)
     found = cycles(modules, edges)
     assert not found, "import cycles:\n" + "\n".join(_describe(c, modules, edges) for c in found)
+
+
+# What an actor must not load: it steps the env with SAC's policy and scores episodes with
+# SAC's critics, so the planner, the other learners, the trainer and Ray are dead weight.
+NOT_FOR_ACTORS = (
+    "ompl",
+    "ray",
+    "matplotlib",
+    "early.agent",
+    "early.baselines",
+    "early.learner",
+    "early.methods",
+    "early.oracle",
+    "early.train",
+)
+
+
+def test_an_actor_loads_only_what_it_needs() -> None:
+    code = "import json, sys, services.actor.service; print(json.dumps(sorted(sys.modules)))"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT, check=True
+    )
+    loaded = json.loads(result.stdout)
+    unneeded = [m for m in loaded if any(m == p or m.startswith(f"{p}.") for p in NOT_FOR_ACTORS)]
+    assert not unneeded, f"importing services.actor.service loads {unneeded}"
 
 
 def _graph_of(tmp_path: Path, files: dict[str, str]) -> list[list[str]]:

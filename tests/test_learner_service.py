@@ -32,11 +32,11 @@ import pytest
 import zenoh
 from prometheus_client import CollectorRegistry
 
+from early.config import TrainConfig
 from early.demo_store import DemoStore
 from early.envs import load_task
 from early.oracle import RRTStarOracle
 from early.run_dir import read_csv
-from early.train import TrainConfig
 from services.bus import (
     BusConfig,
     Keys,

@@ -6,7 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from early.train import TrainConfig, train
+from early.config import TrainConfig
+from early.train import train
 
 
 @pytest.fixture(autouse=True)

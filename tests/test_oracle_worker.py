@@ -27,9 +27,9 @@ import pytest
 import zenoh
 from prometheus_client import CollectorRegistry
 
+from early.config import TrainConfig
 from early.demo_store import DemoStore
 from early.envs import Task, load_task
-from early.train import TrainConfig
 from early.trajectory import replay
 from services.bus import (
     BusConfig,

@@ -37,11 +37,11 @@ from prometheus_client import CollectorRegistry
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect as ws_connect
 
+from early.config import TrainConfig
 from early.demo_store import DemoStore
 from early.envs import load_task
 from early.envs.dynamics import outside_map, segments_touch
 from early.oracle import RRTStarOracle
-from early.train import TrainConfig
 from services.bus import (
     BusConfig,
     Keys,

@@ -294,7 +294,7 @@ def test_a_service_refuses_a_method_the_services_do_not_run(tmp_path: Path):
 
 
 def test_long_sac_runs_compile_by_default_and_others_do_not():
-    from early.train import COMPILE_FROM_STEPS, compiles_by_default
+    from early.methods import COMPILE_FROM_STEPS, compiles_by_default
 
     assert compiles_by_default("early", COMPILE_FROM_STEPS)
     assert compiles_by_default("sac", 100_000)
@@ -304,7 +304,7 @@ def test_long_sac_runs_compile_by_default_and_others_do_not():
 
 
 def test_without_a_cxx_compiler_long_runs_stay_eager(monkeypatch: pytest.MonkeyPatch):
-    from early.train import compiles_by_default
+    from early.methods import compiles_by_default
 
     monkeypatch.setenv("PATH", "/nonexistent")
     monkeypatch.delenv("CXX", raising=False)

@@ -8,5 +8,5 @@
 
 ``sac`` and ``sac-lfd`` are EARLY's own learner without, or with up-front, demos, and the
 ablations ``early-bernoulli`` and ``early-current`` are query rules in :mod:`early.query`;
-:data:`early.train.METHODS` lists them all.
+:data:`early.methods.METHODS` lists them all.
 """

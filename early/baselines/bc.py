@@ -14,30 +14,18 @@ learning curve shares the x-axis of every other method::
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
 from torch.nn import functional as F
 
 from early.agent import ACTION_DIM, OBS_DIM, Agent
+from early.config import BCConfig, TrainConfig
 from early.envs import NavEnv, Task
 from early.replay import DualReplay
 from early.sac import Actor, Losses
 from early.trajectory import Trajectory
-
-if TYPE_CHECKING:
-    from early.train import TrainConfig
-
-
-@dataclass
-class BCConfig:
-    """Behaviour-cloning settings (hidden size is SAC's, ``TrainConfig.sac.hidden``)."""
-
-    learning_rate: float = 3e-4
-    batch_size: int = 128
-    weight_decay: float = 0.0
 
 
 class BCAgent(Agent):

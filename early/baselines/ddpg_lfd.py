@@ -25,46 +25,18 @@ for learning from a few demos kept in the buffer from the start:
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
 
 from early.agent import ACTION_DIM, OBS_DIM, Agent
 from early.baselines.networks import ScaledMLP
+from early.config import DDPGLfDConfig, TrainConfig
 from early.envs import NavEnv, Task
 from early.n_step import NStepStreams, n_step_transitions
 from early.sac import Losses
 from early.trajectory import Trajectory
-
-if TYPE_CHECKING:
-    from early.train import TrainConfig
-
-
-@dataclass
-class DDPGLfDConfig:
-    """DDPGfD settings. Sizes, rates, discount and batch are SAC's, for a like-for-like test."""
-
-    hidden: int = 256
-    actor_learning_rate: float = 3e-4
-    critic_learning_rate: float = 3e-4
-    gamma: float = 0.99
-    tau: float = 0.01
-    batch_size: int = 128
-    n_step: int = 10
-    n_step_weight: float = 1.0  # lambda_1: the n-step loss next to the 1-step one
-    l2: float = 1e-5  # lambda_2: weight decay of actor and critic
-    priority_alpha: float = 0.3  # how strongly priorities skew sampling (0: uniform)
-    priority_beta: float = 1.0  # importance-weight correction (1: full)
-    priority_epsilon: float = 1e-3  # every transition keeps a chance
-    demo_bonus: float = 1.0  # epsilon_D, added to demo transitions' priorities
-    action_gradient_weight: float = 1.0  # lambda_3: |grad_a Q|^2 in the priority
-    exploration_std: float = 0.2  # Gaussian action noise of roll-outs
-    # The +-1000 rewards scaled to +-10 keep TD errors, and so priorities, on the scale of
-    # epsilon and the demo bonus.
-    reward_scale: float = 0.01
-
 
 # --------------------------------------------------------------------------- n-step returns
 

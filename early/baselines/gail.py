@@ -17,8 +17,7 @@ termination is kept (a collision or the goal still ends the episode)::
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
@@ -26,21 +25,10 @@ from torch.nn import functional as F
 
 from early.agent import ACTION_DIM, OBS_DIM, SACAgent
 from early.baselines.networks import ScaledMLP
+from early.config import GAILConfig, TrainConfig
 from early.envs import NavEnv, Task
 from early.replay import DualReplay
 from early.sac import SAC, Batch
-
-if TYPE_CHECKING:
-    from early.train import TrainConfig
-
-
-@dataclass
-class GAILConfig:
-    """Discriminator settings; the generator is SAC with ``TrainConfig.sac``."""
-
-    hidden: int = 256
-    learning_rate: float = 3e-4
-    discriminator_every: int = 1  # policy updates per discriminator update
 
 
 class GAILAgent(SACAgent):

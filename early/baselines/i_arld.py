@@ -29,18 +29,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from early.config import IARLDConfig
 from early.demonstrator import Demonstrator, OracleError
 from early.sac import Actor
-
-
-@dataclass
-class IARLDConfig:
-    """I-ARLD's query settings (SPEC section 6)."""
-
-    history: int = 5000  # states whose uncertainty the threshold is taken over
-    ratio: float = 0.1  # the fraction of the history above the threshold
-    takeover_steps: int = 10  # most teacher steps per query
-    step_budget: int = 1500  # teacher steps for the whole run
 
 
 @torch.no_grad()

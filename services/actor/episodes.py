@@ -25,8 +25,7 @@ import numpy as np
 import torch
 
 from early.sac import Actor, SACConfig, TwinQ
-from early.train import EpisodeRecorder
-from early.trajectory import Trajectory
+from early.trajectory import EpisodeRecorder, Trajectory
 from early.uncertainty import trajectory_uncertainty
 from services.messages import EpisodeSummary, TransitionBatch
 

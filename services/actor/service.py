@@ -33,10 +33,10 @@ import numpy as np
 import torch
 from prometheus_client import CollectorRegistry, Counter, Gauge
 
+from early.config import TrainConfig
 from early.envs import NavEnv, load_task
 from early.sac import build_networks
 from early.torch_setup import configure_torch
-from early.train import TrainConfig
 from early.trajectory import Trajectory
 from services.actor.episodes import (
     DEFAULT_BATCH_STEPS,

@@ -49,9 +49,10 @@ import numpy as np
 import zenoh
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
+from early.config import TrainConfig
 from early.learner import Learner
+from early.methods import UPFRONT_METHODS
 from early.run_dir import RunDirectory
-from early.train import UPFRONT_METHODS, TrainConfig
 from early.trajectory import Trajectory
 from services.actor.episodes import batch_trajectory
 from services.bus import TEACHER, check_chunk, publisher, subscribe, watch_alive

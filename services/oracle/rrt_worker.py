@@ -29,9 +29,9 @@ from collections import OrderedDict, deque
 
 from prometheus_client import CollectorRegistry, Counter, Histogram
 
+from early.config import TrainConfig
 from early.envs import load_task
 from early.oracle import OracleError, RRTStarOracle
-from early.train import TrainConfig
 from services.bus import DEMONSTRATOR, DeliveryFailed, ReliableSender, declare_alive, subscribe
 from services.messages import Demo, DemoRequest
 from services.service import ServiceOptions, ServiceRuntime

@@ -36,12 +36,13 @@ from typing import Any
 import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
+from early.config import TrainConfig
 from early.envs import load_task
 from early.envs.dynamics import invalid_start_reason
 from early.events import EventLog
+from early.methods import UPFRONT_METHODS, make_query_rule, upfront_demo_starts, validate
 from early.query import EarlyQuery
 from early.run_dir import RunDirectory
-from early.train import UPFRONT_METHODS, TrainConfig, make_query_rule, upfront_demo_starts
 from services.bus import DEMONSTRATOR, Publisher, publisher, subscribe, watch_alive
 from services.messages import (
     BrokerStatus,
@@ -136,7 +137,7 @@ class Broker:
         human_timeout: float | None = None,
         fallback_after: float | None = None,
     ):
-        config.validate()
+        validate(config)
         self.runtime = runtime
         self.config = config
         self.clock = clock

@@ -20,7 +20,7 @@ import sys
 
 import uvicorn
 
-from early.train import TrainConfig
+from early.config import TrainConfig
 from services.service import ServiceOptions, ServiceRuntime
 from services.teaching.app import create_app
 from services.teaching.station import TeachingStation

@@ -39,8 +39,9 @@ from typing import Any, Protocol
 import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
+from early.config import TrainConfig
 from early.envs import load_task
-from early.train import UPFRONT_METHODS, TrainConfig
+from early.methods import UPFRONT_METHODS
 from services.bus import (
     DEMONSTRATOR,
     TEACHER,

@@ -1,0 +1,186 @@
+"""A run's settings: :class:`TrainConfig`, with a section per part it configures.
+
+SAC's, the state-value SAC's and the oracle's settings are defined next to the code
+they set (:class:`early.sac.SACConfig`, :class:`early.sac_value.ValueSACConfig`,
+:class:`early.demonstrator.OracleConfig`); the baselines' are defined here, so that
+their agents can be built from a ``TrainConfig`` that itself needs none of their code.
+:meth:`TrainConfig.validate` checks each setting on its own;
+:func:`early.methods.validate` checks them against the method too::
+
+    config = TrainConfig(task="nav-1", method="early", steps=100_000, seed=0)
+    again = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from early.demonstrator import OracleConfig
+from early.evaluate import PROTOCOLS
+from early.query import THRESHOLD_RULES, ratio_problem
+from early.sac import SACConfig
+from early.sac_value import ValueSACConfig
+
+LEARNERS = ("sac", "sac-value")
+"""SAC-based methods' learner: ``sac`` (twin Q with target critics, :class:`early.sac.SAC`)
+or ``sac-value`` (the paper's code: a state-value network, :class:`early.sac_value.ValueSAC`)."""
+
+
+@dataclass
+class DDPGLfDConfig:
+    """DDPGfD settings. Sizes, rates, discount and batch are SAC's, for a like-for-like test."""
+
+    hidden: int = 256
+    actor_learning_rate: float = 3e-4
+    critic_learning_rate: float = 3e-4
+    gamma: float = 0.99
+    tau: float = 0.01
+    batch_size: int = 128
+    n_step: int = 10
+    n_step_weight: float = 1.0  # lambda_1: the n-step loss next to the 1-step one
+    l2: float = 1e-5  # lambda_2: weight decay of actor and critic
+    priority_alpha: float = 0.3  # how strongly priorities skew sampling (0: uniform)
+    priority_beta: float = 1.0  # importance-weight correction (1: full)
+    priority_epsilon: float = 1e-3  # every transition keeps a chance
+    demo_bonus: float = 1.0  # epsilon_D, added to demo transitions' priorities
+    action_gradient_weight: float = 1.0  # lambda_3: |grad_a Q|^2 in the priority
+    exploration_std: float = 0.2  # Gaussian action noise of roll-outs
+    # The +-1000 rewards scaled to +-10 keep TD errors, and so priorities, on the scale of
+    # epsilon and the demo bonus.
+    reward_scale: float = 0.01
+
+
+@dataclass
+class IARLDConfig:
+    """I-ARLD's query settings (SPEC section 6)."""
+
+    history: int = 5000  # states whose uncertainty the threshold is taken over
+    ratio: float = 0.1  # the fraction of the history above the threshold
+    takeover_steps: int = 10  # most teacher steps per query
+    step_budget: int = 1500  # teacher steps for the whole run
+
+
+@dataclass
+class GAILConfig:
+    """Discriminator settings; the generator is SAC with ``TrainConfig.sac``."""
+
+    hidden: int = 256
+    learning_rate: float = 3e-4
+    discriminator_every: int = 1  # policy updates per discriminator update
+
+
+@dataclass
+class BCConfig:
+    """Behaviour-cloning settings (hidden size is SAC's, ``TrainConfig.sac.hidden``)."""
+
+    learning_rate: float = 3e-4
+    batch_size: int = 128
+    weight_decay: float = 0.0
+
+
+@dataclass
+class TrainConfig:
+    """One training run. ``r_query`` of ``None`` takes the task's own ratio."""
+
+    task: str = "nav-1"
+    method: str = "early"
+    steps: int = 100_000
+    seed: int = 0
+    eval_every: int = 1000
+    eval_episodes: int = 1000
+    demo_budget: int = 60
+    history: int = 20
+    r_query: float | None = None
+    distinct_queries: bool = False  # a variant of the rule: see EarlyQuery(distinct=True)
+    buffer_capacity: int = 1_000_000
+    random_steps: int = 0  # uniform random actions before the policy takes over
+    # Which test starts and policy score the run (early.evaluate.PROTOCOLS); every
+    # protocol defined for the task is evaluated and logged, this one is the run's.
+    eval_protocol: str = "task"
+    # The SAC-based methods' learner (LEARNERS): "sac" trains `sac`,
+    # "sac-value" the paper's state-value SAC with the settings in `sac_value`.
+    learner: str = "sac"
+    # A queried demo's steps count as environment steps, each followed by an update
+    # and, on a multiple of eval_every, an evaluation (as the paper's code does).
+    count_demo_steps: bool = False
+    threshold_rule: str = "history"  # the query rule's threshold (early.query.THRESHOLD_RULES)
+    # SAC-based methods: each roll-out step also enters the agent buffer with this many
+    # goals reached later in its episode (early/hindsight.py); 0 is off.
+    hindsight_goals: int = 0
+    sac: SACConfig = field(default_factory=SACConfig)
+    sac_value: ValueSACConfig = field(default_factory=ValueSACConfig)
+    oracle: OracleConfig = field(default_factory=OracleConfig)
+    # The baselines' own settings (each used by its method only).
+    ddpg_lfd: DDPGLfDConfig = field(default_factory=DDPGLfDConfig)
+    i_arld: IARLDConfig = field(default_factory=IARLDConfig)
+    gail: GAILConfig = field(default_factory=GAILConfig)
+    bc: BCConfig = field(default_factory=BCConfig)
+
+    def validate(self) -> None:
+        """Check each setting on its own (:func:`early.methods.validate` also checks them
+        against the method); raises ``ValueError`` naming the first bad one."""
+        for name in ("steps", "eval_every", "eval_episodes", "history", "buffer_capacity"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.r_query is not None and (problem := ratio_problem(self.r_query)):
+            raise ValueError(f"r_query {problem}")
+        if self.demo_budget < 0:
+            raise ValueError(f"demo_budget must not be negative, got {self.demo_budget}")
+        if self.sac.n_step < 1:
+            raise ValueError(f"n_step must be at least 1, got {self.sac.n_step}")
+        choices = {
+            "eval_protocol": PROTOCOLS,
+            "learner": LEARNERS,
+            "threshold_rule": THRESHOLD_RULES,
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(
+                    f"unknown {name} '{getattr(self, name)}'; choose one of {', '.join(allowed)}"
+                )
+        if not (math.isfinite(self.sac.demo_bc) and self.sac.demo_bc >= 0):
+            raise ValueError(f"demo_bc must be a finite weight >= 0, got {self.sac.demo_bc}")
+        if self.hindsight_goals < 0:
+            raise ValueError(f"hindsight_goals must not be negative, got {self.hindsight_goals}")
+        if self.hindsight_goals and self.sac.n_step > 1:
+            raise ValueError("hindsight_goals takes 1-step transitions (n_step 1)")
+        for setting in self.sac_settings_used():
+            if self.learner == "sac-value":
+                raise ValueError(f"{setting} is a setting of the sac learner, not of sac-value")
+
+    def sac_settings_used(self) -> list[str]:
+        """The settings of the SAC learner alone that this config sets off their default."""
+        sac_settings = {
+            "n_step": self.sac.n_step > 1,
+            "compile": self.sac.compile,
+            "backup_entropy": not self.sac.backup_entropy,
+            "demo_bc": self.sac.demo_bc != 0,
+        }
+        return [name for name, used in sac_settings.items() if used]
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """The inverse of :meth:`to_dict` (as read back from ``config.json``)."""
+        data = dict(data)
+        sections = {
+            "sac": SACConfig,
+            "sac_value": ValueSACConfig,
+            "oracle": OracleConfig,
+            "ddpg_lfd": DDPGLfDConfig,
+            "i_arld": IARLDConfig,
+            "gail": GAILConfig,
+            "bc": BCConfig,
+        }
+        nested = {}
+        for name, section in sections.items():
+            fields = dict(data.pop(name, {}))  # older config.json files lack new sections
+            if name == "oracle" and "margins" in fields:
+                fields["margins"] = tuple(fields["margins"])
+            nested[name] = section(**fields)
+        return cls(**data, **nested)
