@@ -15,7 +15,6 @@ its SAC baselines use :class:`SACAgent`; the other baselines bring their own
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -29,7 +28,6 @@ from early.replay import DualReplay
 from early.sac import SAC, Batch, Losses
 from early.sac_value import ValueSAC
 from early.trajectory import Trajectory
-from early.uncertainty import td_errors
 
 OBS_DIM, ACTION_DIM = 4, 2
 
@@ -96,19 +94,10 @@ class SACAgent:
 
     stochastic = True
 
-    def __init__(
-        self,
-        sac: SAC | ValueSAC,
-        replay: DualReplay,
-        batch_size: int,
-        gamma: float,
-        reward_scale: float = 1.0,
-    ):
+    def __init__(self, sac: SAC | ValueSAC, replay: DualReplay, batch_size: int):
         self.sac = sac
         self.replay = replay
         self.batch_size = batch_size
-        self.gamma = gamma
-        self.reward_scale = reward_scale
 
     @classmethod
     def build(cls, config: TrainConfig, task: Task) -> SACAgent:
@@ -123,19 +112,17 @@ class SACAgent:
             replay = DualReplay(
                 OBS_DIM, ACTION_DIM, config.buffer_capacity, gamma, hindsight=hindsight
             )
-            return cls(value_sac, replay, settings.batch_size, gamma)
+            return cls(value_sac, replay, settings.batch_size)
         sac = SAC(OBS_DIM, ACTION_DIM, NavEnv(task).observation_space.high, config.sac)
         replay = DualReplay(
             OBS_DIM, ACTION_DIM, config.buffer_capacity, gamma, config.sac.n_step, hindsight
         )
-        return cls(sac, replay, config.sac.batch_size, gamma, config.sac.reward_scale)
+        return cls(sac, replay, config.sac.batch_size)
 
     def td_errors(self, trajectory: Trajectory) -> np.ndarray:
         """Each step's TD error under the current networks (EARLY's uncertainty averages
         their magnitude): through the value target for ValueSAC, the twin critics for SAC."""
-        if isinstance(self.sac, ValueSAC):
-            return self.sac.td_errors(trajectory)
-        return td_errors(trajectory, self.sac.critic, self.sac.actor, self.gamma, self.reward_scale)
+        return self.sac.td_errors(trajectory)
 
     @property
     def updates(self) -> int:
@@ -163,10 +150,7 @@ class SACAgent:
 
     def next_batch(self, generator: torch.Generator) -> Batch | None:
         """The batch of the next update, or ``None`` while there is not enough data."""
-        if isinstance(self.sac, ValueSAC):
-            if len(self.replay.agent) + len(self.replay.demo) <= self.batch_size:
-                return None
-        elif not self.replay.ready(self.batch_size):
+        if not self.sac.can_update(len(self.replay.agent), len(self.replay.demo), self.batch_size):
             return None
         batch = self.replay.sample(self.batch_size, generator)
         if isinstance(self.sac, SAC) and self.sac.config.demo_bc > 0:
@@ -190,9 +174,4 @@ class SACAgent:
 
     def checkpoint(self) -> dict[str, Any]:
         # The format `early eval` reads: the learner's state and the config that shapes it.
-        if isinstance(self.sac, ValueSAC):
-            return {
-                "sac_value": self.sac.state_dict(),
-                "sac_value_config": dataclasses.asdict(self.sac.config),
-            }
-        return {"sac": self.sac.state_dict(), "sac_config": dataclasses.asdict(self.sac.config)}
+        return self.sac.checkpoint()

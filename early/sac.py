@@ -11,11 +11,12 @@ which is the whole algorithm::
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -41,6 +42,8 @@ from early.sac_update import (
     sac_update,
     sac_update_and_draw,
 )
+from early.trajectory import Trajectory
+from early.uncertainty import td_errors
 
 
 @dataclass
@@ -352,6 +355,21 @@ class SAC:
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
         """Actions for a batch (or one) of observations, as float32 numpy."""
         return policy_actions(self.actor, obs, deterministic)
+
+    def can_update(self, agent_steps: int, demo_steps: int, batch_size: int) -> bool:
+        """Whether to update on buffers of this many agent and demo transitions: once the
+        agent's alone holds a batch (:meth:`early.replay.DualReplay.ready`)."""
+        return agent_steps >= batch_size
+
+    def td_errors(self, trajectory: Trajectory) -> np.ndarray:
+        """Each step's TD error under the current twin critics, on the scale they learn
+        (:func:`early.uncertainty.td_errors`)."""
+        config = self.config
+        return td_errors(trajectory, self.critic, self.actor, config.gamma, config.reward_scale)
+
+    def checkpoint(self) -> dict[str, Any]:
+        """What ``policy.pt`` holds of SAC: its state and the config that shapes it."""
+        return {"sac": self.state_dict(), "sac_config": dataclasses.asdict(self.config)}
 
     def state_dict(self) -> dict:
         """Everything needed to resume or to evaluate (networks, optimisers, temperature)."""

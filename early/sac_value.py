@@ -20,7 +20,9 @@ then V's target.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -198,6 +200,11 @@ class ValueSAC:
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
         return policy_actions(self.actor, obs, deterministic)
 
+    def can_update(self, agent_steps: int, demo_steps: int, batch_size: int) -> bool:
+        """Whether to update on buffers of this many agent and demo transitions: as the
+        paper's code, once both together hold more than a batch."""
+        return agent_steps + demo_steps > batch_size
+
     @torch.no_grad()
     def td_errors(self, trajectory: Trajectory) -> np.ndarray:
         """``r_t + gamma (1 - terminated_t) V_target(s_{t+1}) - min Q(s_t, a_t)`` per step."""
@@ -209,6 +216,10 @@ class ValueSAC:
         next_value = self.value_target(obs[1:]).squeeze(-1)
         errors = rewards + self.config.gamma * not_done * next_value - self.min_q(obs[:-1], actions)
         return errors.numpy()
+
+    def checkpoint(self) -> dict[str, Any]:
+        """What ``policy.pt`` holds of the learner: its state and the config that shapes it."""
+        return {"sac_value": self.state_dict(), "sac_value_config": dataclasses.asdict(self.config)}
 
     def state_dict(self) -> dict:
         return {

@@ -12,16 +12,29 @@ with an action drawn from the policy at the final state.
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import numpy as np
 import torch
 
-from early.sac import Actor, TwinQ
 from early.trajectory import Trajectory
+
+
+class Critic(Protocol):
+    """What the TD error needs of the critics (:class:`early.sac.TwinQ`)."""
+
+    def min_q(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor: ...
+
+
+class Policy(Protocol):
+    """What the TD error needs of the policy (:class:`early.sac.Actor`)."""
+
+    def draw(self, obs: torch.Tensor) -> torch.Tensor: ...
 
 
 @torch.no_grad()
 def td_errors(
-    trajectory: Trajectory, critic: TwinQ, actor: Actor, gamma: float, reward_scale: float = 1.0
+    trajectory: Trajectory, critic: Critic, actor: Policy, gamma: float, reward_scale: float = 1.0
 ) -> np.ndarray:
     """The TD error ``delta_t`` of every step of ``trajectory``, shape ``(T,)``.
 
@@ -42,7 +55,7 @@ def td_errors(
 
 
 def trajectory_uncertainty(
-    trajectory: Trajectory, critic: TwinQ, actor: Actor, gamma: float, reward_scale: float = 1.0
+    trajectory: Trajectory, critic: Critic, actor: Policy, gamma: float, reward_scale: float = 1.0
 ) -> float:
     """``u = mean_t |delta_t|`` of the roll-out (see the module docstring)."""
     return float(np.mean(np.abs(td_errors(trajectory, critic, actor, gamma, reward_scale))))

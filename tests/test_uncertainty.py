@@ -6,6 +6,9 @@ import numpy as np
 import pytest
 import torch
 
+from early.agent import SACAgent
+from early.config import TrainConfig
+from early.envs import load_task
 from early.sac import SAC, SACConfig
 from early.trajectory import Trajectory
 from early.uncertainty import td_errors, trajectory_uncertainty
@@ -67,3 +70,24 @@ def test_real_networks_give_finite_uncertainty_matching_the_formula():
         delta = torch.as_tensor(traj.rewards) + 0.99 * q_next - q
     assert np.isfinite(u)
     assert u == pytest.approx(float(delta.abs().mean()), rel=1e-5)
+
+
+@pytest.mark.parametrize("learner", ["sac", "sac-value"])
+def test_the_agent_asks_its_learner_for_td_errors_start_and_checkpoint(learner: str):
+    torch.manual_seed(0)
+    config = TrainConfig(learner=learner, sac=SACConfig(reward_scale=0.01))
+    agent = SACAgent.build(config, load_task("nav-1"))
+    traj = three_steps(True)  # no bootstrap action to draw: the same errors on every call
+    if learner == "sac":
+        sac = agent.sac
+        assert isinstance(sac, SAC)
+        expected = td_errors(traj, sac.critic, sac.actor, 0.99, 0.01)  # on the critics' scale
+        assert set(agent.checkpoint()) == {"sac", "sac_config"}
+    else:
+        expected = agent.sac.td_errors(traj)
+        assert set(agent.checkpoint()) == {"sac_value", "sac_value_config"}
+    np.testing.assert_allclose(agent.td_errors(traj), expected)
+    # SAC starts once its own roll-outs fill a batch; the paper's learner once both buffers do.
+    batch = agent.batch_size
+    assert agent.sac.can_update(batch + 1, 0, batch)
+    assert agent.sac.can_update(batch // 2, batch // 2 + 1, batch) == (learner == "sac-value")

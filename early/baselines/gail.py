@@ -42,7 +42,7 @@ class GAILAgent(SACAgent):
         obs_high: np.ndarray,
         config: GAILConfig,
     ):
-        super().__init__(sac, replay, batch_size, sac.config.gamma, sac.config.reward_scale)
+        super().__init__(sac, replay, batch_size)
         self.config = config
         scale = np.concatenate([1.0 / np.asarray(obs_high, dtype=np.float64), np.ones(ACTION_DIM)])
         self.discriminator = ScaledMLP(scale, 1, config.hidden)
