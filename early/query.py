@@ -19,7 +19,9 @@ the history's most uncertain one).
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -37,6 +39,17 @@ THRESHOLD_RULES = ("history", "reference")
 """Where :class:`EarlyQuery`'s threshold comes from (see its docstring)."""
 
 
+def query_id(kind: str, number: int) -> str:
+    """The id of a run's query, the same inline and distributed: in the demo store, in
+    ``queries.csv`` and on the bus. ``kind`` is ``"q"`` for an episode query (numbered
+    from 1, :attr:`QueryDecision.query_id`), ``"u"`` for an up-front demo and ``"t"``
+    for an I-ARLD takeover (both numbered from 0)::
+
+        query_id("q", 1)   # "q0001"
+    """
+    return f"{kind}{number:04d}"
+
+
 @dataclass
 class QueryDecision:
     """What the rule saw for one roll-out (a row of ``queries.csv`` when it queried)."""
@@ -44,6 +57,7 @@ class QueryDecision:
     feature: np.ndarray | None  # what to ask for, None when no query
     threshold: float | None  # None until the history is full
     feature_uncertainty: float | None = None  # the queried feature's uncertainty
+    query_id: str | None = None  # the query's id ("q0001" for the first), None when no query
 
 
 class EarlyQuery:
@@ -65,6 +79,13 @@ class EarlyQuery:
     the history instead of the oldest one, so one feature is never asked for twice
     while it would otherwise stay the history's maximum (in the paper's rule it is
     asked for again at every trigger until it ages out).
+
+    :meth:`state` and :meth:`restore` carry what the rule has seen across a restart
+    (the broker's snapshot); its settings are its constructor's::
+
+        saved = rule.state()                 # plain lists and numbers, JSON-ready
+        again = EarlyQuery(history=20, ratio=0.35, budget=60)
+        again.restore(saved)                 # decides as `rule` would from here on
     """
 
     def __init__(
@@ -132,15 +153,44 @@ class EarlyQuery:
         asks = may_ask and self.used < self.budget
         if asks and self.triggered(uncertainty, self.threshold):
             chosen = self.choose()
-            decision = QueryDecision(
-                self.features[chosen].copy(), self.threshold, self.uncertainties[chosen]
-            )
             self.used += 1
+            decision = QueryDecision(
+                self.features[chosen].copy(),
+                self.threshold,
+                self.uncertainties[chosen],
+                query_id("q", self.used),
+            )
             if self.distinct:
                 leaving = chosen
         del self.features[leaving]
         del self.uncertainties[leaving]
         return decision
+
+    def state(self) -> dict[str, Any]:
+        """What the rule has seen, as plain JSON-ready values: the demos it asked for
+        (``used``), its last ``threshold`` and its history, oldest first (not the coin
+        of :class:`BernoulliQuery`, which a restored rule draws afresh)."""
+        return {
+            "used": self.used,
+            "threshold": self.threshold,
+            "features": [feature.tolist() for feature in self.features],
+            "uncertainties": list(self.uncertainties),
+        }
+
+    def restore(self, state: Mapping[str, Any]) -> None:
+        """Continue from a :meth:`state` (of a rule with the same settings)."""
+        features = [np.asarray(f, dtype=np.float32) for f in state["features"]]
+        uncertainties = [float(u) for u in state["uncertainties"]]
+        if len(features) != len(uncertainties) or len(features) > self.history:
+            raise ValueError(
+                f"a history of {len(features)} features and {len(uncertainties)} "
+                f"uncertainties does not fit a rule of history {self.history}"
+            )
+        threshold = state.get("threshold")
+        self.used = int(state["used"])
+        self.threshold = None if threshold is None else float(threshold)
+        self.features = deque(features)
+        self.uncertainties = deque(uncertainties)
 
     def triggered(self, uncertainty: float, threshold: float) -> bool:
         """*When*: the roll-out is more uncertain than the history's threshold (or as

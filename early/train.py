@@ -26,6 +26,7 @@ from early.envs import NavEnv
 from early.learner import Learner, ProgressCallback
 from early.methods import METHODS, make_query_rule, upfront_demo_starts, validate
 from early.oracle import RRTStarOracle
+from early.query import query_id
 from early.run_dir import RunDirectory
 from early.trajectory import EpisodeRecorder, Trajectory
 
@@ -64,7 +65,7 @@ def train(
 
     if method.upfront:
         for i, feature in enumerate(upfront_demo_starts(config, task)):
-            record_query(f"u{i:04d}", take_demo(f"u{i:04d}", feature))
+            record_query(query_id("u", i), take_demo(query_id("u", i), feature))
 
     status = "completed"
     obs, _ = env.reset(seed=config.seed)
@@ -103,12 +104,12 @@ def train(
                 if over or learner.env_steps >= config.steps:
                     assert teacher is not None
                     segment = shown.finish(terminated, truncated)
-                    query_id = f"t{teacher.takeovers:04d}"
-                    learner.add_demo(query_id, segment, source="rrt-takeover")
+                    takeover_id = query_id("t", teacher.takeovers)
+                    learner.add_demo(takeover_id, segment, source="rrt-takeover")
                     teacher.finish(takeover, segment.length)
                     u, threshold = takeover.uncertainty, takeover.threshold
                     record_query(
-                        query_id,
+                        takeover_id,
                         segment,
                         uncertainty=u,
                         threshold=threshold,
@@ -129,10 +130,10 @@ def train(
                     decision = rule.decide(rollout.initial_state, u, may_ask)
                     learner.record_episode(float(rollout.rewards.sum()), u, decision.threshold)
                     if decision.feature is not None:
-                        query_id = f"q{rule.used:04d}"
-                        demo = take_demo(query_id, decision.feature)
+                        assert decision.query_id is not None
+                        demo = take_demo(decision.query_id, decision.feature)
                         record_query(
-                            query_id,
+                            decision.query_id,
                             demo,
                             uncertainty=decision.feature_uncertainty,
                             threshold=decision.threshold,

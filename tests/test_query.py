@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
-from early.query import EarlyQuery
+from early.query import CurrentQuery, EarlyQuery, query_id
 
 
 def feature(i: float) -> np.ndarray:
@@ -153,3 +155,48 @@ def test_a_rule_told_it_may_not_ask_records_the_roll_out_only():
 def test_an_unknown_threshold_rule_is_refused():
     with pytest.raises(ValueError, match="unknown threshold rule 'median'"):
         EarlyQuery(threshold_rule="median")
+
+
+def test_query_ids_count_the_queries_from_one():
+    rule = EarlyQuery(history=4, ratio=0.5, budget=10)
+    feed(rule, [1, 2, 3, 4])
+    decisions = [rule.decide(feature(u), u) for u in (5.0, 6.0, 0.5)]
+    assert [d.query_id for d in decisions] == ["q0001", "q0002", None]
+    assert query_id("u", 0) == "u0000" and query_id("t", 12) == "t0012"
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: EarlyQuery(history=5, ratio=0.4, budget=6),
+        lambda: EarlyQuery(history=5, ratio=0.4, budget=6, distinct=True),
+        lambda: EarlyQuery(history=5, ratio=0.4, budget=6, threshold_rule="reference"),
+        lambda: CurrentQuery(history=5, ratio=0.4, budget=6),
+    ],
+)
+@pytest.mark.parametrize("seen", [0, 3, 12])
+def test_a_restored_rule_decides_as_the_one_it_was_saved_from(make, seen: int):
+    rng = np.random.default_rng(seen)
+    before, after = rng.uniform(0, 10, size=seen), rng.uniform(0, 10, size=30)
+    rule = make()
+    feed(rule, list(before))
+    saved = json.loads(json.dumps(rule.state()))  # survives the broker's JSON snapshot
+    again = make()
+    again.restore(saved)
+    assert again.state() == rule.state()
+    for u in after:
+        mine, theirs = rule.decide(feature(u), u), again.decide(feature(u), u)
+        assert (mine.query_id, mine.threshold, mine.feature_uncertainty) == (
+            theirs.query_id,
+            theirs.threshold,
+            theirs.feature_uncertainty,
+        )
+        np.testing.assert_array_equal(mine.feature, theirs.feature)
+    assert again.state() == rule.state() and again.remaining == rule.remaining
+
+
+def test_a_state_too_long_for_the_rule_is_refused():
+    rule = EarlyQuery(history=8, ratio=0.5, budget=10)
+    feed(rule, list(range(8)))
+    with pytest.raises(ValueError, match="history of 8 features"):
+        EarlyQuery(history=4, ratio=0.5, budget=10).restore(rule.state())

@@ -41,7 +41,7 @@ from early.envs import load_task
 from early.envs.dynamics import invalid_start_reason
 from early.events import EventLog
 from early.methods import UPFRONT_METHODS, make_query_rule, upfront_demo_starts, validate
-from early.query import EarlyQuery
+from early.query import EarlyQuery, query_id
 from early.run_dir import RunDirectory
 from services.bus import DEMONSTRATOR, Publisher, publisher, subscribe, watch_alive
 from services.messages import (
@@ -192,7 +192,7 @@ class Broker:
         """Apply events in order until the runtime stops; check timeouts every ``tick``."""
         if self.config.method in UPFRONT_METHODS and not self.restored:
             for i, feature in enumerate(upfront_demo_starts(self.config, self.task)):
-                self._issue(f"u{i:04d}", feature, {"env_step": 0})
+                self._issue(query_id("u", i), feature, {"env_step": 0})
         self._save(force=True)  # the file appears once we listen: a sign of readiness
         while not self.runtime.stopping.is_set():
             try:
@@ -283,10 +283,8 @@ class Broker:
             self.tensorboard.scalars(step, seen)
         if decision.threshold is not None:
             self.metrics.threshold.set(decision.threshold)
-        if decision.feature is None:
+        if decision.feature is None or decision.query_id is None:
             return
-        # The id the inline trainer gives the same query: q0001 is the first.
-        query_id = f"q{self.rule.used:04d}"
         info = {
             # The learner's count when we have heard it; a lone actor's own count is the same.
             "env_step": self.learner_step if self.learner_step is not None else msg.env_steps,
@@ -296,7 +294,7 @@ class Broker:
             "actor_id": msg.actor_id,
             "episode_sent_at": msg.sent_at,  # the actor sends its summary as the episode ends
         }
-        self._issue(query_id, decision.feature, info)
+        self._issue(decision.query_id, decision.feature, info)
 
     def _issue(self, query_id: str, feature: np.ndarray, info: dict[str, Any]) -> None:
         info = {**info, "issued_at": time.time()}
@@ -342,16 +340,14 @@ class Broker:
         if self._status_out is None or now - self._status_at < STATUS_EVERY:
             return
         self._status_at = now
-        rule = self.rule
-        features = list(rule.features) if rule is not None else []
-        uncertainties = list(rule.uncertainties) if rule is not None else []
-        threshold = rule.threshold if rule is not None else None
+        rule: dict[str, Any] = self.rule.state() if self.rule is not None else {}
+        threshold = rule.get("threshold")
         d = self.dispatcher
         try:
             self._status_out.send(
                 BrokerStatus(
-                    history=np.asarray(features, np.float32).reshape(-1, 4),
-                    uncertainties=np.asarray(uncertainties, np.float32),
+                    history=np.asarray(rule.get("features", []), np.float32).reshape(-1, 4),
+                    uncertainties=np.asarray(rule.get("uncertainties", []), np.float32),
                     threshold=-1.0 if threshold is None else float(threshold),
                     answered=len(d.answered),
                     pending=len(d.pending),
@@ -430,14 +426,7 @@ class Broker:
     # ----------------------------------------------------------------- the snapshot
 
     def state(self) -> dict[str, Any]:
-        rule = None
-        if self.rule is not None:
-            rule = {
-                "used": self.rule.used,
-                "threshold": self.rule.threshold,
-                "features": [f.tolist() for f in self.rule.features],
-                "uncertainties": list(self.rule.uncertainties),
-            }
+        rule = self.rule.state() if self.rule is not None else None
         return {
             "run": self.runtime.keys.run,
             "task": self.config.task,
@@ -471,10 +460,7 @@ class Broker:
         rule_state = state.get("rule")
         if self.rule is not None and rule_state:
             spent = len(self.dispatcher.pending) + len(self.dispatcher.answered)
-            self.rule.used = max(int(rule_state["used"]), spent)
-            self.rule.threshold = rule_state.get("threshold")
-            self.rule.features.extend(np.asarray(f, np.float32) for f in rule_state["features"])
-            self.rule.uncertainties.extend(float(u) for u in rule_state["uncertainties"])
+            self.rule.restore({**rule_state, "used": max(int(rule_state["used"]), spent)})
         log.info(
             "restored %s: %d answered, %d pending",
             path,
