@@ -30,6 +30,7 @@ import torch
 
 from early.demonstrator import OracleError
 from early.envs import BatchedNavEnv, Task
+from early.run_dir import write_json_atomic
 from early.trajectory import Trajectory
 
 EVAL_SEED = 20_240_613  # fixed, and never used for training
@@ -239,7 +240,5 @@ def expert_success_rate(
             progress(i + 1, len(starts))
     rate = successes / len(starts)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"task": task.name, "episodes": len(starts), "success_rate": rate}))
-    tmp.replace(path)
+    write_json_atomic(path, {"task": task.name, "episodes": len(starts), "success_rate": rate})
     return rate

@@ -14,9 +14,20 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    """``data`` as indented JSON into ``path`` through a temporary file and a rename, so a
+    reader never sees half a file; the temporary name is the process's own, since several
+    processes may write one file (the expert-level cache)."""
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    tmp.replace(path)
+
 
 METRICS_FIELDS = (
     "env_step",
@@ -157,11 +168,8 @@ class RunDirectory:
         return self.path / "policy_best.pt"
 
     def write_json(self, name: str, data: dict[str, Any]) -> None:
-        """Write atomically (temp file, then rename), so a reader never sees half a file."""
-        target = self.path / name
-        tmp = target.with_suffix(target.suffix + ".tmp")
-        tmp.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n")
-        tmp.replace(target)
+        """Write atomically (:func:`write_json_atomic`), so a reader never sees half a file."""
+        write_json_atomic(self.path / name, data)
 
     def read_json(self, name: str) -> dict[str, Any]:
         return json.loads((self.path / name).read_text())

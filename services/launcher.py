@@ -37,6 +37,7 @@ from typing import IO, TYPE_CHECKING, Any
 from early.config import TrainConfig
 from early.learner import Progress
 from early.methods import validate
+from early.run_dir import write_json_atomic
 from early.torch_setup import THREADS_ENV
 from services.bus import BusConfig, Keys, RejectCounter, free_port, open_session, subscribe
 from services.messages import LearnerStatus
@@ -193,7 +194,7 @@ def write_services_json(
                 "ray": True,
             }
         )
-    _write_json(run_dir / "services.json", {"hub": endpoint, "services": entries})
+    write_json_atomic(run_dir / "services.json", {"hub": endpoint, "services": entries})
     targets = [
         {
             "targets": [entry["metrics_url"].split("//", 1)[1].split("/", 1)[0]],
@@ -205,23 +206,17 @@ def write_services_json(
         }
         for entry in entries
     ]
-    _write_json(run_dir / "prometheus_targets.json", targets)
+    write_json_atomic(run_dir / "prometheus_targets.json", targets)
     # Prometheus globs only a path's last segment, so the run also registers itself in
     # one folder beside the run directories, which deploy/prometheus.yml watches.
     discovery = discovery_path(run_dir)
     discovery.parent.mkdir(exist_ok=True)
-    _write_json(discovery, targets)
+    write_json_atomic(discovery, targets)
 
 
 def discovery_path(run_dir: Path) -> Path:
     """``<runs>/.prometheus/<run>.json``: this run's targets while it runs."""
     return run_dir.resolve().parent / ".prometheus" / f"{run_name_for(run_dir)}.json"
-
-
-def _write_json(path: Path, data: Any) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    tmp.replace(path)
 
 
 def stop_all(services: list[ServiceProcess], timeout: float) -> None:
