@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import torch
 
-from early.baselines.ddpg_lfd import DDPGLfD, DDPGLfDConfig, PrioritisedReplay
-from early.baselines.i_arld import IARLDConfig, IARLDTeacher, StateQuery
-from early.config import TrainConfig
+from early.baselines.ddpg_lfd import DDPGLfD, PrioritisedReplay
+from early.baselines.i_arld import IARLDTeacher, StateQuery
+from early.config import DDPGLfDConfig, IARLDConfig, TrainConfig
 from early.demo_store import DemoStore
 from early.envs import NavEnv, load_task
 from early.evaluate import Evaluator
