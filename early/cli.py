@@ -192,7 +192,7 @@ CONFIG_META = "early.train_file"  # where --config leaves the file's tables for 
 
 
 def _section_classes() -> dict[str, type]:
-    from early.train import TrainConfig
+    from early.config import TrainConfig
 
     fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
     return {name: fields[name].default_factory().__class__ for name in CONFIG_SECTIONS}  # type: ignore[misc]
