@@ -11,11 +11,12 @@ which is the whole algorithm::
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -28,6 +29,7 @@ from early.sac_update import (
     AdamSettings,
     AdamState,
     AdamStates,
+    Batch,
     CriticParams,
     UpdateInputs,
     UpdateSettings,
@@ -40,6 +42,8 @@ from early.sac_update import (
     sac_update,
     sac_update_and_draw,
 )
+from early.trajectory import Trajectory
+from early.uncertainty import td_errors
 
 
 @dataclass
@@ -84,21 +88,6 @@ class SACConfig:
     # is drawn by eager's generator). It costs a compile of 10-80 s at the first update,
     # so it pays on long runs (docs/performance.md).
     compile: bool = False
-
-
-class Batch(NamedTuple):
-    """A batch of transitions as float32 tensors; ``terminated`` is 1.0 where the episode ended."""
-
-    observations: torch.Tensor  # (B, obs_dim)
-    actions: torch.Tensor  # (B, action_dim)
-    rewards: torch.Tensor  # (B,)
-    next_observations: torch.Tensor  # (B, obs_dim)
-    terminated: torch.Tensor  # (B,)
-    # The factor of next_observations' value in the target: gamma, gamma^m for an m-step
-    # return, 0 after a terminal step.
-    discount: torch.Tensor  # (B,)
-    # 1.0 on rows drawn from the demo buffer; only set where an update uses it (demo_bc).
-    demo: torch.Tensor | None = None  # (B,)
 
 
 class Losses(NamedTuple):
@@ -366,6 +355,21 @@ class SAC:
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
         """Actions for a batch (or one) of observations, as float32 numpy."""
         return policy_actions(self.actor, obs, deterministic)
+
+    def can_update(self, agent_steps: int, demo_steps: int, batch_size: int) -> bool:
+        """Whether to update on buffers of this many agent and demo transitions: once the
+        agent's alone holds a batch (:meth:`early.replay.DualReplay.ready`)."""
+        return agent_steps >= batch_size
+
+    def td_errors(self, trajectory: Trajectory) -> np.ndarray:
+        """Each step's TD error under the current twin critics, on the scale they learn
+        (:func:`early.uncertainty.td_errors`)."""
+        config = self.config
+        return td_errors(trajectory, self.critic, self.actor, config.gamma, config.reward_scale)
+
+    def checkpoint(self) -> dict[str, Any]:
+        """What ``policy.pt`` holds of SAC: its state and the config that shapes it."""
+        return {"sac": self.state_dict(), "sac_config": dataclasses.asdict(self.config)}
 
     def state_dict(self) -> dict:
         """Everything needed to resume or to evaluate (networks, optimisers, temperature)."""

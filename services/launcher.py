@@ -34,12 +34,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
+from early.config import TrainConfig
 from early.learner import Progress
-from early.torch_setup import THREADS_ENV, threads_from_environment, usable_cores
-from early.train import TrainConfig
+from early.methods import validate
+from early.run_dir import write_json_atomic
+from early.torch_setup import THREADS_ENV
 from services.bus import BusConfig, Keys, RejectCounter, free_port, open_session, subscribe
 from services.messages import LearnerStatus
-from services.service import LAUNCHER_PID_ENV
+from services.service import LAUNCHER_PID_ENV, torch_threads
 
 if TYPE_CHECKING:
     from services.ray_pool import RayPool
@@ -192,7 +194,7 @@ def write_services_json(
                 "ray": True,
             }
         )
-    _write_json(run_dir / "services.json", {"hub": endpoint, "services": entries})
+    write_json_atomic(run_dir / "services.json", {"hub": endpoint, "services": entries})
     targets = [
         {
             "targets": [entry["metrics_url"].split("//", 1)[1].split("/", 1)[0]],
@@ -204,23 +206,17 @@ def write_services_json(
         }
         for entry in entries
     ]
-    _write_json(run_dir / "prometheus_targets.json", targets)
+    write_json_atomic(run_dir / "prometheus_targets.json", targets)
     # Prometheus globs only a path's last segment, so the run also registers itself in
     # one folder beside the run directories, which deploy/prometheus.yml watches.
     discovery = discovery_path(run_dir)
     discovery.parent.mkdir(exist_ok=True)
-    _write_json(discovery, targets)
+    write_json_atomic(discovery, targets)
 
 
 def discovery_path(run_dir: Path) -> Path:
     """``<runs>/.prometheus/<run>.json``: this run's targets while it runs."""
     return run_dir.resolve().parent / ".prometheus" / f"{run_name_for(run_dir)}.json"
-
-
-def _write_json(path: Path, data: Any) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    tmp.replace(path)
 
 
 def stop_all(services: list[ServiceProcess], timeout: float) -> None:
@@ -241,25 +237,6 @@ def stop_all(services: list[ServiceProcess], timeout: float) -> None:
             service.log.close()
 
 
-def torch_threads(role: str) -> int:
-    """Torch threads for a local service of ``role``: ``$EARLY_TORCH_THREADS`` if set, else
-    half the cores for the learner and one for every other service.
-
-    The learner's update is the one piece of torch work big enough to split. An actor's
-    single-row actions never are, and its episode scoring is short; with more threads
-    it would keep OpenMP threads spinning after each of those short loops, on the
-    cores the learner trains on. On two cores, two threads for every service made the
-    embedded run 1.6-1.7x slower than two for the learner alone (docs/performance.md)::
-
-        torch_threads("learner")   # 4 on an 8-core machine, 1 on 2 cores
-        torch_threads("actor")     # 1
-    """
-    chosen = threads_from_environment()
-    if chosen is not None:
-        return chosen
-    return max(1, usable_cores() // 2) if role == "learner" else 1
-
-
 def run_embedded(
     config: TrainConfig,
     run_dir: Path,
@@ -268,7 +245,7 @@ def run_embedded(
 ) -> dict[str, Any]:
     """Run one training job as local services; return the learner's summary."""
     options = options or EmbeddedOptions()
-    config.validate()
+    validate(config)
     if options.actors < 1:
         raise ValueError(f"an embedded run needs at least one actor, got {options.actors}")
     if options.demonstrator not in DEMONSTRATORS:
