@@ -69,6 +69,7 @@ def run_one(
         *("--run-dir", str(run_dir)),
         *options,
         *extra,
+        "--overwrite",  # a run without a completed summary of this length starts again
     ]
     run_dir.mkdir(parents=True, exist_ok=True)
     with (run_dir / "train.log").open("w") as log:

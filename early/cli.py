@@ -106,6 +106,12 @@ def train(
         Path | None,
         typer.Option(help="Where the run is written; default runs/<task>-<method>-<seed>-<time>/."),
     ] = None,
+    overwrite: Annotated[
+        bool,
+        typer.Option(
+            "--overwrite", help="Delete the run already in --run-dir and start a new one there."
+        ),
+    ] = False,
     inline: Annotated[
         bool, typer.Option("--inline", help="Run every piece in this one process.")
     ] = False,
@@ -359,6 +365,12 @@ def train(
                 _fail(f"{flag} is an option of the distributed services (no --inline)")
             learner_args += [flag, str(value)]
     run_dir = run_dir or default_run_dir(task, method, seed)
+    from early.run_dir import RunDirectoryInUse, claim_run_directory
+
+    try:
+        claim_run_directory(run_dir, overwrite=overwrite)
+    except RunDirectoryInUse as error:
+        _fail(f"{error}; --overwrite replaces it")
     console.print(f"run directory: [bold]{run_dir}[/bold]")
     if compile_updates:
         console.print(

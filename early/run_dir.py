@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -67,6 +68,73 @@ TASK_LOAD_FIELDS = (
     "effort",
     "frustration",
 )
+
+
+# What a run writes into its directory (a ``.tmp``, ``-wal`` or ``-journal`` sibling of
+# one counts too). Anything else, such as the ``train.log`` that ``early experiment``
+# captures a run's output in, belongs to whoever put it there and is left alone.
+RUN_ENTRIES = (
+    "config.json",
+    "metrics.csv",
+    "queries.csv",
+    "demos.sqlite",
+    "checkpoint.pt",
+    "policy.pt",
+    "policy_best.pt",
+    "summary.json",
+    "learning_curve.png",
+    "human_demos.csv",
+    "task_load.csv",
+    "eval.json",
+    "eval_outcomes.png",
+    "train_config.json",
+    "services.json",
+    "prometheus_targets.json",
+    "broker_state.json",
+    "logs",
+)
+
+
+class RunDirectoryInUse(RuntimeError):
+    """The directory already holds a run's files, and was not to be overwritten."""
+
+
+def run_entries(path: str | Path) -> list[Path]:
+    """The files and folders of a run in ``path`` (none if it is missing or foreign)."""
+    path = Path(path)
+    if not path.is_dir():
+        return []
+    return sorted(
+        entry
+        for entry in path.iterdir()
+        if any(
+            entry.name == name or entry.name.startswith(name + s)
+            for name in RUN_ENTRIES
+            for s in (".", "-")
+        )
+    )
+
+
+def claim_run_directory(path: str | Path, overwrite: bool = False) -> None:
+    """Make ``path`` a directory for a new run, before anything of that run is written.
+
+    A directory holding another run's files is refused (two runs' metrics, queries and
+    demos would mix), unless ``overwrite``, which deletes those files first::
+
+        claim_run_directory(Path("runs/a"))                  # RunDirectoryInUse if a run is there
+        claim_run_directory(Path("runs/a"), overwrite=True)  # ...or that run's files removed
+    """
+    entries = run_entries(path)
+    if entries and not overwrite:
+        names = ", ".join(entry.name for entry in entries[:4]) + (
+            ", ..." if len(entries) > 4 else ""
+        )
+        raise RunDirectoryInUse(f"{path} already holds a run ({names})")
+    for entry in entries:
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry)
+        else:
+            entry.unlink()
 
 
 class CsvLog:
