@@ -190,6 +190,16 @@ class SACAgent:
             return None, self.act(obs)
         return self.sac.update_and_act(batch, obs)
 
+    def state(self) -> dict[str, Any]:
+        """What a resumed run needs of the agent: the learner's state and the agent buffer."""
+        return {"checkpoint": self.checkpoint(), "replay": self.replay.state()}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """The inverse of :meth:`state` (the demo buffer is refilled by the learner)."""
+        saved = state["checkpoint"]
+        self.sac.load_state_dict(saved["sac_value" if "sac_value" in saved else "sac"])
+        self.replay.restore(state["replay"])
+
     def checkpoint(self) -> dict[str, Any]:
         # The format `early eval` reads: the learner's state and the config that shapes it.
         if isinstance(self.sac, ValueSAC):

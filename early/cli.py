@@ -12,8 +12,10 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeRemainingColumn
 
+from early.checkpoint import DEFAULT_CHECKPOINT_EVERY, CheckpointError
 from early.interrupts import sigterm_as_interrupt
 from early.learner import Progress as LearnerProgress
+from early.run_dir import LAUNCH_FILE
 from early.sac import SACConfig
 
 app = typer.Typer(
@@ -88,8 +90,47 @@ def _fail(message: str) -> None:
     raise typer.Exit(code=2)
 
 
+# `early train` options that may differ on --resume: they shape no learning.
+RESUME_MAY_CHANGE = {"checkpoint_every"}
+# The command-line names of TrainConfig fields that are not spelled alike.
+OPTION_OF_FIELD = {"sac.compile": "compile_updates"}
+
+
+def _resumed_config(ctx: typer.Context, run_dir: Path, given: Any) -> tuple[Any, dict[str, Any]]:
+    """The configuration and launch options of the run in ``run_dir``, checked against the
+    options given on this command line (an option given must agree with the run's)."""
+    from click.core import ParameterSource
+
+    from early.train import TrainConfig
+
+    summary, config_file = run_dir / "summary.json", run_dir / "config.json"
+    if not config_file.is_file() or not (run_dir / LAUNCH_FILE).is_file():
+        _fail(f"--resume {run_dir}: no run started there (no config.json or {LAUNCH_FILE})")
+    if summary.is_file() and json.loads(summary.read_text()).get("status") == "completed":
+        _fail(f"--resume {run_dir}: the run is complete; nothing to resume")
+    stored = TrainConfig.from_dict(json.loads(config_file.read_text())["config"])
+    launch = json.loads((run_dir / LAUNCH_FILE).read_text())
+    ours, theirs = given.to_dict(), stored.to_dict()
+    for section, fields in theirs.items():
+        pairs = fields.items() if isinstance(fields, dict) else [(None, fields)]
+        for name, value in pairs:
+            key = section if name is None else f"{section}.{name}"
+            mine = ours[section] if name is None else ours[section][name]
+            option = OPTION_OF_FIELD.get(key, key.split(".")[-1])
+            source = ctx.get_parameter_source(option)
+            if source is not ParameterSource.COMMANDLINE or mine == value:
+                continue
+            if key in RESUME_MAY_CHANGE:
+                setattr(stored, key, mine)
+                continue
+            flag = "--" + option.replace("_", "-")
+            _fail(f"{flag} {mine} differs from the run's {value} ({config_file})")
+    return stored, launch
+
+
 @app.command()
 def train(
+    ctx: typer.Context,
     task: Annotated[
         str, typer.Option(help="Built-in task (nav-1, nav-2, nav-3) or a task TOML file.")
     ] = "nav-1",
@@ -112,6 +153,17 @@ def train(
             "--overwrite", help="Delete the run already in --run-dir and start a new one there."
         ),
     ] = False,
+    resume: Annotated[
+        Path | None,
+        typer.Option(
+            help="Go on with the run in this directory from its last checkpoint, with the "
+            "options it was started with.",
+            show_default=False,
+        ),
+    ] = None,
+    checkpoint_every: Annotated[
+        int, typer.Option(help="Env steps between resumable checkpoints (0: only at the end).")
+    ] = DEFAULT_CHECKPOINT_EVERY,
     inline: Annotated[
         bool, typer.Option("--inline", help="Run every piece in this one process.")
     ] = False,
@@ -296,6 +348,7 @@ def train(
         count_demo_steps=count_demo_steps,
         threshold_rule=threshold_rule,
         hindsight_goals=hindsight_goals,
+        checkpoint_every=checkpoint_every,
         sac=SACConfig(
             autotune_entropy=autotune_entropy,
             alpha=alpha,
@@ -309,6 +362,30 @@ def train(
             compile=compile_updates,
         ),
     )
+    launch_given = {
+        "--inline": inline,
+        "--actors": actors is not None,
+        "--oracle-workers": oracle_workers is not None,
+        "--ray": ray,
+        "--ray-address": ray_address is not None,
+        "--demonstrator": demonstrator != "rrt",
+        "--window": window is not None,
+        "--publish-every": publish_every is not None,
+        "--train-ahead": train_ahead is not None,
+    }
+    if resume is not None:
+        if run_dir is not None and run_dir.resolve() != resume.resolve():
+            _fail("--resume names the run directory; leave out --run-dir")
+        if overwrite:
+            _fail("--resume and --overwrite exclude each other")
+        for flag in (flag for flag, given in launch_given.items() if given):
+            _fail(f"{flag}: --resume goes on as the run was started ({LAUNCH_FILE})")
+        config, launch = _resumed_config(ctx, resume, config)
+        task, method, steps = config.task, config.method, config.steps
+        compile_updates = config.sac.compile
+        inline = launch["inline"]
+        launch_options = launch["options"]
+        run_dir = resume
     try:
         config.validate()
         threads_from_environment()
@@ -367,36 +444,48 @@ def train(
     run_dir = run_dir or default_run_dir(task, method, seed)
     from early.run_dir import RunDirectoryInUse, claim_run_directory
 
-    try:
-        claim_run_directory(run_dir, overwrite=overwrite)
-    except RunDirectoryInUse as error:
-        _fail(f"{error}; --overwrite replaces it")
+    if resume is None:
+        try:
+            claim_run_directory(run_dir, overwrite=overwrite)
+        except RunDirectoryInUse as error:
+            _fail(f"{error}; --resume {run_dir} goes on with it, --overwrite replaces it")
     console.print(f"run directory: [bold]{run_dir}[/bold]")
     if compile_updates:
         console.print(
             "SAC's update is compiled (torch.compile): the first update waits for a compile "
             "of 10-80 s, a few seconds once cached (--no-compile to skip)"
         )
+    options: dict[str, Any] = {
+        "ray": ray or ray_address is not None,
+        "ray_address": ray_address,
+        "demonstrator": demonstrator,
+        "teach_port": teach_port,
+        "human_timeout": human_timeout,
+        "teach_rate": teach_rate,
+        "learner_args": learner_args,
+    }
+    # Counts not given take the services' own defaults (EmbeddedOptions).
+    for name, count in (("actors", actors), ("oracle_workers", oracle_workers)):
+        if count is not None:
+            options[name] = count
+    resumed = resume is not None
+    if resumed:
+        options = launch_options
+    else:
+        Path(run_dir).mkdir(parents=True, exist_ok=True)
+        launch = {"inline": not distributed, "options": options if distributed else {}}
+        (Path(run_dir) / LAUNCH_FILE).write_text(json.dumps(launch, indent=2) + "\n")
     # A SIGTERM (kill, a batch scheduler) stops the run as Ctrl-C does: services stopped,
     # an "interrupted" summary written.
     with sigterm_as_interrupt(), TrainProgress() as progress:
-        if distributed:
-            options = {
-                "ray": ray or ray_address is not None,
-                "ray_address": ray_address,
-                "demonstrator": demonstrator,
-                "teach_port": teach_port,
-                "human_timeout": human_timeout,
-                "teach_rate": teach_rate,
-                "learner_args": learner_args,
-            }
-            # Counts not given take the services' own defaults (EmbeddedOptions).
-            for name, count in (("actors", actors), ("oracle_workers", oracle_workers)):
-                if count is not None:
-                    options[name] = count
-            summary = DISTRIBUTED_RUNNER(config, run_dir, options, progress)
-        else:
-            summary = run_training(config, run_dir, progress)
+        try:
+            if distributed:
+                options = options | {"resume": resumed}
+                summary = DISTRIBUTED_RUNNER(config, run_dir, options, progress)
+            else:
+                summary = run_training(config, run_dir, progress, resume=resumed)
+        except CheckpointError as error:
+            _fail(f"cannot resume {run_dir}: {error}")
     # The summary alone on stdout, so it pipes (`| jq`); progress and notes go to stderr.
     typer.echo(json.dumps(summary, indent=2))
 

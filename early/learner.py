@@ -31,6 +31,15 @@ import numpy as np
 import torch
 
 from early.agent import Agent, SACAgent
+from early.checkpoint import (
+    CHECKPOINT_FILE,
+    CheckpointError,
+    load_checkpoint,
+    random_states,
+    restore_random_states,
+    save_atomically,
+    truncate_csv,
+)
 from early.demo_store import DemoStore
 from early.envs import Task, load_task
 from early.evaluate import (
@@ -118,6 +127,7 @@ class Learner:
         mode: str,
         progress: ProgressCallback | None = None,
         make_agent: AgentFactory | None = None,
+        resume: bool = False,
     ):
         config.validate()
         configure_torch()
@@ -154,12 +164,27 @@ class Learner:
         self.expert = self.experts[config.eval_protocol]
         self.agent: Agent = (make_agent or SACAgent.build)(config, self.task)
         self.store = DemoStore(run.demos_path)
+        # A run killed before its first checkpoint resumes from its first step.
+        saved = self._load_checkpoint() if resume and self.checkpoint_path.is_file() else None
+        if resume:
+            # Rows past the checkpoint are written again as the run goes on from it.
+            kept = -1 if saved is None else saved["env_step"]
+            truncate_csv(run.path / "metrics.csv", kept)
+            if mode == "inline":  # a distributed run's queries.csv is the broker's
+                truncate_csv(run.path / "queries.csv", kept)
+        replayed = 0 if saved is None else saved["demos_used"]  # demos learned by the checkpoint
         run.create_logs()  # queries.csv exists, header only, even if no demo is ever asked for
         self.demos_used = 0  # demos learned from (for I-ARLD: takeovers)
         self.demo_steps = 0  # their transitions
+        # Demos stored after the checkpoint an inline run resumes from: it asks for them
+        # again as it replays those steps, and takes them from here, not the demonstrator.
+        self.unlearned: dict[str, Trajectory] = {}
         # A restarted learner gets every stored demo back before it learns again.
         for stored in self.store.load():
-            self.learn_demo(stored.trajectory)
+            if resume and mode == "inline" and self.demos_used >= replayed:
+                self.unlearned[stored.query_id] = stored.trajectory
+            else:
+                self.learn_demo(stored.trajectory)
         self.env_steps = 0
         self.episodes = 0
         self.losses: Losses | None = None
@@ -169,6 +194,84 @@ class Learner:
         self.recent_success: list[bool] = []
         self.next_eval = config.eval_every
         self.started = time.perf_counter()
+        self.incarnation = 0  # how many times this run's learner was resumed
+        # What the learner's driver saved beside the learner (the inline loop's env, rule...).
+        self.resumed: dict[str, Any] | None = None
+        if saved is not None:
+            self._restore(saved)
+
+    @property
+    def resumable(self) -> bool:
+        """Whether this learner's agent can be checkpointed for a resume (SAC-based ones)."""
+        return hasattr(self.agent, "state")
+
+    @property
+    def checkpoint_path(self) -> Path:
+        """``checkpoint.pt``: the whole state a resumed run starts from."""
+        return self.run.path / CHECKPOINT_FILE
+
+    def _load_checkpoint(self) -> dict[str, Any]:
+        if not self.resumable:
+            raise CheckpointError(f"method {self.config.method} cannot be resumed")
+        saved = load_checkpoint(self.checkpoint_path)
+        ours, theirs = self.config.to_dict(), dict(saved["config"])
+        ours.pop("checkpoint_every", None), theirs.pop("checkpoint_every", None)
+        if ours != theirs:
+            raise CheckpointError(f"{self.checkpoint_path} is of a run with other options")
+        return saved
+
+    def _restore(self, saved: dict[str, Any]) -> None:
+        """Continue from a checkpoint: the agent, the counters, the history and the CSVs."""
+        self.agent.restore(saved["agent"])  # type: ignore[attr-defined]
+        self.env_steps = saved["env_step"]
+        self.episodes = saved["episodes"]
+        if self.mode == "inline":  # else every stored demo was learned again above
+            self.demos_used, self.demo_steps = saved["demos_used"], saved["demo_steps"]
+        self.losses = None if saved["losses"] is None else Losses(*saved["losses"])
+        self.history = [tuple(h) for h in saved["history"]]
+        self.histories = {p: [tuple(h) for h in hs] for p, hs in saved["histories"].items()}
+        self.best = None if saved["best"] is None else tuple(saved["best"])
+        self.recent_success = list(saved["recent_success"])
+        self.next_eval = saved["next_eval"]
+        self.started = time.perf_counter() - saved["wall_seconds"]
+        self.incarnation = saved["incarnation"] + 1
+        self.sample_generator.set_state(saved["sample_generator"])
+        restore_random_states(saved["random"])
+        self.resumed = saved["driver"]
+
+    def state(self, driver: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Everything :class:`Learner` ``(..., resume=True)`` continues from, and ``driver``'s
+        own state (handed back as :attr:`resumed`)."""
+        return {
+            "config": self.config.to_dict(),
+            "agent": self.agent.state(),  # type: ignore[attr-defined]
+            "env_step": self.env_steps,
+            "episodes": self.episodes,
+            "updates": self.agent.updates,
+            "demos_used": self.demos_used,
+            "demo_steps": self.demo_steps,
+            "losses": None if self.losses is None else tuple(self.losses),
+            "history": self.history,
+            "histories": self.histories,
+            "best": self.best,
+            "recent_success": self.recent_success,
+            "next_eval": self.next_eval,
+            "wall_seconds": time.perf_counter() - self.started,
+            "incarnation": self.incarnation,
+            "sample_generator": self.sample_generator.get_state(),
+            "random": random_states(),
+            "driver": driver,
+        }
+
+    def save_checkpoint(self, driver: dict[str, Any] | None = None) -> float:
+        """:meth:`state` into ``checkpoint.pt``, atomically; the seconds it took."""
+        start = time.perf_counter()
+        save_atomically(self.state(driver), self.checkpoint_path)
+        return time.perf_counter() - start
+
+    def stored_demo(self, query_id: str) -> Trajectory | None:
+        """A demo stored under ``query_id`` and not yet learned (a resumed inline run's)."""
+        return self.unlearned.get(query_id)
 
     @property
     def sac(self) -> SAC | ValueSAC:
@@ -213,6 +316,9 @@ class Learner:
         self, query_id: str, demo: Trajectory, source: str, meta: dict[str, Any] | None = None
     ) -> bool:
         """Store a demo durably, then learn from it; ``False`` if this id was stored already."""
+        if self.unlearned.pop(query_id, None) is not None:
+            self.learn_demo(demo)  # stored before the checkpoint this run resumed from
+            return True
         fresh = self.store_demo(query_id, demo, source, meta)
         if fresh:
             self.learn_demo(demo)

@@ -16,6 +16,8 @@ instead (``early/n_step.py``) and the learner's target is the same expression.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch
 
@@ -214,6 +216,32 @@ class DualReplay:
         grown.rows[: len(self.demo)] = self.demo.rows[: len(self.demo)]
         grown.size = grown._next = len(self.demo)
         self.demo = grown
+
+    def state(self) -> dict[str, Any]:
+        """The agent buffer's rows and the steps still waiting to become rows.
+
+        The demo buffer is not in it: demos are in ``demos.sqlite``, and a resumed
+        learner adds them again (:meth:`restore` expects an empty demo buffer)::
+
+            saved = replay.state()
+            fresh = DualReplay(4, 2, capacity, gamma, n_step, hindsight); fresh.restore(saved)
+        """
+        agent = self.agent
+        return {
+            "rows": agent.rows[: agent.size].clone(),
+            "next": agent._next,
+            "streams": self._streams,
+            "hindsight": self.hindsight,
+        }
+
+    def restore(self, state: dict[str, Any]) -> None:
+        rows = state["rows"]
+        if len(rows) > self.agent.capacity:
+            raise ValueError(f"{len(rows)} rows do not fit a buffer of {self.agent.capacity}")
+        self.agent.rows[: len(rows)] = rows
+        self.agent.size, self.agent._next = len(rows), int(state["next"])
+        self._streams = state["streams"]
+        self.hindsight = state["hindsight"]
 
     def ready(self, batch_size: int) -> bool:
         """Whether a batch can be drawn: the agent buffer holds at least one batch."""

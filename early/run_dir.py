@@ -73,8 +73,10 @@ TASK_LOAD_FIELDS = (
 # What a run writes into its directory (a ``.tmp``, ``-wal`` or ``-journal`` sibling of
 # one counts too). Anything else, such as the ``train.log`` that ``early experiment``
 # captures a run's output in, belongs to whoever put it there and is left alone.
+LAUNCH_FILE = "launch.json"  # how `early train` ran it (inline or services, and their options)
 RUN_ENTRIES = (
     "config.json",
+    LAUNCH_FILE,
     "metrics.csv",
     "queries.csv",
     "demos.sqlite",

@@ -30,6 +30,7 @@ from early.baselines.bc import BCAgent, BCConfig
 from early.baselines.ddpg_lfd import DDPGLfD, DDPGLfDConfig
 from early.baselines.gail import GAILAgent, GAILConfig
 from early.baselines.i_arld import IARLDConfig, IARLDTeacher, Takeover
+from early.checkpoint import DEFAULT_CHECKPOINT_EVERY, CheckpointError, CheckpointSchedule
 from early.envs import NavEnv, Task
 from early.evaluate import PROTOCOLS
 from early.learner import AgentFactory, Learner, Progress, ProgressCallback
@@ -72,6 +73,8 @@ class TrainConfig:
     # SAC-based methods: each roll-out step also enters the agent buffer with this many
     # goals reached later in its episode (early/hindsight.py); 0 is off.
     hindsight_goals: int = 0
+    # env steps between resumable checkpoints (checkpoint.pt; 0: only at the end)
+    checkpoint_every: int = DEFAULT_CHECKPOINT_EVERY
     sac: SACConfig = field(default_factory=SACConfig)
     sac_value: ValueSACConfig = field(default_factory=ValueSACConfig)
     oracle: OracleConfig = field(default_factory=OracleConfig)
@@ -89,6 +92,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
         if self.r_query is not None and (problem := ratio_problem(self.r_query)):
             raise ValueError(f"r_query {problem}")
+        if self.checkpoint_every < 0:
+            raise ValueError(f"checkpoint_every must not be negative, got {self.checkpoint_every}")
         if self.demo_budget < 0:
             raise ValueError(f"demo_budget must not be negative, got {self.demo_budget}")
         if self.sac.n_step < 1:
@@ -327,13 +332,31 @@ def upfront_demo_starts(config: TrainConfig, task: Task) -> np.ndarray:
 
 
 def train(
-    config: TrainConfig, run_dir: Path, progress: ProgressCallback | None = None
+    config: TrainConfig,
+    run_dir: Path,
+    progress: ProgressCallback | None = None,
+    resume: bool = False,
 ) -> dict[str, Any]:
-    """Run one training job inline and return its summary (also written to the run dir)."""
+    """Run one training job inline and return its summary (also written to the run dir).
+
+    Every ``config.checkpoint_every`` env steps the whole loop is checkpointed
+    (``checkpoint.pt``); ``resume=True`` goes on from there after a kill, and takes
+    the demos asked for after it from ``demos.sqlite`` rather than the oracle::
+
+        train(config, Path("runs/a"))               # killed at some step
+        train(config, Path("runs/a"), resume=True)  # the same run, to its end
+    """
     config.validate()
     method = METHODS[config.method]
+    if resume and method.takeover:
+        raise CheckpointError(f"method {config.method} cannot be resumed")
     learner = Learner(
-        config, RunDirectory(run_dir), mode="inline", progress=progress, make_agent=method.agent
+        config,
+        RunDirectory(run_dir),
+        mode="inline",
+        progress=progress,
+        make_agent=method.agent,
+        resume=resume,
     )
     task, run, agent = learner.task, learner.run, learner.agent
     action_rng = np.random.default_rng(config.seed)
@@ -341,10 +364,18 @@ def train(
     oracle = RRTStarOracle(task, dataclasses.replace(config.oracle, seed=config.seed))
     rule = make_query_rule(config, task)
     teacher = IARLDTeacher(config.i_arld, oracle, learner.sac.actor) if method.takeover else None
+    # I-ARLD's takeovers span steps in ways the checkpoint does not hold.
+    schedule = CheckpointSchedule(
+        config.checkpoint_every if learner.resumable and teacher is None else 0,
+        learner.env_steps,
+    )
 
     def take_demo(query_id: str, feature: np.ndarray) -> Trajectory:
-        """Ask the oracle; the learner stores the demo durably, then learns from it."""
-        demo = oracle.demonstrate(feature)
+        """Ask the oracle (unless a resumed run stored it already); the learner stores the
+        demo durably, then learns from it."""
+        demo = learner.stored_demo(query_id)
+        if demo is None:
+            demo = oracle.demonstrate(feature)
         learner.add_demo(query_id, demo, source="rrt")
         return demo
 
@@ -356,15 +387,31 @@ def train(
             | {"x_goal": xg, "y_goal": yg, **why, "demo_length": demo.length}
         )
 
-    if method.upfront:
-        for i, feature in enumerate(upfront_demo_starts(config, task)):
-            record_query(f"u{i:04d}", take_demo(f"u{i:04d}", feature))
-
     status = "completed"
-    obs, _ = env.reset(seed=config.seed)
-    # The policy's next action: each step's update hands over the one after it.
-    policy_action = agent.act(obs)
-    recorder = EpisodeRecorder(obs)
+    if learner.resumed is None:
+        if method.upfront:
+            for i, feature in enumerate(upfront_demo_starts(config, task)):
+                record_query(f"u{i:04d}", take_demo(f"u{i:04d}", feature))
+        obs, _ = env.reset(seed=config.seed)
+        # The policy's next action: each step's update hands over the one after it.
+        policy_action = agent.act(obs)
+        recorder = EpisodeRecorder(obs)
+    else:
+        saved = learner.resumed
+        action_rng, env, rule = saved["action_rng"], saved["env"], saved["rule"]
+        obs, policy_action, recorder = saved["obs"], saved["policy_action"], saved["recorder"]
+
+    def loop_state() -> dict[str, Any]:
+        """The loop's own part of a checkpoint, at the end of an iteration."""
+        return {
+            "action_rng": action_rng,
+            "env": env,
+            "rule": rule,
+            "obs": obs,
+            "policy_action": policy_action,
+            "recorder": recorder,
+        }
+
     takeover: Takeover | None = None  # I-ARLD: the oracle is driving
     shown = EpisodeRecorder(obs)  # ...and the steps it has shown so far
     try:
@@ -443,6 +490,12 @@ def train(
             # own after the update (docs/performance.md).
             policy_action = learner.update_and_act(obs)
             learner.maybe_evaluate()
+            if schedule.due(learner.env_steps):
+                learner.save_checkpoint(loop_state())
+                schedule.taken(learner.env_steps)
     except KeyboardInterrupt:
+        # Mid-step the loop's state is not whole: a resume starts from the last checkpoint.
         status = "interrupted"
+    if status == "completed" and learner.resumable and teacher is None:
+        learner.save_checkpoint(loop_state())
     return learner.finish(status)
