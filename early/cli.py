@@ -99,17 +99,20 @@ OPTION_OF_FIELD = {"sac.compile": "compile_updates"}
 def _resumed_config(ctx: typer.Context, run_dir: Path, given: Any) -> tuple[Any, dict[str, Any]]:
     """The configuration and launch options of the run in ``run_dir``, checked against the
     options given on this command line (an option given must agree with the run's)."""
-    from click.core import ParameterSource
-
     from early.train import TrainConfig
 
     summary, config_file = run_dir / "summary.json", run_dir / "config.json"
-    if not config_file.is_file() or not (run_dir / LAUNCH_FILE).is_file():
-        _fail(f"--resume {run_dir}: no run started there (no config.json or {LAUNCH_FILE})")
+    if not config_file.is_file():
+        _fail(f"--resume {run_dir}: no run started there (no config.json)")
     if summary.is_file() and json.loads(summary.read_text()).get("status") == "completed":
         _fail(f"--resume {run_dir}: the run is complete; nothing to resume")
-    stored = TrainConfig.from_dict(json.loads(config_file.read_text())["config"])
-    launch = json.loads((run_dir / LAUNCH_FILE).read_text())
+    recorded = json.loads(config_file.read_text())
+    stored = TrainConfig.from_dict(recorded["config"])
+    launch_file = run_dir / LAUNCH_FILE
+    if launch_file.is_file():
+        launch = json.loads(launch_file.read_text())
+    else:  # a run the library's train() started
+        launch = {"inline": recorded.get("mode") == "inline", "options": {}}
     ours, theirs = given.to_dict(), stored.to_dict()
     for section, fields in theirs.items():
         pairs = fields.items() if isinstance(fields, dict) else [(None, fields)]
@@ -118,7 +121,8 @@ def _resumed_config(ctx: typer.Context, run_dir: Path, given: Any) -> tuple[Any,
             mine = ours[section] if name is None else ours[section][name]
             option = OPTION_OF_FIELD.get(key, key.split(".")[-1])
             source = ctx.get_parameter_source(option)
-            if source is not ParameterSource.COMMANDLINE or mine == value:
+            # By name: typer carries its own copy of click's ParameterSource.
+            if getattr(source, "name", None) != "COMMANDLINE" or mine == value:
                 continue
             if key in RESUME_MAY_CHANGE:
                 setattr(stored, key, mine)

@@ -93,6 +93,7 @@ RUN_ENTRIES = (
     "services.json",
     "prometheus_targets.json",
     "broker_state.json",
+    "learner.json",
     "logs",
 )
 

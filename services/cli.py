@@ -16,6 +16,8 @@ from typing import Annotated, Any
 
 import typer
 
+import typer
+
 import early.cli as early_cli
 from early.cli import app
 from services.actor.cli import actor_command
@@ -27,9 +29,13 @@ from services.query_broker.cli import broker_command
 def _run_distributed(
     config: Any, run_dir: Path, options: dict[str, Any], progress: Callable[[Any], None]
 ) -> dict[str, Any]:
-    from services.launcher import EmbeddedOptions, run_embedded
+    from services.launcher import EmbeddedOptions, LaunchError, run_embedded
 
-    return run_embedded(config, run_dir, EmbeddedOptions(**options), progress)
+    try:
+        return run_embedded(config, run_dir, EmbeddedOptions(**options), progress)
+    except LaunchError as error:
+        early_cli.console.print(f"[red]error:[/red] {error}", soft_wrap=True, highlight=False)
+        raise typer.Exit(code=1) from None
 
 
 early_cli.DISTRIBUTED_RUNNER = _run_distributed

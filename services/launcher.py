@@ -34,12 +34,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
+from prometheus_client import CollectorRegistry, Counter, start_http_server
+
 from early.learner import Progress
 from early.torch_setup import THREADS_ENV, threads_from_environment, usable_cores
 from early.train import TrainConfig
 from services.bus import BusConfig, Keys, RejectCounter, free_port, open_session, subscribe
 from services.messages import LearnerStatus
 from services.service import LAUNCHER_PID_ENV
+from services.supervision import CrashLoop, RestartPolicy
 
 if TYPE_CHECKING:
     from services.ray_pool import RayPool
@@ -63,6 +66,9 @@ class EmbeddedOptions:
     teach_rate: float = 10.0  # env steps per second while a person drives
     human_timeout: float = 600.0  # seconds a person has per request (mixed: before the oracle)
     task_load_wait: float = 600.0  # seconds a finished run waits for an open session's form
+    resume: bool = False  # go on with the run in the directory (the learner from its checkpoint)
+    # When a service that exited is started again, and when a crash loop stops the run.
+    policy: RestartPolicy = field(default_factory=RestartPolicy)
 
     @property
     def people(self) -> bool:
@@ -84,6 +90,7 @@ class ServiceProcess:
     metrics_port: int
     process: subprocess.Popen | None = None
     log: IO[bytes] | None = None
+    restarts: int = 0
 
     @property
     def metrics_url(self) -> str:
@@ -115,6 +122,8 @@ def plan_services(
         services.append(ServiceProcess(name, role, command, port))
 
     learner_args, broker_args = list(options.learner_args), []
+    if options.resume:
+        learner_args.append("--resume")
     if options.people:
         learner_args += ["--task-load-wait", str(options.task_load_wait)]
         broker_args += ["--human-timeout", str(options.human_timeout)]
@@ -169,8 +178,12 @@ def write_services_json(
     endpoint: str,
     services: list[ServiceProcess],
     ray_services: list[dict[str, Any]] | None = None,
+    launcher_metrics_url: str | None = None,
 ) -> None:
-    """``services.json`` for people, ``prometheus_targets.json`` for Prometheus (file_sd)."""
+    """``services.json`` for people, ``prometheus_targets.json`` for Prometheus (file_sd).
+
+    Written again whenever a service is started again (a new pid, one more restart).
+    """
     entries = [
         {
             "name": s.name,
@@ -178,9 +191,11 @@ def write_services_json(
             "pid": None if s.process is None else s.process.pid,
             "metrics_url": s.metrics_url,
             "command": s.command,
+            "restarts": s.restarts,
         }
         for s in services
     ]
+
     for hosted in ray_services or []:
         role = "actor" if hosted["ident"].startswith("a") else "demonstrator"
         entries.append(
@@ -192,7 +207,13 @@ def write_services_json(
                 "ray": True,
             }
         )
-    _write_json(run_dir / "services.json", {"hub": endpoint, "services": entries})
+    listing: dict[str, Any] = {"hub": endpoint, "services": entries}
+    scraped = list(entries)
+    if launcher_metrics_url is not None:  # the launcher counts the restarts
+        launcher = {"name": "launcher", "role": "launcher", "pid": os.getpid()}
+        listing["launcher"] = launcher | {"metrics_url": launcher_metrics_url}
+        scraped.append(listing["launcher"])
+    _write_json(run_dir / "services.json", listing)
     targets = [
         {
             "targets": [entry["metrics_url"].split("//", 1)[1].split("/", 1)[0]],
@@ -202,7 +223,7 @@ def write_services_json(
                 "run": run_name_for(run_dir),
             },
         }
-        for entry in entries
+        for entry in scraped
     ]
     _write_json(run_dir / "prometheus_targets.json", targets)
     # Prometheus globs only a path's last segment, so the run also registers itself in
@@ -221,6 +242,32 @@ def _write_json(path: Path, data: Any) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(data, indent=2) + "\n")
     tmp.replace(path)
+
+
+def wait_for_previous_services(run_dir: Path, timeout: float = 30.0) -> None:
+    """Wait until the services an earlier launch of this run started have exited.
+
+    Left without their launcher they stop by themselves within seconds (the learner
+    after its last checkpoint and summary); a resume must not run beside them.
+    """
+    path = run_dir / "services.json"
+    if not path.is_file():
+        return
+    pids = [s["pid"] for s in json.loads(path.read_text())["services"] if s.get("pid")]
+    deadline = time.monotonic() + timeout
+    while (alive := [pid for pid in pids if _runs(pid, run_dir)]) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    if alive:
+        raise LaunchError(f"services of the earlier launch still run (pids {alive}); stop them")
+
+
+def _runs(pid: int, run_dir: Path) -> bool:
+    """Whether ``pid`` is still a service of this run (not a reused pid)."""
+    try:
+        command = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return False
+    return run_name_for(run_dir).encode() in command
 
 
 def stop_all(services: list[ServiceProcess], timeout: float) -> None:
@@ -276,6 +323,8 @@ def run_embedded(
     if options.people and options.teach_port == 0:
         options.teach_port = free_port(options.teach_host)  # chosen here, to print the URL
     run_dir = Path(run_dir)
+    if options.resume:
+        wait_for_previous_services(run_dir)
     (run_dir / "logs").mkdir(parents=True, exist_ok=True)
     config_path = run_dir / "train_config.json"
     config_path.write_text(json.dumps(config.to_dict(), indent=2) + "\n")
@@ -313,37 +362,123 @@ def run_embedded(
         url = station_url(options.teach_host, options.teach_port, env["EARLY_TEACHING_TOKEN"])
         print(f"teaching station: open {url}", file=sys.stderr, flush=True)
     pool: RayPool | None = None
+    registry = CollectorRegistry()
+    restarts_total = Counter(
+        "early_service_restarts",
+        "Services of the run started again after they exited",
+        ["role"],
+        registry=registry,
+    )
+    metrics_port = free_port()
+    http, _ = start_http_server(metrics_port, addr="127.0.0.1", registry=registry)
+    metrics_url = f"http://127.0.0.1:{metrics_port}/metrics"
+    ray_services: list[dict[str, Any]] | None = None
+
+    def start(service: ServiceProcess) -> None:
+        if service.log is not None:
+            service.log.close()
+        # A resumed run's logs, and a restarted service's, go on after what came before.
+        mode = "ab" if options.resume or service.process is not None else "wb"
+        service.log = (run_dir / "logs" / f"{service.name}.log").open(mode)
+        service.process = subprocess.Popen(
+            service.command,
+            stdout=service.log,
+            stderr=subprocess.STDOUT,
+            env={**env, THREADS_ENV: str(torch_threads(service.role))},
+        )
+
+    def listed() -> None:
+        write_services_json(run_dir, endpoint, services, ray_services, metrics_url)
+
     try:
         for service in services:
-            service.log = (run_dir / "logs" / f"{service.name}.log").open("wb")
-            service.process = subprocess.Popen(
-                service.command,
-                stdout=service.log,
-                stderr=subprocess.STDOUT,
-                env={**env, THREADS_ENV: str(torch_threads(service.role))},
-            )
-        write_services_json(run_dir, endpoint, services)
+            start(service)
+        listed()
         if options.ray:
             # Ray takes a while to start its workers; the local services are listed already.
             pool = start_ray_services(config, run, endpoint, options)
-            write_services_json(run_dir, endpoint, services, pool.describe())
+            ray_services = pool.describe()
+            listed()
+        supervise(services, run_dir, done, start, listed, restarts_total, options.policy)
         learner = services[0].process
         assert learner is not None
-        while not done.wait(0.25):
-            code = learner.poll()
-            if code is not None:
-                if (run_dir / "summary.json").is_file() and code == 0:
-                    break
-                raise LaunchError(
-                    f"the learner exited with code {code} before the run completed; "
-                    f"see {run_dir / 'logs' / 'learner.log'}"
-                )
         learner.wait(timeout=60)
     finally:
         stop_all(services, options.stop_timeout)
+        http.shutdown()
         if pool is not None:
             pool.shutdown()
         discovery_path(run_dir).unlink(missing_ok=True)
         subscriber.undeclare()
         hub.close()
-    return json.loads((run_dir / "summary.json").read_text())
+    summary = json.loads((run_dir / "summary.json").read_text())
+    summary["restarts"] = {service.name: service.restarts for service in services}
+    _write_json(run_dir / "summary.json", summary)
+    return summary
+
+
+def supervise(
+    services: list[ServiceProcess],
+    run_dir: Path,
+    done: threading.Event,
+    start: Callable[[ServiceProcess], None],
+    listed: Callable[[], None],
+    restarts_total: Counter,
+    policy: RestartPolicy,
+) -> None:
+    """Start again every service that exits before the run is complete, until it is.
+
+    The learner comes back from its checkpoint (``--resume``) and the actors with it:
+    their credit was counted in the learner that died. :class:`LaunchError` when a
+    service crash-loops (:class:`services.supervision.RestartPolicy`).
+    """
+    due: dict[str, float] = {}  # services waiting out their back-off: when they start
+
+    def log_of(service: ServiceProcess) -> Path:
+        return run_dir / "logs" / f"{service.name}.log"
+
+    while not done.wait(0.25):
+        now = time.monotonic()
+        for service in services:
+            if service.name in due:
+                if now >= due[service.name]:
+                    del due[service.name]
+                    start(service)
+                    service.restarts += 1
+                    policy.restarted(service.name)
+                    restarts_total.labels(role=service.role).inc()
+                    listed()
+                continue
+            assert service.process is not None
+            code = service.process.poll()
+            if code is None:
+                continue
+            if done.is_set() or (service.role == "learner" and code == 0 and _completed(run_dir)):
+                return  # services leave by themselves once the run is done
+            try:
+                delay = policy.exited(service.name, now)
+            except CrashLoop as error:
+                raise LaunchError(f"{error}; the run stops; see {log_of(service)}") from None
+            print(
+                f"{service.name} exited with code {code}; starting it again in {delay:.0f} s "
+                f"(see {log_of(service)})",
+                file=sys.stderr,
+                flush=True,
+            )
+            due[service.name] = now + delay
+            if service.role == "learner":
+                if "--resume" not in service.command:
+                    service.command.append("--resume")
+                for actor in (s for s in services if s.role == "actor" and s.name not in due):
+                    assert actor.process is not None
+                    actor.process.terminate()
+                    actor.process.wait()
+                    due[actor.name] = now + delay
+
+
+def _completed(run_dir: Path) -> bool:
+    try:
+        summary = json.loads((run_dir / "summary.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    return summary.get("status") == "completed"

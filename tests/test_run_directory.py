@@ -37,7 +37,7 @@ def test_claim_refuses_a_run_and_overwrite_removes_only_its_files(tmp_path: Path
     run = used_run_dir(tmp_path / "run")
     (run / "train.log").write_text("captured by whoever started the run\n")
     (run / "notes.txt").write_text("mine\n")
-    with pytest.raises(RunDirectoryInUse, match="config.json"):
+    with pytest.raises(RunDirectoryInUse, match=r"config\.json"):
         claim_run_directory(run)
     assert (run / "metrics.csv").is_file()
     claim_run_directory(run, overwrite=True)

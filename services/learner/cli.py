@@ -60,6 +60,13 @@ def learner_command(
             "NASA-TLX forms."
         ),
     ] = 0.0,
+    resume: Annotated[
+        bool,
+        typer.Option(
+            "--resume",
+            help="Go on from the run directory's checkpoint.pt (a restarted learner).",
+        ),
+    ] = False,
 ) -> None:
     """Train SAC on the transitions and demos of one run; write its run directory."""
     from services.learner.service import check_learner_options, run_learner
@@ -82,6 +89,7 @@ def learner_command(
         window=window,
         task_load_wait=task_load_wait,
         train_ahead=train_ahead,
+        resume=resume,
     )
 
 

@@ -34,6 +34,7 @@ rate the session once training is over.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import queue
@@ -49,6 +50,7 @@ import numpy as np
 import zenoh
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
+from early.checkpoint import CheckpointSchedule
 from early.learner import Learner
 from early.run_dir import RunDirectory
 from early.train import UPFRONT_METHODS, TrainConfig
@@ -141,6 +143,7 @@ class LearnerService:
         window: int,
         task_load_wait: float = 0.0,
         train_ahead: int = DEFAULT_TRAIN_AHEAD,
+        incarnation: int = 0,
     ):
         self.runtime = runtime
         self.task_load_wait = task_load_wait
@@ -153,12 +156,19 @@ class LearnerService:
         self.train_ahead = train_ahead
         self.metrics = LearnerMetrics(runtime.registry)
         self.metrics.demos.inc(learner.demos_used)  # reloaded from the demo store
-        self.flow = FlowControl(self.config.steps, window)
+        # A resumed learner grants only the steps the run still lacks.
+        self.flow = FlowControl(self.config.steps - learner.env_steps, window)
         self.events: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
         self.arrived: deque[Arrival] = deque()
         self.current: Arrival | None = None  # the batch being trained on
         self.skipped = 0  # updates owed that could not run (no batch in the buffer)
-        self.version = -1
+        if learner.resumed is not None:
+            self.skipped = learner.resumed["skipped"]
+        self.schedule = CheckpointSchedule(self.config.checkpoint_every, learner.env_steps)
+        self.checkpointed: tuple[int, int] | None = None  # (env step, updates) of the last
+        # Actors take only a newer version than theirs: each start of the learner
+        # numbers its weights above every version an earlier one published.
+        self.version = incarnation * VERSION_STRIDE - 1
         self.weights: zenoh.ZBytes | None = None  # the last version published, for re-sends
         self.wires: dict[tuple[str, ...], WeightsWire] = {}  # by the parts they carry
         self.published_at_update = 0
@@ -297,6 +307,8 @@ class LearnerService:
             self.serve_bus()
             if self.learner.maybe_evaluate() is not None:
                 self.on_evaluated()
+            if self.schedule.due(self.learner.env_steps):
+                self.save_checkpoint()
             if self.learner.env_steps >= self.config.steps:
                 break
             if self.arrived:
@@ -306,6 +318,14 @@ class LearnerService:
             else:
                 self.handle_events(wait=IDLE_WAIT)
         return self.finish(status)
+
+    def save_checkpoint(self) -> None:
+        """The learner's state into ``checkpoint.pt``: between updates, so it is whole
+        (batches queued and not yet learned are not in it; their actors' steps are lost)."""
+        seconds = self.learner.save_checkpoint({"skipped": self.skipped})
+        self.schedule.taken(self.learner.env_steps)
+        self.checkpointed = (self.learner.env_steps, self.learner.sac.updates)
+        log.info("checkpoint at env step %d in %.3f s", self.learner.env_steps, seconds)
 
     def handle_events(self, wait: float) -> None:
         """Everything the callbacks queued; wait up to ``wait`` seconds for the first."""
@@ -556,6 +576,8 @@ class LearnerService:
             self._closed = True
         for subscription in self.subscriptions:
             subscription.undeclare()
+        if self.checkpointed != (self.learner.env_steps, self.learner.sac.updates):
+            self.save_checkpoint()
         summary = self.learner.finish(status)
         if status == "completed" and self.task_load_wait > 0:
             self.wait_for_task_loads()
@@ -574,6 +596,23 @@ class LearnerService:
             self.flow.duplicates,
         )
         return summary
+
+
+INCARNATION_FILE = "learner.json"  # in the run directory: how often its learner started
+# Versions of one start of the learner: start k numbers its weights from k * VERSION_STRIDE,
+# which keeps 2**21 starts of 2**32 versions each within the messages' counter bound.
+VERSION_STRIDE = 2**32
+
+
+def next_incarnation(run_dir: Path) -> int:
+    """This start of the run's learner: 0 the first time, one more at each restart."""
+    path = Path(run_dir) / INCARNATION_FILE
+    starts = json.loads(path.read_text())["starts"] if path.is_file() else 0
+    Path(run_dir).mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps({"starts": starts + 1}) + "\n")
+    tmp.replace(path)
+    return starts
 
 
 def check_learner_options(
@@ -600,20 +639,38 @@ def run_learner(
     window: int = DEFAULT_WINDOW,
     task_load_wait: float = 0.0,
     train_ahead: int = DEFAULT_TRAIN_AHEAD,
+    resume: bool = False,
 ) -> dict[str, Any]:
     """Serve one run's learner until ``config.steps`` env steps are learned from; the summary.
 
     ``utd`` is updates per env step; ``publish_every`` is updates between weights;
     ``window`` is how many env steps an actor may run ahead of what was trained on;
     ``train_ahead`` is how many updates the learner may run for steps granted and
-    not yet arrived.
+    not yet arrived; ``resume`` goes on from the run directory's ``checkpoint.pt``
+    (from the first step, with every stored demo, if there is none yet).
     """
     check_learner_options(utd, publish_every, window, train_ahead)
+    incarnation = next_incarnation(run_dir)
     with ServiceRuntime(options, role="learner", ident="0") as runtime:
-        learner = Learner(config, RunDirectory(run_dir), mode="distributed")
+        learner = Learner(config, RunDirectory(run_dir), mode="distributed", resume=resume)
         service = LearnerService(
-            runtime, learner, utd, publish_every, window, task_load_wait, train_ahead
+            runtime,
+            learner,
+            utd,
+            publish_every,
+            window,
+            task_load_wait,
+            train_ahead,
+            incarnation=incarnation,
         )
+        if resume:
+            log.info(
+                "learner start %d resumes at env step %d, %d updates, %d demos",
+                incarnation,
+                learner.env_steps,
+                learner.sac.updates,
+                learner.demos_used,
+            )
         log.info(
             "learner of run %s: %d steps, utd %g, window %d, train ahead %d, metrics at %s",
             options.run,
