@@ -5,7 +5,8 @@ Each run is one ``early train --inline`` process writing ``OUT/runs/<task>-<meth
 or as Ray tasks on a cluster. A run already complete in ``OUT`` (its
 ``summary.json`` says ``completed`` and it was trained with the same options)
 is skipped, so an interrupted experiment resumes where it stopped; a
-half-finished run is deleted and redone. At the end ``OUT/summary.csv``,
+half-finished run goes on from its checkpoint (``early train --resume``) when
+it has one and runs on this machine, else it is deleted and redone. At the end ``OUT/summary.csv``,
 ``OUT/report.md`` and ``OUT/figures/`` describe the grid's runs::
 
     config = ExperimentConfig(tasks=["nav-1"], methods=["early", "sac-lfd"], seeds=[0, 1, 2],
@@ -31,6 +32,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+from early.checkpoint import CHECKPOINT_FILE
 from early.interrupts import sigterm_as_interrupt
 from early.report import ReportConfig, ReportFiles, write_report
 
@@ -203,6 +205,15 @@ def run_state(run_dir: Path, train_args: Sequence[str]) -> str:
     return "complete" if marker.get("train_args") == list(train_args) else "conflict"
 
 
+def resumable(run_dir: Path, train_args: Sequence[str]) -> bool:
+    """Whether a half-finished run has a checkpoint to go on from, with these options."""
+    try:
+        marker = json.loads((run_dir / RUN_MARKER).read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    return (run_dir / CHECKPOINT_FILE).is_file() and marker.get("train_args") == list(train_args)
+
+
 # --- runners: where a run's `early train` process lives ----------------------------------
 
 
@@ -231,6 +242,8 @@ def _train_command(args: Sequence[str], run_dir: Path) -> list[str]:
 class LocalRunner:
     """Each run an ``early train`` subprocess on this machine, its output in ``train.log``."""
 
+    resumes = True  # a run's directory stays here, so a half-finished run can go on
+
     def __init__(self, jobs: int, threads: int):
         self.slots = jobs
         self.threads = threads
@@ -238,7 +251,7 @@ class LocalRunner:
 
     def start(self, run: GridRun, args: list[str], run_dir: Path) -> None:
         env = {**os.environ, "EARLY_TORCH_THREADS": str(self.threads)}
-        with (run_dir / "train.log").open("wb") as log:
+        with (run_dir / "train.log").open("ab") as log:  # a resumed run's goes on
             # Own session: a Ctrl-C at the terminal reaches only the experiment, which
             # then interrupts each run once (a second SIGINT could break its clean exit).
             self._procs[run] = subprocess.Popen(
@@ -466,10 +479,13 @@ def run_experiment(
                 while pending and len(runner.running()) < runner.slots:
                     run = pending.pop(0)
                     run_dir = runs_dir / run.name
+                    args = config.train_args_of(run)
+                    if getattr(runner, "resumes", False) and resumable(run_dir, args):
+                        runner.start(run, ["--resume", str(run_dir)], run_dir)
+                        continue
                     if run_dir.exists():
                         shutil.rmtree(run_dir)  # half-finished: start again from nothing
                     run_dir.mkdir(parents=True)
-                    args = config.train_args_of(run)
                     (run_dir / RUN_MARKER).write_text(json.dumps({"train_args": args}) + "\n")
                     runner.start(run, args, run_dir)
                 for run, code in runner.finished():

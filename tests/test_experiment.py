@@ -199,3 +199,16 @@ def test_run_names_and_arguments():
     assert run.name == "nav-2-sac-lfd-4"
     args = config.train_args_of(run)
     assert args[:1] == ["--inline"] and args[args.index("--steps") + 1] == "500"
+
+
+def test_a_run_resumes_only_from_its_own_checkpoint(tmp_path: Path):
+    from early.experiment import resumable
+
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "experiment.json").write_text(json.dumps({"train_args": ["--seed", "0"]}))
+    assert not resumable(run_dir, ["--seed", "0"])  # no checkpoint yet
+    (run_dir / "checkpoint.pt").write_bytes(b"")
+    assert resumable(run_dir, ["--seed", "0"])
+    assert not resumable(run_dir, ["--seed", "1"])
+    assert not resumable(tmp_path / "missing", ["--seed", "0"])

@@ -139,9 +139,12 @@ def start_and_kill(args: list[str], run: Path, tmp_path: Path, after_step: int) 
         done = metrics.is_file() and any(r["env_step"] == str(after_step) for r in rows(metrics))
         return done and (run / CHECKPOINT_FILE).is_file()
 
-    wait_for(f"env step {after_step}", evaluated, 240, every=0.1, alive={"early": process}, log=log)
-    process.send_signal(signal.SIGKILL)
-    process.wait(timeout=30)
+    try:
+        # The learner plans the expert level first: minutes on a loaded machine.
+        wait_for(f"step {after_step}", evaluated, 600, every=0.1, alive={"early": process}, log=log)
+    finally:
+        process.send_signal(signal.SIGKILL)
+        process.wait(timeout=30)
 
 
 def test_train_resume_after_sigkill_inline(uninterrupted: Path, tmp_path: Path):

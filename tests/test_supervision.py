@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import urllib.request
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -64,22 +65,37 @@ def restarts_scraped(run_dir: Path) -> dict[str, float]:
     return found
 
 
+@contextlib.contextmanager
+def training(run_dir: Path, log: Path, *args: str) -> Iterator[subprocess.Popen]:
+    """``early train ARGS`` on ``run_dir``, stopped (SIGTERM) if the test ends before it."""
+    with log.open("w") as out:
+        process = subprocess.Popen(
+            [*EARLY, "train", *OPTIONS, *args, "--run-dir", str(run_dir)],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            env=child_env(run_dir.parent),
+        )
+    try:
+        yield process
+    finally:
+        if process.poll() is None:
+            process.terminate()
+            process.wait(timeout=60)
+
+
 def test_killed_actor_broker_and_oracle_are_restarted_and_the_run_completes(tmp_path: Path):
     run_dir = tmp_path / "run"
     log = tmp_path / "train.log"
-    command = [*EARLY, "train", *OPTIONS, "--steps", "1250", "--actors", "1"]
-    with log.open("w") as out:
-        process = subprocess.Popen(
-            [*command, "--run-dir", str(run_dir)],
-            stdout=out,
-            stderr=subprocess.STDOUT,
-            env=child_env(tmp_path),
-        )
+    with training(run_dir, log, "--steps", "1250", "--actors", "1") as process:
+        killed_and_restarted(run_dir, log, process)
+
+
+def killed_and_restarted(run_dir: Path, log: Path, process: subprocess.Popen) -> None:
     alive = {"early train": process}
     wait_for(
         "the first evaluation",
         lambda: evaluated(run_dir, 250),
-        240,
+        600,  # the learner plans the expert level first: minutes on a loaded machine
         every=0.1,
         alive=alive,
         log=log,
@@ -113,19 +129,16 @@ def test_a_crash_looping_service_stops_the_run_naming_its_log(tmp_path: Path):
     to look (here every start is killed; a service that fails by itself is the same)."""
     run_dir = tmp_path / "run"
     log = tmp_path / "train.log"
-    command = [*EARLY, "train", *OPTIONS, "--steps", "100000", "--actors", "1"]
-    with log.open("w") as out:
-        process = subprocess.Popen(
-            [*command, "--run-dir", str(run_dir)],
-            stdout=out,
-            stderr=subprocess.STDOUT,
-            env=child_env(tmp_path),
-        )
+    with training(run_dir, log, "--steps", "100000", "--actors", "1") as process:
+        crash_loop(run_dir, log, process)
+
+
+def crash_loop(run_dir: Path, log: Path, process: subprocess.Popen) -> None:
     alive = {"early train": process}
     wait_for(
         "the first evaluation",
         lambda: evaluated(run_dir, 250),
-        240,
+        600,  # the learner plans the expert level first: minutes on a loaded machine
         every=0.1,
         alive=alive,
         log=log,
