@@ -469,10 +469,9 @@ def supervise(
             if service.role == "learner":
                 if "--resume" not in service.command:
                     service.command.append("--resume")
-                for actor in (s for s in services if s.role == "actor" and s.name not in due):
-                    assert actor.process is not None
-                    actor.process.terminate()
-                    actor.process.wait()
+                actors = [s for s in services if s.role == "actor" and s.name not in due]
+                stop_all(actors, timeout=10.0)
+                for actor in actors:
                     due[actor.name] = now + delay
 
 
