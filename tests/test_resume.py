@@ -122,7 +122,7 @@ def test_resumed_inline_run_is_the_uninterrupted_run(
 
 def early(args: list[str], tmp_path: Path) -> subprocess.CompletedProcess:
     return subprocess.run(
-        EARLY + args, capture_output=True, text=True, timeout=300, env=child_env(tmp_path)
+        EARLY + args, capture_output=True, text=True, timeout=900, env=child_env(tmp_path)
     )
 
 

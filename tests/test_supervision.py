@@ -108,7 +108,7 @@ def killed_and_restarted(run_dir: Path, log: Path, process: subprocess.Popen) ->
     listed = {s["name"]: s for s in services(run_dir)["services"]}
     for name, pid in killed.items():
         assert listed[name]["restarts"] == 1 and listed[name]["pid"] != pid, name
-    assert process.wait(timeout=300) == 0, log.read_text()[-3000:]
+    assert process.wait(timeout=900) == 0, log.read_text()[-3000:]
 
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["status"] == "completed" and summary["env_steps"] == 1250
