@@ -16,8 +16,6 @@ from typing import Annotated, Any
 
 import typer
 
-import typer
-
 import early.cli as early_cli
 from early.cli import app
 from services.actor.cli import actor_command
@@ -66,7 +64,6 @@ def status_command(
     from rich.live import Live
 
     from services.status import observe_remote, observe_run, render
-
 
     def refuse(message: str) -> None:
         typer.echo(f"error: {message}", err=True)  # one line, unwrapped, for scripts too
