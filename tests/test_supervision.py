@@ -157,3 +157,33 @@ def crash_loop(run_dir: Path, log: Path, process: subprocess.Popen) -> None:
     assert "actor-0 exited 5 times within 60 s; the run stops" in text, text[-3000:]
     assert str(run_dir / "logs" / "actor-0.log") in text
     assert len(killed) == 5
+
+
+def test_a_killed_learner_resumes_from_its_checkpoint_with_its_actors(tmp_path: Path):
+    run_dir = tmp_path / "run"
+    log = tmp_path / "train.log"
+    args = ["--steps", "1000", "--actors", "1", "--checkpoint-every", "250"]
+    with training(run_dir, log, *args) as process:
+        alive = {"early train": process}
+        wait_for(
+            "the first checkpoint",
+            lambda: "checkpoint at env step 250" in learner_log(run_dir),
+            600,  # the learner plans the expert level first: minutes on a loaded machine
+            every=0.1,
+            alive=alive,
+            log=log,
+        )
+        os.kill(pid_of(run_dir, "learner"), signal.SIGKILL)
+        assert process.wait(timeout=900) == 0, log.read_text()[-3000:]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "completed" and summary["env_steps"] == 1000
+    assert summary["restarts"]["learner"] == 1 and summary["restarts"]["actor-0"] == 1
+    steps = [line.split(",")[0] for line in (run_dir / "metrics.csv").read_text().splitlines()]
+    assert steps == ["env_step", "250", "500", "750", "1000"]
+    assert json.loads((run_dir / "learner.json").read_text())["starts"] == 2
+    assert "learner start 1 resumes at env step 250" in learner_log(run_dir)
+
+
+def learner_log(run_dir: Path) -> str:
+    path = run_dir / "logs" / "learner.log"
+    return path.read_text() if path.is_file() else ""
