@@ -18,6 +18,7 @@ from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, T
 from typer._click.core import Parameter, ParameterSource
 
 from early import __version__
+from early.checkpoint import DEFAULT_CHECKPOINT_EVERY, CheckpointError
 from early.cli_input import (
     ConfigFileError,
     UsageErrorsOnOneLine,
@@ -33,6 +34,7 @@ from early.cli_input import (
 from early.evaluate import PROTOCOLS as PROTOCOL_NAMES
 from early.interrupts import sigterm_as_interrupt
 from early.learner import Progress as LearnerProgress
+from early.run_dir import LAUNCH_FILE
 from early.sac import SACConfig
 
 app = typer.Typer(
@@ -224,6 +226,48 @@ def _given(ctx: typer.Context, name: str) -> bool:
     return source in (ParameterSource.COMMANDLINE, ParameterSource.DEFAULT_MAP)
 
 
+# `early train` options that may differ on --resume: they shape no learning.
+RESUME_MAY_CHANGE = {"checkpoint_every"}
+# The command-line names of TrainConfig fields that are not spelled alike.
+OPTION_OF_FIELD = {"sac.compile": "compile_updates"}
+
+
+def _resumed_config(ctx: typer.Context, run_dir: Path, given: Any) -> tuple[Any, dict[str, Any]]:
+    """The configuration and launch options of the run in ``run_dir``, checked against the
+    options given on this command line (an option given must agree with the run's)."""
+    from early.config import TrainConfig
+
+    summary, config_file = run_dir / "summary.json", run_dir / "config.json"
+    if not config_file.is_file():
+        _fail(f"--resume {run_dir}: no run started there (no config.json)")
+    if summary.is_file() and json.loads(summary.read_text()).get("status") == "completed":
+        _fail(f"--resume {run_dir}: the run is complete; nothing to resume")
+    recorded = json.loads(config_file.read_text())
+    stored = TrainConfig.from_dict(recorded["config"])
+    launch_file = run_dir / LAUNCH_FILE
+    if launch_file.is_file():
+        launch = json.loads(launch_file.read_text())
+    else:  # a run the library's train() started
+        launch = {"inline": recorded.get("mode") == "inline", "options": {}}
+    ours, theirs = given.to_dict(), stored.to_dict()
+    for section, fields in theirs.items():
+        pairs = fields.items() if isinstance(fields, dict) else [(None, fields)]
+        for name, value in pairs:
+            key = section if name is None else f"{section}.{name}"
+            mine = ours[section] if name is None else ours[section][name]
+            option = OPTION_OF_FIELD.get(key, key.split(".")[-1])
+            source = ctx.get_parameter_source(option)
+            # By name: typer carries its own copy of click's ParameterSource.
+            if getattr(source, "name", None) != "COMMANDLINE" or mine == value:
+                continue
+            if key in RESUME_MAY_CHANGE:
+                setattr(stored, key, mine)
+                continue
+            flag = "--" + option.replace("_", "-")
+            _fail(f"{flag} {mine} differs from the run's {value} ({config_file})")
+    return stored, launch
+
+
 @app.command(epilog="Step counts may be written 100000, 100_000 or 1e5.")
 def train(
     ctx: typer.Context,
@@ -275,6 +319,31 @@ def train(
             show_default=False,
         ),
     ] = None,
+    overwrite: Annotated[
+        bool,
+        typer.Option(
+            "--overwrite",
+            help="Delete the run already in --run-dir and start a new one there.",
+            rich_help_panel=CORE,
+        ),
+    ] = False,
+    resume: Annotated[
+        Path | None,
+        typer.Option(
+            help="Go on with the run in this directory from its last checkpoint, with the "
+            "options it was started with.",
+            show_default=False,
+            rich_help_panel=CORE,
+        ),
+    ] = None,
+    checkpoint_every: Annotated[
+        int,
+        typer.Option(
+            help="Env steps between resumable checkpoints (0: only at the end).",
+            parser=step_count(0),
+            rich_help_panel=CORE,
+        ),
+    ] = DEFAULT_CHECKPOINT_EVERY,
     inline: Annotated[
         bool,
         typer.Option("--inline", help="Run every piece in this one process.", rich_help_panel=CORE),
@@ -616,9 +685,34 @@ def train(
         threshold_rule=threshold_rule,
         hindsight_goals=hindsight_goals,
         **file_settings,
+        checkpoint_every=checkpoint_every,
         sac=SACConfig(**(nested.get("sac", {}) | sac_settings)),
         **{name: sections[name](**settings) for name, settings in nested.items() if name != "sac"},
     )
+    launch_given = {
+        "--inline": inline,
+        "--actors": actors is not None,
+        "--oracle-workers": oracle_workers is not None,
+        "--ray": ray,
+        "--ray-address": ray_address is not None,
+        "--demonstrator": demonstrator != "rrt",
+        "--window": window is not None,
+        "--publish-every": publish_every is not None,
+        "--train-ahead": train_ahead is not None,
+    }
+    if resume is not None:
+        if run_dir is not None and run_dir.resolve() != resume.resolve():
+            _fail("--resume names the run directory; leave out --run-dir")
+        if overwrite:
+            _fail("--resume and --overwrite exclude each other")
+        for flag in (flag for flag, given in launch_given.items() if given):
+            _fail(f"{flag}: --resume goes on as the run was started ({LAUNCH_FILE})")
+        config, launch = _resumed_config(ctx, resume, config)
+        task, method, steps = config.task, config.method, config.steps
+        compile_updates = config.sac.compile
+        inline = launch["inline"]
+        launch_options = launch["options"]
+        run_dir = resume
     try:
         validate(config)
         threads_from_environment()
@@ -679,34 +773,56 @@ def train(
     if demonstrator != "human" and (problem := unsolvable_task_problem(chosen_task)):
         _fail(f"--task {task}: {problem}")
     run_dir = run_dir or default_run_dir(task, method, seed)
+    from early.run_dir import RunDirectoryInUse, claim_run_directory
+
+    if resume is None:
+        try:
+            claim_run_directory(run_dir, overwrite=overwrite)
+        except RunDirectoryInUse as error:
+            _fail(f"{error}; --resume {run_dir} goes on with it, --overwrite replaces it")
     console.print(f"run directory: [bold]{run_dir}[/bold]")
     if compile_updates:
         console.print(
             "SAC's update is compiled (torch.compile): the first update waits for a compile "
             "of 10-80 s, a few seconds once cached (--no-compile to skip)"
         )
+    options: dict[str, Any] = {
+        "ray": ray or ray_address is not None,
+        "ray_address": ray_address,
+        "demonstrator": demonstrator,
+        "teach_port": teach_port,
+        "human_timeout": human_timeout,
+        "teach_rate": teach_rate,
+        "learner_args": learner_args,
+    }
+    # Counts not given take the services' own defaults (EmbeddedOptions).
+    for name, count in (("actors", actors), ("oracle_workers", oracle_workers)):
+        if count is not None:
+            options[name] = count
+    resumed = resume is not None
+    if resumed:
+        options = launch_options
+    else:
+        Path(run_dir).mkdir(parents=True, exist_ok=True)
+        launch = {"inline": not distributed, "options": options if distributed else {}}
+        (Path(run_dir) / LAUNCH_FILE).write_text(json.dumps(launch, indent=2) + "\n")
     # A SIGTERM (kill, a batch scheduler) stops the run as Ctrl-C does: services stopped,
     # an "interrupted" summary written.
     from early.provenance import command_for_children
 
-    with sigterm_as_interrupt(), command_for_children(), TrainProgress(eval_every) as progress:
-        if distributed:
-            options = {
-                "ray": ray or ray_address is not None,
-                "ray_address": ray_address,
-                "demonstrator": demonstrator,
-                "teach_port": teach_port,
-                "human_timeout": human_timeout,
-                "teach_rate": teach_rate,
-                "learner_args": learner_args,
-            }
-            # Counts not given take the services' own defaults (EmbeddedOptions).
-            for name, count in (("actors", actors), ("oracle_workers", oracle_workers)):
-                if count is not None:
-                    options[name] = count
-            summary = DISTRIBUTED_RUNNER(config, run_dir, options, progress)
-        else:
-            summary = run_training(config, run_dir, progress)
+    with (
+        sigterm_as_interrupt(),
+        command_for_children(),
+        TrainProgress(config.eval_every) as progress,
+    ):
+        try:
+            if distributed:
+                options = options | {"resume": resumed}
+                summary = DISTRIBUTED_RUNNER(config, run_dir, options, progress)
+            else:
+                summary = run_training(config, run_dir, progress, resume=resumed)
+        except CheckpointError as error:
+            _fail(f"cannot resume {run_dir}: {error}")
     # The summary alone on stdout, so it pipes (`| jq`); progress and notes go to stderr.
     typer.echo(json.dumps(summary, indent=2))
 

@@ -18,6 +18,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from early.checkpoint import DEFAULT_CHECKPOINT_EVERY
 from early.demonstrator import OracleConfig
 from early.evaluate import PROTOCOLS
 from early.query import THRESHOLD_RULES, ratio_problem
@@ -110,6 +111,8 @@ class TrainConfig:
     # SAC-based methods: each roll-out step also enters the agent buffer with this many
     # goals reached later in its episode (early/hindsight.py); 0 is off.
     hindsight_goals: int = 0
+    # env steps between resumable checkpoints (checkpoint.pt; 0: only at the end)
+    checkpoint_every: int = DEFAULT_CHECKPOINT_EVERY
     sac: SACConfig = field(default_factory=SACConfig)
     sac_value: ValueSACConfig = field(default_factory=ValueSACConfig)
     oracle: OracleConfig = field(default_factory=OracleConfig)
@@ -127,6 +130,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
         if self.r_query is not None and (problem := ratio_problem(self.r_query)):
             raise ValueError(f"r_query {problem}")
+        if self.checkpoint_every < 0:
+            raise ValueError(f"checkpoint_every must not be negative, got {self.checkpoint_every}")
         if self.demo_budget < 0:
             raise ValueError(f"demo_budget must not be negative, got {self.demo_budget}")
         if self.sac.n_step < 1:

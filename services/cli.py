@@ -28,9 +28,13 @@ from services.query_broker.cli import broker_command
 def _run_distributed(
     config: Any, run_dir: Path, options: dict[str, Any], progress: Callable[[Any], None]
 ) -> dict[str, Any]:
-    from services.launcher import EmbeddedOptions, run_embedded
+    from services.launcher import EmbeddedOptions, LaunchError, run_embedded
 
-    return run_embedded(config, run_dir, EmbeddedOptions(**options), progress)
+    try:
+        return run_embedded(config, run_dir, EmbeddedOptions(**options), progress)
+    except LaunchError as error:
+        early_cli.console.print(f"[red]error:[/red] {error}", soft_wrap=True, highlight=False)
+        raise typer.Exit(code=1) from None
 
 
 early_cli.DISTRIBUTED_RUNNER = _run_distributed
