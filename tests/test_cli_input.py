@@ -157,7 +157,9 @@ def capture_train(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
     """Replace the inline trainer with one that records the config it was given."""
     seen: list[Any] = []
 
-    def fake(config: Any, run_dir: Path, progress: Any = None) -> dict[str, Any]:
+    def fake(
+        config: Any, run_dir: Path, progress: Any = None, resume: bool = False
+    ) -> dict[str, Any]:
         seen.append(config)
         return {"status": "completed"}
 
@@ -174,7 +176,8 @@ def test_a_config_file_sets_options_and_nested_settings(
         'method = "gail"\nsteps = "2e4"\neval-every = 500\ninline = true\n'
         "buffer_capacity = 5000\n[gail]\ndiscriminator_every = 3\n[oracle]\nmax_attempts = 4\n"
     )
-    result = invoke(["train", "--config", str(path), "--steps", "3000", "--no-compile"])
+    args = ["train", "--config", str(path), "--steps", "3000", "--no-compile"]
+    result = invoke([*args, "--run-dir", str(tmp_path / "r")])
     assert result.exit_code == 0, result.output
     (config,) = seen
     assert config.method == "gail" and config.eval_every == 500 and config.buffer_capacity == 5000
