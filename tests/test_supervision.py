@@ -83,14 +83,10 @@ def training(run_dir: Path, log: Path, *args: str) -> Iterator[subprocess.Popen]
             process.wait(timeout=60)
 
 
-def test_killed_actor_broker_and_oracle_are_restarted_and_the_run_completes(tmp_path: Path):
-    run_dir = tmp_path / "run"
-    log = tmp_path / "train.log"
-    with training(run_dir, log, "--steps", "1250", "--actors", "1") as process:
-        killed_and_restarted(run_dir, log, process)
-
-
-def killed_and_restarted(run_dir: Path, log: Path, process: subprocess.Popen) -> None:
+def wait_for_first_evaluation(
+    run_dir: Path, log: Path, process: subprocess.Popen
+) -> dict[str, subprocess.Popen]:
+    """Wait until the run has evaluated once; the processes to keep an eye on after."""
     alive = {"early train": process}
     wait_for(
         "the first evaluation",
@@ -100,6 +96,18 @@ def killed_and_restarted(run_dir: Path, log: Path, process: subprocess.Popen) ->
         alive=alive,
         log=log,
     )
+    return alive
+
+
+def test_killed_actor_broker_and_oracle_are_restarted_and_the_run_completes(tmp_path: Path):
+    run_dir = tmp_path / "run"
+    log = tmp_path / "train.log"
+    with training(run_dir, log, "--steps", "1250", "--actors", "1") as process:
+        killed_and_restarted(run_dir, log, process)
+
+
+def killed_and_restarted(run_dir: Path, log: Path, process: subprocess.Popen) -> None:
+    alive = wait_for_first_evaluation(run_dir, log, process)
     killed = {name: pid_of(run_dir, name) for name in ("actor-0", "broker", "oracle-0")}
     for pid in killed.values():
         os.kill(pid, signal.SIGKILL)
@@ -134,15 +142,7 @@ def test_a_crash_looping_service_stops_the_run_naming_its_log(tmp_path: Path):
 
 
 def crash_loop(run_dir: Path, log: Path, process: subprocess.Popen) -> None:
-    alive = {"early train": process}
-    wait_for(
-        "the first evaluation",
-        lambda: evaluated(run_dir, 250),
-        600,  # the learner plans the expert level first: minutes on a loaded machine
-        every=0.1,
-        alive=alive,
-        log=log,
-    )
+    wait_for_first_evaluation(run_dir, log, process)
     killed: set[int] = set()
     while process.poll() is None and len(killed) < 10:
         pid = pid_of(run_dir, "actor-0")
