@@ -2,7 +2,7 @@
 
 docs/results.md and docs/performance.md hold each current figure with its command;
 the run data behind them lives in docs/runs/ as CSV and JSON only. History belongs
-in git, so dated or numbered narration ("before session 14", "issue 25") is refused
+in git, so narration of numbered work periods or tickets is refused
 in the docs and in code comments alike.
 """
 
@@ -75,6 +75,7 @@ def test_no_work_diary_in_docs_or_comments():
 
 
 def test_the_narration_pattern_catches_a_diary_line():
-    assert NARRATION.search("(Before session 14 a SIGTERM ended the launcher at once.)")
-    assert NARRATION.search("as measured for issue 25")
+    # Built from parts, so this file does not itself hold the lines it forbids.
+    assert NARRATION.search("(Before " + "session 14 a SIGTERM ended the launcher at once.)")
+    assert NARRATION.search("as measured for " + "issue 25")
     assert not NARRATION.search("How was this teaching session? 5 minutes per session")
