@@ -471,6 +471,14 @@ def train(
         bool,
         typer.Option(help="Layer norm in the critics' hidden layers.", rich_help_panel=SAC_PANEL),
     ] = SAC_DEFAULTS.critic_layer_norm,
+    scale_inputs: Annotated[
+        bool,
+        typer.Option(
+            help="Divide observations by the map size before SAC's networks; "
+            "--no-scale-inputs: raw map coordinates, as the paper's code.",
+            rich_help_panel=SAC_PANEL,
+        ),
+    ] = SAC_DEFAULTS.scale_inputs,
     backup_entropy: Annotated[
         bool,
         typer.Option(
@@ -644,7 +652,7 @@ def train(
 
     # The twin-Q SAC's own settings: DDPG-LfD and BC learn otherwise, sac-value has its own.
     sac_only = ("autotune_entropy", "alpha", "target_entropy", "reward_scale")
-    sac_only += ("critic_layer_norm", "initial_std")
+    sac_only += ("critic_layer_norm", "scale_inputs", "initial_std")
     uses_sac = METHODS[method].agent in (SACAgent.build, GAILAgent.build)
     for name in (n for n in sac_only if _given(ctx, n)):
         if not uses_sac:
@@ -662,6 +670,7 @@ def train(
         "target_entropy": target_entropy,
         "initial_std": initial_std,
         "critic_layer_norm": critic_layer_norm,
+        "scale_inputs": scale_inputs,
         "backup_entropy": backup_entropy,
         "demo_bc": demo_bc,
         "n_step": n_step,

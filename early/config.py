@@ -163,6 +163,7 @@ class TrainConfig:
             "compile": self.sac.compile,
             "backup_entropy": not self.sac.backup_entropy,
             "demo_bc": self.sac.demo_bc != 0,
+            "scale_inputs": not self.sac.scale_inputs,
         }
         return [name for name, used in sac_settings.items() if used]
 

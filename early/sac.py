@@ -68,6 +68,10 @@ class SACConfig:
     target_entropy: float | None = None  # None: -action_dim
     initial_std: float | None = None  # the untrained policy's std; None: exp(-1.5) = 0.22
     critic_layer_norm: bool = True  # layer norm in the critics' hidden layers
+    # Divide observations by the map size before the networks (inputs in [0, 1]). Off,
+    # the networks see raw map coordinates (0-20), as the paper's code feeds them: the
+    # first layers then start out 20 times steeper along the map.
+    scale_inputs: bool = True
     # Keep the entropy bonus in the critics' target (soft Q, as in Haarnoja 2018). Without
     # it the critics value rewards alone and the entropy only shapes the actor's loss:
     # with a negative target entropy the bonus is a cost of about alpha * |H| per step,
@@ -197,6 +201,8 @@ def build_networks(
 ) -> tuple[Actor, TwinQ]:
     """The policy and twin critics a config describes (for the learner and for actors' copies)."""
     obs_high = np.asarray(obs_high, dtype=np.float64)
+    if not config.scale_inputs:
+        obs_high = np.ones_like(obs_high)
     actor = Actor(obs_dim, action_dim, config.hidden, obs_high, config.initial_std)
     critic = TwinQ(obs_dim, action_dim, config.hidden, obs_high, config.critic_layer_norm)
     return actor, critic

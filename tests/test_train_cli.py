@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from early.demo_store import DemoStore
 from support import child_env, wait_for
@@ -191,6 +192,16 @@ def test_a_run_without_entropy_backup_trains_and_records_its_setting(tmp_path: P
     assert config["sac"]["backup_entropy"] is False
 
 
+def test_a_run_on_raw_coordinates_trains_and_its_networks_see_them_unscaled(tmp_path: Path):
+    args = ["train", "--inline", "--steps", "600", "--eval-every", "300", "--eval-episodes", "10"]
+    result = run_cli([*args, "--no-scale-inputs", "--run-dir", str(tmp_path / "r")], tmp_path)
+    assert result.returncode == 0, result.stderr
+    config = json.loads((tmp_path / "r" / "config.json").read_text())["config"]
+    assert config["sac"]["scale_inputs"] is False
+    saved = torch.load(tmp_path / "r" / "policy.pt", weights_only=False)
+    assert torch.equal(saved["sac"]["actor"]["obs_scale"], torch.ones(4))
+
+
 def test_a_run_with_demo_cloning_trains_and_records_its_setting(tmp_path: Path):
     args = ["train", "--inline", "--steps", "600", "--eval-every", "300", "--eval-episodes", "10"]
     result = run_cli([*args, "--demo-bc", "0.4", "--run-dir", str(tmp_path / "r")], tmp_path)
@@ -225,6 +236,8 @@ def test_a_compiled_run_trains_and_records_its_setting(tmp_path: Path):
         (["--method", "bc", "--compile"], "--compile is a setting of the SAC learner"),
         (["--method", "bc", "--no-backup-entropy"], "--backup-entropy is a setting of the SAC"),
         (["--learner", "sac-value", "--no-backup-entropy"], "--backup-entropy is a setting of"),
+        (["--method", "ddpg-lfd", "--no-scale-inputs"], "--scale-inputs is a setting of SAC"),
+        (["--learner", "sac-value", "--no-scale-inputs"], "--scale-inputs is a setting of"),
         (["--demo-bc", "-1"], "'--demo-bc': must be at least 0, got -1"),
         (["--method", "bc", "--demo-bc", "0.4"], "--demo-bc is a setting of the SAC learner"),
         (["--r-query", "1.5"], "--r-query must lie in [0, 1], got 1.5"),
