@@ -479,6 +479,10 @@ def train(
             rich_help_panel=SAC_PANEL,
         ),
     ] = SAC_DEFAULTS.scale_inputs,
+    actor_layer_norm: Annotated[
+        bool,
+        typer.Option(help="Layer norm in the policy's hidden layers.", rich_help_panel=SAC_PANEL),
+    ] = SAC_DEFAULTS.actor_layer_norm,
     backup_entropy: Annotated[
         bool,
         typer.Option(
@@ -652,7 +656,7 @@ def train(
 
     # The twin-Q SAC's own settings: DDPG-LfD and BC learn otherwise, sac-value has its own.
     sac_only = ("autotune_entropy", "alpha", "target_entropy", "reward_scale")
-    sac_only += ("critic_layer_norm", "scale_inputs", "initial_std")
+    sac_only += ("critic_layer_norm", "actor_layer_norm", "scale_inputs", "initial_std")
     uses_sac = METHODS[method].agent in (SACAgent.build, GAILAgent.build)
     for name in (n for n in sac_only if _given(ctx, n)):
         if not uses_sac:
@@ -671,6 +675,7 @@ def train(
         "initial_std": initial_std,
         "critic_layer_norm": critic_layer_norm,
         "scale_inputs": scale_inputs,
+        "actor_layer_norm": actor_layer_norm,
         "backup_entropy": backup_entropy,
         "demo_bc": demo_bc,
         "n_step": n_step,

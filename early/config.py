@@ -164,6 +164,7 @@ class TrainConfig:
             "backup_entropy": not self.sac.backup_entropy,
             "demo_bc": self.sac.demo_bc != 0,
             "scale_inputs": not self.sac.scale_inputs,
+            "actor_layer_norm": self.sac.actor_layer_norm,
         }
         return [name for name, used in sac_settings.items() if used]
 

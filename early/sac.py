@@ -72,6 +72,10 @@ class SACConfig:
     # the networks see raw map coordinates (0-20), as the paper's code feeds them: the
     # first layers then start out 20 times steeper along the map.
     scale_inputs: bool = True
+    # Layer norm in the policy's hidden layers too. Where the default policy fell back
+    # after converging, most of its second layer's units were inactive on the whole map
+    # and its mean had a fixed point below the gap; normalised layers keep units alive.
+    actor_layer_norm: bool = False
     # Keep the entropy bonus in the critics' target (soft Q, as in Haarnoja 2018). Without
     # it the critics value rewards alone and the entropy only shapes the actor's loss:
     # with a negative target entropy the bonus is a cost of about alpha * |H| per step,
@@ -111,8 +115,10 @@ class Actor(nn.Module):
         hidden: int,
         obs_high: np.ndarray,
         initial_std: float | None = None,
+        layer_norm: bool = False,
     ):
         super().__init__()
+        self.layer_norm = layer_norm  # normalise each hidden layer before its ReLU
         # Observations are positions on the map; dividing by the map size keeps inputs in [0, 1].
         self.register_buffer("obs_scale", torch.as_tensor(1.0 / obs_high, dtype=torch.float32))
         self.body = nn.Sequential(
@@ -130,7 +136,7 @@ class Actor(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The mean and log-std of the action before tanh (:func:`early.sac_update.actor_heads`)."""
-        heads = actor_heads(ActorParams.of(self), self.obs_scale, obs)
+        heads = actor_heads(ActorParams.of(self), self.obs_scale, obs, self.layer_norm)
         return heads.mean, log_std_of(heads.squashed_log_std)
 
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -138,7 +144,7 @@ class Actor(nn.Module):
 
         The maths is :func:`early.sac_update.actor_forward`, which the update uses too.
         """
-        drawn = actor_forward(ActorParams.of(self), self.obs_scale, obs)
+        drawn = actor_forward(ActorParams.of(self), self.obs_scale, obs, self.layer_norm)
         return drawn.action, drawn.log_prob
 
     def draw(self, obs: torch.Tensor) -> torch.Tensor:
@@ -147,11 +153,12 @@ class Actor(nn.Module):
         What acting needs: a roll-out draws one action per env step, and the
         log-probability was about a third of that draw's time (docs/performance.md).
         """
-        return draw_action(ActorParams.of(self), self.obs_scale, obs).action
+        return draw_action(ActorParams.of(self), self.obs_scale, obs, self.layer_norm).action
 
     def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
         """The evaluation action: tanh of the mean."""
-        return torch.tanh(actor_heads(ActorParams.of(self), self.obs_scale, obs).mean)
+        heads = actor_heads(ActorParams.of(self), self.obs_scale, obs, self.layer_norm)
+        return torch.tanh(heads.mean)
 
 
 class TwinQ(nn.Module):
@@ -203,7 +210,9 @@ def build_networks(
     obs_high = np.asarray(obs_high, dtype=np.float64)
     if not config.scale_inputs:
         obs_high = np.ones_like(obs_high)
-    actor = Actor(obs_dim, action_dim, config.hidden, obs_high, config.initial_std)
+    actor = Actor(
+        obs_dim, action_dim, config.hidden, obs_high, config.initial_std, config.actor_layer_norm
+    )
     critic = TwinQ(obs_dim, action_dim, config.hidden, obs_high, config.critic_layer_norm)
     return actor, critic
 
@@ -292,6 +301,7 @@ class SAC:
             layer_norm=self.critic.layer_norm,
             backup_entropy=self.config.backup_entropy,
             demo_bc=self.config.demo_bc,
+            actor_layer_norm=self.actor.layer_norm,
             adam=adam,
         )
         self._actor_params = ActorParams.of(self.actor)

@@ -85,6 +85,25 @@ def _affine(bias: torch.Tensor, x: torch.Tensor, weight: torch.Tensor) -> torch.
     return torch.addmm(bias, x, weight) if x.dim() == 2 else torch.baddbmm(bias, x, weight)
 
 
+Stats = tuple[torch.Tensor, torch.Tensor] | None  # a layer norm's mean and 1/std per row
+
+
+def _normed(x: torch.Tensor, layer_norm: bool) -> tuple[torch.Tensor, Stats]:
+    if not layer_norm:
+        return x, None
+    out, mean, rstd = torch.native_layer_norm(x, x.shape[-1:], None, None, _LAYER_NORM_EPS)
+    return out, (mean, rstd)
+
+
+def _normed_backward(grad: torch.Tensor, x: torch.Tensor, stats: Stats) -> torch.Tensor:
+    if stats is None:
+        return grad
+    mean, rstd = stats
+    return _layer_norm_backward(
+        grad, x, x.shape[-1:], mean, rstd, None, None, [True, False, False]
+    )[0]
+
+
 # --- The policy ---------------------------------------------------------------------
 
 
@@ -116,6 +135,17 @@ class ActorParams(NamedTuple):
         )
 
 
+class ActorNorms(NamedTuple):
+    """The policy's hidden layers before layer norm, and each norm's mean and 1/std per row."""
+
+    pre_norm1: torch.Tensor  # (B, H)
+    mean1: torch.Tensor  # (B, 1)
+    rstd1: torch.Tensor  # (B, 1)
+    pre_norm2: torch.Tensor
+    mean2: torch.Tensor
+    rstd2: torch.Tensor
+
+
 class ActorHeads(NamedTuple):
     """The policy's two heads on a batch of observations, and the activations below them."""
 
@@ -124,16 +154,29 @@ class ActorHeads(NamedTuple):
     h2: torch.Tensor  # (B, H), after ReLU
     mean: torch.Tensor  # (B, A)
     squashed_log_std: torch.Tensor  # (B, A), tanh of the log-std head
+    norms: ActorNorms | None  # None without layer norm
 
 
-def actor_heads(p: ActorParams, obs_scale: torch.Tensor, obs: torch.Tensor) -> ActorHeads:
-    """``Actor.forward`` before the log-std's affine map, keeping its activations."""
+def actor_heads(
+    p: ActorParams, obs_scale: torch.Tensor, obs: torch.Tensor, layer_norm: bool = False
+) -> ActorHeads:
+    """``Actor.forward`` before the log-std's affine map, keeping its activations.
+
+    With ``layer_norm`` each hidden layer is normalised (no affine) before its ReLU,
+    as the critics' are."""
     inputs = obs * obs_scale
-    h1 = torch.relu(_affine(p.b1, inputs, p.w1.t()))
-    h2 = torch.relu(_affine(p.b2, h1, p.w2.t()))
+    pre_norm1 = _affine(p.b1, inputs, p.w1.t())
+    normed1, stats1 = _normed(pre_norm1, layer_norm)
+    h1 = torch.relu(normed1)
+    pre_norm2 = _affine(p.b2, h1, p.w2.t())
+    normed2, stats2 = _normed(pre_norm2, layer_norm)
+    h2 = torch.relu(normed2)
     mean = _affine(p.b_mean, h2, p.w_mean.t())
     squashed = torch.tanh(_affine(p.b_log_std, h2, p.w_log_std.t()))
-    return ActorHeads(inputs, h1, h2, mean, squashed)
+    norms = None
+    if stats1 is not None and stats2 is not None:
+        norms = ActorNorms(pre_norm1, *stats1, pre_norm2, *stats2)
+    return ActorHeads(inputs, h1, h2, mean, squashed, norms)
 
 
 def log_std_of(squashed_log_std: torch.Tensor) -> torch.Tensor:
@@ -152,10 +195,18 @@ class ActorPass(NamedTuple):
     squashed_log_std: torch.Tensor  # (B, A), tanh of the log-std head
     std: torch.Tensor  # (B, A)
     noise: torch.Tensor  # (B, A)
+    norms: ActorNorms | None
 
     def split(self, rows: int) -> tuple[ActorPass, ActorPass]:
         """The pass over the first ``rows`` observations, and over the rest."""
-        return ActorPass(*(t[:rows] for t in self)), ActorPass(*(t[rows:] for t in self))
+        tensors = [t for t in self[:-1]]
+        norms = self.norms
+        head = None if norms is None else ActorNorms(*(t[:rows] for t in norms))
+        tail = None if norms is None else ActorNorms(*(t[rows:] for t in norms))
+        return (
+            ActorPass(*(t[:rows] for t in tensors), head),
+            ActorPass(*(t[rows:] for t in tensors), tail),
+        )
 
 
 class ActorDraw(NamedTuple):
@@ -169,11 +220,13 @@ class ActorDraw(NamedTuple):
     action: torch.Tensor  # (B, A)
 
 
-def draw_action(p: ActorParams, obs_scale: torch.Tensor, obs: torch.Tensor) -> ActorDraw:
+def draw_action(
+    p: ActorParams, obs_scale: torch.Tensor, obs: torch.Tensor, layer_norm: bool = False
+) -> ActorDraw:
     """``Actor.draw``: a sampled action, without its log-probability. Acting needs no
     more, and this is the first half of :func:`actor_forward`, so the two draw the
     same action from the same noise."""
-    heads = actor_heads(p, obs_scale, obs)
+    heads = actor_heads(p, obs_scale, obs, layer_norm)
     log_std = log_std_of(heads.squashed_log_std)
     std = log_std.exp()
     noise = torch.randn_like(heads.mean)
@@ -181,15 +234,25 @@ def draw_action(p: ActorParams, obs_scale: torch.Tensor, obs: torch.Tensor) -> A
     return ActorDraw(heads, log_std, std, noise, pre_tanh, torch.tanh(pre_tanh))
 
 
-def actor_forward(p: ActorParams, obs_scale: torch.Tensor, obs: torch.Tensor) -> ActorPass:
+def actor_forward(
+    p: ActorParams, obs_scale: torch.Tensor, obs: torch.Tensor, layer_norm: bool = False
+) -> ActorPass:
     """``Actor.sample``: a reparameterised action and its log-probability, keeping what
     :func:`actor_backward` needs."""
-    heads, log_std, std, noise, pre_tanh, action = draw_action(p, obs_scale, obs)
+    heads, log_std, std, noise, pre_tanh, action = draw_action(p, obs_scale, obs, layer_norm)
     log_prob = (-0.5 * noise.square() - log_std - _HALF_LOG_2PI).sum(-1)
     # log|d tanh(u)/du| = 2 (log 2 - u - softplus(-2u)), the numerically stable form.
     log_prob = log_prob - (2.0 * (_LOG_2 - pre_tanh - F.softplus(-2.0 * pre_tanh))).sum(-1)
     return ActorPass(
-        action, log_prob, heads.inputs, heads.h1, heads.h2, heads.squashed_log_std, std, noise
+        action,
+        log_prob,
+        heads.inputs,
+        heads.h1,
+        heads.h2,
+        heads.squashed_log_std,
+        std,
+        noise,
+        heads.norms,
     )
 
 
@@ -207,7 +270,12 @@ def actor_backward(
     d_log_std = d_pre_tanh * saved.noise * saved.std - d_log_prob
     d_head = d_log_std * (LOG_STD_HALF_RANGE * (1.0 - saved.squashed_log_std.square()))
     d_h2 = _relu_backward(_matmul(d_pre_tanh, p.w_mean) + _matmul(d_head, p.w_log_std), saved.h2, 0)
+    norms = saved.norms
+    if norms is not None:
+        d_h2 = _normed_backward(d_h2, norms.pre_norm2, (norms.mean2, norms.rstd2))
     d_h1 = _relu_backward(d_h2 @ p.w2, saved.h1, 0)
+    if norms is not None:
+        d_h1 = _normed_backward(d_h1, norms.pre_norm1, (norms.mean1, norms.rstd1))
     return ActorParams(
         d_h1.t() @ saved.inputs,
         d_h1.sum(0),
@@ -240,9 +308,6 @@ class CriticParams(NamedTuple):
         return cls(*critic.weights, *critic.biases)
 
 
-Stats = tuple[torch.Tensor, torch.Tensor] | None  # a layer norm's mean and 1/std per row
-
-
 class CriticPass(NamedTuple):
     """Both critics' values and what their gradients need."""
 
@@ -254,22 +319,6 @@ class CriticPass(NamedTuple):
     pre_norm2: torch.Tensor
     norm2: Stats
     h2: torch.Tensor
-
-
-def _normed(x: torch.Tensor, layer_norm: bool) -> tuple[torch.Tensor, Stats]:
-    if not layer_norm:
-        return x, None
-    out, mean, rstd = torch.native_layer_norm(x, x.shape[-1:], None, None, _LAYER_NORM_EPS)
-    return out, (mean, rstd)
-
-
-def _normed_backward(grad: torch.Tensor, x: torch.Tensor, stats: Stats) -> torch.Tensor:
-    if stats is None:
-        return grad
-    mean, rstd = stats
-    return _layer_norm_backward(
-        grad, x, x.shape[-1:], mean, rstd, None, None, [True, False, False]
-    )[0]
 
 
 def critic_forward(
@@ -431,6 +480,7 @@ class UpdateSettings:
     backup_entropy: bool
     adam: AdamSettings
     demo_bc: float = 0.0
+    actor_layer_norm: bool = False
 
 
 class AdamStates(NamedTuple):
@@ -487,7 +537,7 @@ def sac_update(
     # (for its own loss below) with the same weights, so one pass over both serves.
     next_obs = batch.next_observations
     next_pass, pi = actor_forward(
-        actor, obs_scale, torch.cat([next_obs, batch.observations])
+        actor, obs_scale, torch.cat([next_obs, batch.observations]), settings.actor_layer_norm
     ).split(n)
     target_pass = critic_forward(
         critic_target, input_scale, settings.layer_norm, next_obs, next_pass.action
@@ -561,4 +611,5 @@ def sac_update_and_draw(
     order on the same random generator.
     """
     values = sac_update(*inputs)
-    return values, draw_action(inputs.actor, inputs.obs_scale, obs[None]).action[0]
+    layer_norm = inputs.settings.actor_layer_norm
+    return values, draw_action(inputs.actor, inputs.obs_scale, obs[None], layer_norm).action[0]
