@@ -483,6 +483,15 @@ def train(
         bool,
         typer.Option(help="Layer norm in the policy's hidden layers.", rich_help_panel=SAC_PANEL),
     ] = SAC_DEFAULTS.actor_layer_norm,
+    mean_action_q: Annotated[
+        float,
+        typer.Option(
+            help="Weight of the policy's mean action's Q in its loss, beside its sampled "
+            "actions' (0: off).",
+            parser=real(least=0.0),
+            rich_help_panel=SAC_PANEL,
+        ),
+    ] = SAC_DEFAULTS.mean_action_q,
     backup_entropy: Annotated[
         bool,
         typer.Option(
@@ -657,6 +666,7 @@ def train(
     # The twin-Q SAC's own settings: DDPG-LfD and BC learn otherwise, sac-value has its own.
     sac_only = ("autotune_entropy", "alpha", "target_entropy", "reward_scale")
     sac_only += ("critic_layer_norm", "actor_layer_norm", "scale_inputs", "initial_std")
+    sac_only += ("mean_action_q",)
     uses_sac = METHODS[method].agent in (SACAgent.build, GAILAgent.build)
     for name in (n for n in sac_only if _given(ctx, n)):
         if not uses_sac:
@@ -676,6 +686,7 @@ def train(
         "critic_layer_norm": critic_layer_norm,
         "scale_inputs": scale_inputs,
         "actor_layer_norm": actor_layer_norm,
+        "mean_action_q": mean_action_q,
         "backup_entropy": backup_entropy,
         "demo_bc": demo_bc,
         "n_step": n_step,

@@ -146,8 +146,10 @@ class TrainConfig:
                 raise ValueError(
                     f"unknown {name} '{getattr(self, name)}'; choose one of {', '.join(allowed)}"
                 )
-        if not (math.isfinite(self.sac.demo_bc) and self.sac.demo_bc >= 0):
-            raise ValueError(f"demo_bc must be a finite weight >= 0, got {self.sac.demo_bc}")
+        for name in ("demo_bc", "mean_action_q"):
+            weight = getattr(self.sac, name)
+            if not (math.isfinite(weight) and weight >= 0):
+                raise ValueError(f"{name} must be a finite weight >= 0, got {weight}")
         if self.hindsight_goals < 0:
             raise ValueError(f"hindsight_goals must not be negative, got {self.hindsight_goals}")
         if self.hindsight_goals and self.sac.n_step > 1:
@@ -165,6 +167,7 @@ class TrainConfig:
             "demo_bc": self.sac.demo_bc != 0,
             "scale_inputs": not self.sac.scale_inputs,
             "actor_layer_norm": self.sac.actor_layer_norm,
+            "mean_action_q": self.sac.mean_action_q != 0,
         }
         return [name for name, used in sac_settings.items() if used]
 

@@ -76,6 +76,10 @@ class SACConfig:
     # after converging, most of its second layer's units were inactive on the whole map
     # and its mean had a fixed point below the gap; normalised layers keep units alive.
     actor_layer_norm: bool = False
+    # Weight of a second policy term, -mean_action_q * min Q(s, tanh(mean)): evaluation
+    # acts with the mean, and where the sampled actions' good directions part (left or
+    # right round a wall) their mean can be an action the critics rate poorly. 0: off.
+    mean_action_q: float = 0.0
     # Keep the entropy bonus in the critics' target (soft Q, as in Haarnoja 2018). Without
     # it the critics value rewards alone and the entropy only shapes the actor's loss:
     # with a negative target entropy the bonus is a cost of about alpha * |H| per step,
@@ -302,6 +306,7 @@ class SAC:
             backup_entropy=self.config.backup_entropy,
             demo_bc=self.config.demo_bc,
             actor_layer_norm=self.actor.layer_norm,
+            mean_action_q=self.config.mean_action_q,
             adam=adam,
         )
         self._actor_params = ActorParams.of(self.actor)

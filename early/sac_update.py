@@ -195,6 +195,7 @@ class ActorPass(NamedTuple):
     squashed_log_std: torch.Tensor  # (B, A), tanh of the log-std head
     std: torch.Tensor  # (B, A)
     noise: torch.Tensor  # (B, A)
+    mean: torch.Tensor  # (B, A), before tanh
     norms: ActorNorms | None
 
     def split(self, rows: int) -> tuple[ActorPass, ActorPass]:
@@ -252,15 +253,21 @@ def actor_forward(
         heads.squashed_log_std,
         std,
         noise,
+        heads.mean,
         heads.norms,
     )
 
 
 def actor_backward(
-    p: ActorParams, saved: ActorPass, d_action: torch.Tensor, d_log_prob: torch.Tensor
+    p: ActorParams,
+    saved: ActorPass,
+    d_action: torch.Tensor,
+    d_log_prob: torch.Tensor,
+    d_mean: torch.Tensor | None = None,
 ) -> ActorParams:
     """Gradients of a loss w.r.t. the policy's tensors, given its gradient w.r.t. the action
-    (``(B, A)``) and w.r.t. each log-probability (one value, the same for every row).
+    (``(B, A)``) and w.r.t. each log-probability (one value, the same for every row), and
+    optionally w.r.t. the mean before tanh through terms other than the action.
 
     With ``u = mean + std * noise`` and ``a = tanh(u)``: ``d log_prob / du = 2a`` (the
     tanh correction's derivative) and ``d log_prob / d log_std = -1`` at fixed noise.
@@ -269,7 +276,9 @@ def actor_backward(
     d_pre_tanh = d_action * (1.0 - a.square()) + (2.0 * d_log_prob) * a
     d_log_std = d_pre_tanh * saved.noise * saved.std - d_log_prob
     d_head = d_log_std * (LOG_STD_HALF_RANGE * (1.0 - saved.squashed_log_std.square()))
-    d_h2 = _relu_backward(_matmul(d_pre_tanh, p.w_mean) + _matmul(d_head, p.w_log_std), saved.h2, 0)
+    d_mean_head = d_pre_tanh if d_mean is None else d_pre_tanh + d_mean
+    d_h2 = _matmul(d_mean_head, p.w_mean) + _matmul(d_head, p.w_log_std)
+    d_h2 = _relu_backward(d_h2, saved.h2, 0)
     norms = saved.norms
     if norms is not None:
         d_h2 = _normed_backward(d_h2, norms.pre_norm2, (norms.mean2, norms.rstd2))
@@ -281,8 +290,8 @@ def actor_backward(
         d_h1.sum(0),
         d_h2.t() @ saved.h1,
         d_h2.sum(0),
-        d_pre_tanh.t() @ saved.h2,
-        d_pre_tanh.sum(0),
+        d_mean_head.t() @ saved.h2,
+        d_mean_head.sum(0),
         d_head.t() @ saved.h2,
         d_head.sum(0),
     )
@@ -481,6 +490,7 @@ class UpdateSettings:
     adam: AdamSettings
     demo_bc: float = 0.0
     actor_layer_norm: bool = False
+    mean_action_q: float = 0.0
 
 
 class AdamStates(NamedTuple):
@@ -569,7 +579,21 @@ def sac_update(
         miss = pi.action - batch.actions
         actor_loss = actor_loss + weight * (better * miss.square().sum(-1)).mean()
         d_action = d_action + (2.0 * weight / n) * better.unsqueeze(1) * miss
-    actor_grads = actor_backward(actor, pi, d_action, alpha / n)
+    d_mean = None
+    if settings.mean_action_q > 0:
+        # Evaluation acts with tanh(mean), which the sampled term alone can leave at a
+        # saddle between the samples' good directions: push that action up the critics too.
+        mean_action = torch.tanh(pi.mean)
+        det = critic_forward(
+            critic, input_scale, settings.layer_norm, batch.observations, mean_action
+        )
+        det_q, det_smaller = det.q.min(dim=0)
+        actor_loss = actor_loss - settings.mean_action_q * det_q.mean()
+        d_det = torch.zeros_like(det.q)
+        d_det.scatter_(0, det_smaller.unsqueeze(0), -settings.mean_action_q / n)
+        d_mean_action = critic_input_backward(critic, input_scale, det, d_det)
+        d_mean = d_mean_action[:, -pi.action.shape[1] :] * (1.0 - mean_action.square())
+    actor_grads = actor_backward(actor, pi, d_action, alpha / n, d_mean)
     adam_step(list(actor), list(actor_grads), states.actor, settings.adam, actor_corr)
 
     # Temperature: the loss -mean(log_alpha * (log_prob + H)) has the gradient

@@ -108,6 +108,10 @@ class ReferenceSAC:
             actor_loss = (
                 actor_loss + weight * (better * (action - b.actions).square().sum(-1)).mean()
             )
+        if c.mean_action_q > 0:
+            mean, _ = reference_policy(self.actor, b.observations, c.actor_layer_norm)
+            q1_mean, q2_mean = reference_q(self.critic, b.observations, torch.tanh(mean))
+            actor_loss = actor_loss - c.mean_action_q * torch.min(q1_mean, q2_mean).mean()
         self.actor_opt.zero_grad()
         actor_loss.backward()
         self.actor_opt.step()
@@ -222,6 +226,8 @@ CONFIGS = {
     "no-entropy-backup": SACConfig(backup_entropy=False),
     "demo-bc": SACConfig(demo_bc=0.4),
     "actor-layer-norm": SACConfig(actor_layer_norm=True),
+    "mean-action-q": SACConfig(mean_action_q=0.5),
+    "compiled-mean-action-q": SACConfig(compile=True, mean_action_q=0.5),
     "compiled": SACConfig(compile=True),
     "compiled-no-entropy-backup": SACConfig(compile=True, backup_entropy=False),
     "compiled-demo-bc": SACConfig(compile=True, demo_bc=0.4),
@@ -263,8 +269,17 @@ def test_compiled_update_with_a_normalised_policy_matches_plain_reference():
         SACConfig(backup_entropy=False),
         SACConfig(demo_bc=0.4),
         SACConfig(actor_layer_norm=True),
+        SACConfig(mean_action_q=0.5),
     ],
-    ids=["gamma", "tau", "learning-rate", "entropy-backup", "demo-bc", "actor-layer-norm"],
+    ids=[
+        "gamma",
+        "tau",
+        "learning-rate",
+        "entropy-backup",
+        "demo-bc",
+        "actor-layer-norm",
+        "mean-action-q",
+    ],
 )
 def test_comparison_catches_a_different_update(changed: SACConfig):
     """The check is sharp enough to fail: a reference off in one setting is told apart."""

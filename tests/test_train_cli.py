@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from early.demo_store import DemoStore
-from early.envs import BUILTIN_TASKS
+from early.envs import load_task
 from early.methods import load_policy
 from early.sac_update import ActorParams, actor_heads
 from support import child_env, wait_for
@@ -215,7 +215,7 @@ def test_a_run_with_a_normalised_policy_trains_and_its_saved_policy_keeps_the_no
     config = json.loads((tmp_path / "r" / "config.json").read_text())["config"]
     assert config["sac"]["actor_layer_norm"] is True
     checkpoint = torch.load(tmp_path / "r" / "policy.pt", weights_only=False)
-    policy = load_policy(checkpoint, BUILTIN_TASKS["nav-1"])
+    policy = load_policy(checkpoint, load_task("nav-1"))
     obs = np.array([[3.0, 4.0, 10.0, 16.0], [15.0, 5.0, 10.0, 16.0]], dtype=np.float32)
     params = {k: v for k, v in checkpoint["sac"]["actor"].items() if k != "obs_scale"}
     scale = checkpoint["sac"]["actor"]["obs_scale"]
@@ -225,6 +225,14 @@ def test_a_run_with_a_normalised_policy_trains_and_its_saved_policy_keeps_the_no
     plain = torch.tanh(actor_heads(actor, scale, x, layer_norm=False).mean).numpy()
     np.testing.assert_allclose(policy(obs), normed, rtol=1e-5, atol=1e-6)
     assert not np.allclose(normed, plain, atol=1e-3)
+
+
+def test_a_run_that_also_lifts_its_mean_action_trains_and_records_its_setting(tmp_path: Path):
+    args = ["train", "--inline", "--steps", "600", "--eval-every", "300", "--eval-episodes", "10"]
+    result = run_cli([*args, "--mean-action-q", "1", "--run-dir", str(tmp_path / "r")], tmp_path)
+    assert result.returncode == 0, result.stderr
+    config = json.loads((tmp_path / "r" / "config.json").read_text())["config"]
+    assert config["sac"]["mean_action_q"] == 1.0
 
 
 def test_a_run_with_demo_cloning_trains_and_records_its_setting(tmp_path: Path):
@@ -264,6 +272,8 @@ def test_a_compiled_run_trains_and_records_its_setting(tmp_path: Path):
         (["--method", "ddpg-lfd", "--no-scale-inputs"], "--scale-inputs is a setting of SAC"),
         (["--learner", "sac-value", "--no-scale-inputs"], "--scale-inputs is a setting of"),
         (["--method", "bc", "--actor-layer-norm"], "--actor-layer-norm is a setting of SAC"),
+        (["--mean-action-q", "-1"], "'--mean-action-q': must be at least 0, got -1"),
+        (["--learner", "sac-value", "--mean-action-q", "1"], "--mean-action-q is a setting of"),
         (["--demo-bc", "-1"], "'--demo-bc': must be at least 0, got -1"),
         (["--method", "bc", "--demo-bc", "0.4"], "--demo-bc is a setting of the SAC learner"),
         (["--r-query", "1.5"], "--r-query must lie in [0, 1], got 1.5"),
