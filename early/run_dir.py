@@ -17,6 +17,7 @@ import json
 import os
 import shutil
 from collections.abc import Sequence
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -48,23 +49,45 @@ METRICS_FIELDS = (
     "task_success_rate",
     "reference_success_rate",
 )
-QUERIES_FIELDS = (
-    "env_step",
-    "query_id",
-    "x",
-    "y",
-    "x_goal",
-    "y_goal",
-    "uncertainty",
-    "threshold",
-    "trigger_uncertainty",
-    "demo_length",
-    # Filled by the distributed query broker; empty in inline runs.
-    "worker_id",
-    "attempts",
-    "latency_seconds",  # request issued -> demo stored
-    "episode_to_demo_seconds",  # uncertain episode ended -> demo stored
-)
+
+
+@dataclass(frozen=True)
+class QueryRow:
+    """A row of ``queries.csv``, the same for an inline run and the distributed broker::
+
+        row = QueryRow.at("q0001", demo.initial_state, env_step=1200, demo_length=31)
+        run.add_query(row)
+
+    ``uncertainty`` is the queried feature's, ``trigger_uncertainty`` the roll-out's
+    that made the rule ask; both stay empty for an up-front demo. The last four are
+    known only where a demonstrator was asked over the bus, and stay empty inline.
+    """
+
+    env_step: int | None
+    query_id: str
+    x: float  # the demo's start: the agent's position ...
+    y: float
+    x_goal: float  # ... and the goal's
+    y_goal: float
+    uncertainty: float | None = None
+    threshold: float | None = None
+    trigger_uncertainty: float | None = None
+    demo_length: int | None = None
+    worker_id: str | None = None
+    attempts: int | None = None
+    latency_seconds: float | None = None  # request issued -> demo stored
+    episode_to_demo_seconds: float | None = None  # uncertain episode ended -> demo stored
+
+    @classmethod
+    def at(
+        cls, query_id: str, start: Sequence[float], env_step: int | None, **facts: Any
+    ) -> QueryRow:
+        """The row of ``query_id``, whose demo starts at ``start`` (``x, y, x_goal, y_goal``)."""
+        x, y, x_goal, y_goal = (float(v) for v in start)
+        return cls(env_step, query_id, x, y, x_goal, y_goal, **facts)
+
+
+QUERIES_FIELDS = tuple(f.name for f in fields(QueryRow))
 # Runs taught by people (services/teaching): one row per demo a person gave ...
 HUMAN_DEMOS_FIELDS = ("query_id", "station_id", "seconds", "retries")
 # ... and one NASA-TLX form (six 0-20 scales) per teaching session.
@@ -220,6 +243,10 @@ class RunDirectory:
         if self._task_load is None:
             self._task_load = CsvLog(self.path / "task_load.csv", TASK_LOAD_FIELDS)
         return self._task_load
+
+    def add_query(self, row: QueryRow) -> None:
+        """One more row of ``queries.csv``."""
+        self.queries.append(asdict(row))
 
     def create_logs(self) -> None:
         """Create ``metrics.csv`` and ``queries.csv`` with their headers now."""

@@ -28,7 +28,7 @@ from early.learner import Learner, ProgressCallback
 from early.methods import METHODS, make_query_rule, upfront_demo_starts, validate
 from early.oracle import RRTStarOracle
 from early.query import query_id
-from early.run_dir import RunDirectory
+from early.run_dir import QueryRow, RunDirectory
 from early.trajectory import EpisodeRecorder, Trajectory
 
 __all__ = ["train"]
@@ -84,11 +84,8 @@ def train(
 
     def record_query(query_id: str, demo: Trajectory, **why: float | None) -> None:
         """A row of queries.csv: where the demo started (and, if a rule asked, why)."""
-        x, y, xg, yg = (float(v) for v in demo.initial_state)
-        run.queries.append(
-            {"env_step": learner.env_steps, "query_id": query_id, "x": x, "y": y}
-            | {"x_goal": xg, "y_goal": yg, **why, "demo_length": demo.length}
-        )
+        start, step = demo.initial_state, learner.env_steps
+        run.add_query(QueryRow.at(query_id, start, step, demo_length=demo.length, **why))
 
     status = "completed"
     if learner.resumed is None:

@@ -42,7 +42,7 @@ from early.envs.dynamics import invalid_start_reason
 from early.events import EventLog
 from early.methods import UPFRONT_METHODS, make_query_rule, upfront_demo_starts, validate
 from early.query import EarlyQuery, query_id
-from early.run_dir import RunDirectory
+from early.run_dir import QueryRow, RunDirectory
 from services.bus import DEMONSTRATOR, Publisher, publisher, subscribe, watch_alive
 from services.messages import (
     BrokerStatus,
@@ -395,26 +395,21 @@ class Broker:
         return pub
 
     def _write_row(self, record: Answered) -> None:
-        x, y, x_goal, y_goal = (float(v) for v in record.feature)
         info = record.info
-        self.run.queries.append(
-            {
-                "env_step": info.get("env_step"),
-                "query_id": record.query_id,
-                "x": x,
-                "y": y,
-                "x_goal": x_goal,
-                "y_goal": y_goal,
-                "uncertainty": info.get("uncertainty"),
-                "threshold": info.get("threshold"),
-                "trigger_uncertainty": info.get("trigger_uncertainty"),
-                "demo_length": record.demo_length,
-                "worker_id": record.worker_id,
-                "attempts": record.attempts,
-                "latency_seconds": record.latency,
-                "episode_to_demo_seconds": _episode_to_demo(info, record.latency),
-            }
+        row = QueryRow.at(
+            record.query_id,
+            record.feature,
+            info.get("env_step"),
+            uncertainty=info.get("uncertainty"),
+            threshold=info.get("threshold"),
+            trigger_uncertainty=info.get("trigger_uncertainty"),
+            demo_length=record.demo_length,
+            worker_id=record.worker_id,
+            attempts=record.attempts,
+            latency_seconds=record.latency,
+            episode_to_demo_seconds=_episode_to_demo(info, record.latency),
         )
+        self.run.add_query(row)
 
     def _update_gauges(self) -> None:
         d = self.dispatcher
