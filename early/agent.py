@@ -22,14 +22,12 @@ import numpy as np
 import torch
 
 from early.config import TrainConfig
-from early.envs import NavEnv, Task
+from early.envs import ACTION_DIM, OBS_DIM, NavEnv, Task
 from early.hindsight import HindsightRelabeller
 from early.replay import DualReplay
 from early.sac import SAC, Batch, Losses
 from early.sac_value import ValueSAC
 from early.trajectory import Trajectory
-
-OBS_DIM, ACTION_DIM = 4, 2
 
 
 class Agent(Protocol):

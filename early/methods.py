@@ -25,7 +25,7 @@ from early.baselines.bc import BCAgent
 from early.baselines.ddpg_lfd import DDPGLfD
 from early.baselines.gail import GAILAgent
 from early.config import TrainConfig
-from early.envs import NavEnv, Task
+from early.envs import ACTION_DIM, OBS_DIM, NavEnv, Task
 from early.query import BernoulliQuery, CurrentQuery, EarlyQuery
 from early.sac import SAC, SACConfig
 from early.sac_value import ValueSAC, ValueSACConfig
@@ -141,11 +141,16 @@ def load_agent_policy(
     """:func:`load_policy`, or with ``deterministic=False`` the policy's sampled actions
     (a deterministic policy stays deterministic: BC, DDPG-LfD)."""
     if "sac" in checkpoint:
-        sac = SAC(4, 2, NavEnv(task).observation_space.high, SACConfig(**checkpoint["sac_config"]))
+        sac = SAC(
+            OBS_DIM,
+            ACTION_DIM,
+            NavEnv(task).observation_space.high,
+            SACConfig(**checkpoint["sac_config"]),
+        )
         sac.load_state_dict(checkpoint["sac"])
         return lambda obs: sac.act(obs, deterministic=deterministic)
     if "sac_value" in checkpoint:
-        value_sac = ValueSAC(4, 2, ValueSACConfig(**checkpoint["sac_value_config"]))
+        value_sac = ValueSAC(OBS_DIM, ACTION_DIM, ValueSACConfig(**checkpoint["sac_value_config"]))
         value_sac.load_state_dict(checkpoint["sac_value"])
         return lambda obs: value_sac.act(obs, deterministic=deterministic)
     restorers = {"bc": BCAgent.restore, "ddpg_lfd": DDPGLfD.restore}

@@ -224,7 +224,8 @@ class DualReplay:
         learner adds them again (:meth:`restore` expects an empty demo buffer)::
 
             saved = replay.state()
-            fresh = DualReplay(4, 2, capacity, gamma, n_step, hindsight); fresh.restore(saved)
+            fresh = DualReplay(OBS_DIM, ACTION_DIM, capacity, gamma, n_step, hindsight)
+            fresh.restore(saved)
         """
         agent = self.agent
         return {

@@ -23,7 +23,7 @@ import numpy as np
 from early.baselines.i_arld import IARLDTeacher, Takeover
 from early.checkpoint import CheckpointError, CheckpointSchedule
 from early.config import TrainConfig
-from early.envs import NavEnv
+from early.envs import NavEnv, random_action
 from early.learner import Learner, ProgressCallback
 from early.methods import METHODS, make_query_rule, upfront_demo_starts, validate
 from early.oracle import RRTStarOracle
@@ -122,7 +122,7 @@ def train(
             if takeover is not None:
                 action = takeover.actions[len(shown.actions)]
             elif learner.env_steps < config.random_steps:
-                action = action_rng.uniform(-1.0, 1.0, size=2).astype(np.float32)
+                action = random_action(action_rng)
             else:
                 action = policy_action
             next_obs, reward, terminated, truncated, _ = env.step(action)

@@ -48,7 +48,7 @@ def replay(task: Task, initial_state: np.ndarray, actions: np.ndarray) -> Trajec
     the task, whatever produced the actions (a planner, a person, a test).
     """
     walls = task.wall_array
-    state = np.asarray(initial_state, dtype=np.float32).reshape(1, 4).copy()
+    state = np.asarray(initial_state, dtype=np.float32).reshape(1, dynamics.OBS_DIM).copy()
     observations, taken, rewards = [state[0].copy()], [], []
     terminated = truncated = False
     for t, action in enumerate(np.asarray(actions, dtype=np.float32).reshape(-1, 2)):

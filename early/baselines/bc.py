@@ -20,9 +20,9 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from early.agent import ACTION_DIM, OBS_DIM, Agent
+from early.agent import Agent
 from early.config import BCConfig, TrainConfig
-from early.envs import NavEnv, Task
+from early.envs import ACTION_DIM, OBS_DIM, NavEnv, Task
 from early.replay import DualReplay
 from early.sac import Actor, Losses
 from early.trajectory import Trajectory

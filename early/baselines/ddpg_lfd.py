@@ -30,10 +30,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from early.agent import ACTION_DIM, OBS_DIM, Agent
+from early.agent import Agent
 from early.baselines.networks import ScaledMLP
 from early.config import DDPGLfDConfig, TrainConfig
-from early.envs import NavEnv, Task
+from early.envs import ACTION_DIM, OBS_DIM, NavEnv, Task
 from early.n_step import NStepStreams, n_step_transitions
 from early.sac import Losses
 from early.trajectory import Trajectory

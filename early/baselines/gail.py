@@ -23,10 +23,10 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from early.agent import ACTION_DIM, OBS_DIM, SACAgent
+from early.agent import SACAgent
 from early.baselines.networks import ScaledMLP
 from early.config import GAILConfig, TrainConfig
-from early.envs import NavEnv, Task
+from early.envs import ACTION_DIM, OBS_DIM, NavEnv, Task
 from early.replay import DualReplay
 from early.sac import SAC, Batch
 

@@ -7,17 +7,21 @@ Importing :mod:`early` registers ``early/Nav1-v0``, ``early/Nav2-v0``,
 import gymnasium as gym
 
 from early.envs.batched import BatchedNavEnv
-from early.envs.nav import NavEnv
+from early.envs.dynamics import ACTION_DIM, OBS_DIM
+from early.envs.nav import NavEnv, random_action
 from early.envs.task import BUILTIN_TASKS, Task, TaskError, load_task, parse_task
 
 __all__ = [
+    "ACTION_DIM",
     "BUILTIN_TASKS",
+    "OBS_DIM",
     "BatchedNavEnv",
     "NavEnv",
     "Task",
     "TaskError",
     "load_task",
     "parse_task",
+    "random_action",
 ]
 
 

@@ -11,6 +11,9 @@ from typing import Protocol
 
 import numpy as np
 
+OBS_DIM = 4  # the state and observation: (x, y, x_goal, y_goal)
+ACTION_DIM = 2  # the action: a step in x and y, each in [-1, 1]
+
 GOAL_REWARD = 1000.0
 COLLISION_REWARD = -1000.0
 STEP_REWARD = -1.0
@@ -122,7 +125,7 @@ def step(
 def invalid_start_reason(task: TaskGeometry, state: np.ndarray) -> str | None:
     """Why ``state`` cannot start an episode of ``task``, or ``None`` if it can."""
     state = np.asarray(state, dtype=np.float64)
-    if state.shape != (4,) or not np.all(np.isfinite(state)):
+    if state.shape != (OBS_DIM,) or not np.all(np.isfinite(state)):
         return f"an initial state is 4 finite numbers (x, y, x_goal, y_goal), got {state.tolist()}"
     width, height = task.size
     for label, (x, y) in (("start", state[:2]), ("goal", state[2:])):

@@ -9,8 +9,15 @@ import gymnasium as gym
 import numpy as np
 
 from early.envs import dynamics
+from early.envs.dynamics import ACTION_DIM, OBS_DIM
 from early.envs.render import render_frame
 from early.envs.task import Task, load_task
+
+
+def random_action(rng: np.random.Generator) -> np.ndarray:
+    """An action drawn uniformly from the action box: the exploration of the first
+    ``random_steps``, one function so inline runs and actors draw it alike."""
+    return rng.uniform(-1.0, 1.0, size=ACTION_DIM).astype(np.float32)
 
 
 class NavEnv(gym.Env):
@@ -33,13 +40,13 @@ class NavEnv(gym.Env):
         self.render_mode = render_mode
         width, height = self.task.size
         self.observation_space = gym.spaces.Box(
-            low=np.zeros(4, dtype=np.float32),
+            low=np.zeros(OBS_DIM, dtype=np.float32),
             high=np.array([width, height, width, height], dtype=np.float32),
             dtype=np.float32,
         )
-        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
         self._walls = self.task.wall_array
-        self._state = np.zeros((1, 4), dtype=np.float32)
+        self._state = np.zeros((1, OBS_DIM), dtype=np.float32)
         self._steps = np.zeros(1, dtype=np.int64)
 
     def reset(
@@ -56,7 +63,7 @@ class NavEnv(gym.Env):
             reason = dynamics.invalid_start_reason(self.task, initial)
             if reason is not None:
                 raise ValueError(f"invalid initial_state: {reason}")
-            self._state = initial.reshape(1, 4).copy()
+            self._state = initial.reshape(1, OBS_DIM).copy()
         self._steps[:] = 0
         return self._state[0].copy(), {}
 

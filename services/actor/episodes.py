@@ -24,6 +24,7 @@ from collections.abc import Iterable
 import numpy as np
 import torch
 
+from early.envs import OBS_DIM
 from early.sac import Actor, SACConfig, TwinQ
 from early.trajectory import EpisodeRecorder, Trajectory
 from early.uncertainty import trajectory_uncertainty
@@ -45,7 +46,7 @@ class BatchCutter:
         self.actor_id = actor_id
         self.batch_steps = batch_steps
         self.seq = 0  # the next batch's number, counted over all episodes
-        self._episode = EpisodeRecorder(np.zeros(4, dtype=np.float32))  # until start()
+        self._episode = EpisodeRecorder(np.zeros(OBS_DIM, dtype=np.float32))  # until start()
         self._sent = 0  # steps of this episode already cut into batches
 
     def start(self, observation: np.ndarray) -> None:

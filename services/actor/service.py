@@ -34,7 +34,7 @@ import torch
 from prometheus_client import CollectorRegistry, Counter, Gauge
 
 from early.config import TrainConfig
-from early.envs import NavEnv, load_task
+from early.envs import ACTION_DIM, OBS_DIM, NavEnv, load_task, random_action
 from early.sac import build_networks
 from early.torch_setup import configure_torch
 from early.trajectory import Trajectory
@@ -99,7 +99,7 @@ class PolicyCopy:
 
     def __init__(self, obs_high: np.ndarray, config: TrainConfig):
         obs_high = np.asarray(obs_high, dtype=np.float64)
-        self.actor, self.critic = build_networks(4, 2, obs_high, config.sac)
+        self.actor, self.critic = build_networks(OBS_DIM, ACTION_DIM, obs_high, config.sac)
 
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
@@ -317,7 +317,7 @@ class RolloutWorker:
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         if self.feed.learner_step < self.config.random_steps:
-            return self.rng.uniform(-1.0, 1.0, size=2).astype(np.float32)
+            return random_action(self.rng)
         return self.policy.act(obs)
 
     def finish_episode(self, rollout: Trajectory) -> None:
