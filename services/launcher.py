@@ -41,6 +41,7 @@ from early.learner import Progress
 from early.methods import validate
 from early.run_dir import write_json_atomic
 from early.torch_setup import THREADS_ENV
+from services.actor.episodes import actor_id, actor_seed
 from services.bus import BusConfig, Keys, RejectCounter, free_port, open_session, subscribe
 from services.messages import LearnerStatus
 from services.service import LAUNCHER_PID_ENV, torch_threads
@@ -155,8 +156,30 @@ def plan_services(
             f"rrt-{i}",
         )
     for i in range(options.actors):
-        add(f"actor-{i}", "actor", "services.actor", "--actor-id", f"a{i}")
+        # No --seed: the actor takes actor_seed(run seed, its id), as a Ray actor is given.
+        add(f"actor-{i}", "actor", "services.actor", "--actor-id", actor_id(i))
     return services
+
+
+@dataclass(frozen=True)
+class HostedService:
+    """A service the launcher hands to Ray: its role, its id and its extra arguments."""
+
+    role: str
+    ident: str
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def plan_ray_services(config: TrainConfig, options: EmbeddedOptions) -> list[HostedService]:
+    """The services of a run that Ray hosts (RRT* workers, then actors), in start order."""
+    planned = [
+        HostedService("demonstrator", f"rrt-{i}")
+        for i in range(options.oracle_workers if options.planners else 0)
+    ]
+    for i in range(options.actors):
+        ident = actor_id(i)
+        planned.append(HostedService("actor", ident, {"seed": actor_seed(config.seed, ident)}))
+    return planned
 
 
 def start_ray_services(
@@ -168,10 +191,8 @@ def start_ray_services(
 
     pool = RayPool(options.ray_address)
     service_options = ServiceOptions(run=run, connect=[endpoint])
-    for i in range(options.oracle_workers if options.planners else 0):
-        pool.start("demonstrator", f"rrt-{i}", service_options, config)
-    for i in range(options.actors):
-        pool.start("actor", f"a{i}", service_options, config, seed=config.seed * 1000 + i)
+    for hosted in plan_ray_services(config, options):
+        pool.start(hosted.role, hosted.ident, service_options, config, **hosted.extra)
     return pool
 
 
@@ -199,11 +220,10 @@ def write_services_json(
     ]
 
     for hosted in ray_services or []:
-        role = "actor" if hosted["ident"].startswith("a") else "demonstrator"
         entries.append(
             {
                 "name": hosted["ident"],
-                "role": role,
+                "role": hosted["role"],
                 "pid": hosted["pid"],
                 "metrics_url": hosted["metrics_url"],
                 "ray": True,

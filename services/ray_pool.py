@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import threading
+from collections.abc import Callable
 from typing import Any
 
 import ray
@@ -27,6 +28,21 @@ from early.config import TrainConfig
 from early.torch_setup import THREADS_ENV
 from services.bus import free_port
 from services.service import ServiceOptions, setup_logging, torch_threads
+
+
+def service_target(
+    role: str, ident: str, options: ServiceOptions, config: TrainConfig, extra: dict[str, Any]
+) -> Callable[[], None]:
+    """What a :class:`ServiceHost` runs: the service of ``role`` under the id ``ident``."""
+    if role == "actor":
+        from services.actor.service import run_actor
+
+        return lambda: run_actor(options, config, actor_id=ident, **extra)
+    if role == "demonstrator":
+        from services.oracle.rrt_worker import run_rrt_worker
+
+        return lambda: run_rrt_worker(options, config, worker_id=ident, **extra)
+    raise ValueError(f"Ray hosts actors and demonstrators, not {role!r}")
 
 
 @ray.remote(max_restarts=-1, max_task_retries=-1, num_cpus=0.5, max_concurrency=4)
@@ -48,20 +64,8 @@ class ServiceHost:
         service_options = ServiceOptions(
             **{**options, "metrics_port": self.port, "metrics_host": "0.0.0.0"}
         )
-        train_config = TrainConfig.from_dict(config)
-        if role == "actor":
-            from services.actor.service import run_actor
-
-            target, kwargs = run_actor, {"actor_id": ident, **extra}
-        elif role == "demonstrator":
-            from services.oracle.rrt_worker import run_rrt_worker
-
-            target, kwargs = run_rrt_worker, {"worker_id": ident, **extra}
-        else:
-            raise ValueError(f"Ray hosts actors and demonstrators, not {role!r}")
-        self.thread = threading.Thread(
-            target=target, args=(service_options, train_config), kwargs=kwargs, daemon=True
-        )
+        target = service_target(role, ident, service_options, TrainConfig.from_dict(config), extra)
+        self.thread = threading.Thread(target=target, daemon=True)
         self.thread.start()
 
     def pid(self) -> int:
@@ -88,6 +92,7 @@ class RayPool:
                 runtime_env={"env_vars": {THREADS_ENV: str(torch_threads("actor"))}},
             )
         self.handles: dict[str, Any] = {}
+        self.roles: dict[str, str] = {}  # each Ray actor's role, by its id
 
     def start(
         self, role: str, ident: str, options: ServiceOptions, config: TrainConfig, **extra: Any
@@ -96,15 +101,16 @@ class RayPool:
             role, ident, dataclasses.asdict(options), config.to_dict(), extra
         )
         self.handles[ident] = handle
+        self.roles[ident] = role
         return handle
 
     def describe(self, timeout: float = 180.0) -> list[dict[str, Any]]:
-        """Each Ray actor's id, pid and metrics URL (waits until they are constructed)."""
+        """Each Ray actor's role, id, pid and metrics URL (waits until they are constructed)."""
         idents = list(self.handles)
         pids = ray.get([self.handles[i].pid.remote() for i in idents], timeout=timeout)
         urls = ray.get([self.handles[i].metrics_url.remote() for i in idents], timeout=timeout)
         return [
-            {"ident": i, "pid": p, "metrics_url": u}
+            {"role": self.roles[i], "ident": i, "pid": p, "metrics_url": u}
             for i, p, u in zip(idents, pids, urls, strict=True)
         ]
 
@@ -112,4 +118,5 @@ class RayPool:
         for handle in self.handles.values():
             ray.kill(handle, no_restart=True)
         self.handles.clear()
+        self.roles.clear()
         ray.shutdown()

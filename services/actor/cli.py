@@ -12,7 +12,6 @@ so every actor of a run explores differently and a rerun repeats it.
 from __future__ import annotations
 
 import os
-import zlib
 from typing import Annotated
 
 import typer
@@ -30,11 +29,6 @@ from services.options import (
 )
 
 
-def default_seed(run_seed: int, actor_id: str) -> int:
-    """A seed of its own for each actor of a run, the same every time."""
-    return zlib.crc32(f"{run_seed}/{actor_id}".encode())
-
-
 def actor_command(
     run: RunOption,
     config: ConfigOption,
@@ -49,6 +43,7 @@ def actor_command(
     connect_timeout: ConnectTimeoutOption = CONNECT_TIMEOUT,
 ) -> None:
     """Roll out episodes for the run's learner, within its credit, until the run is done."""
+    from services.actor.episodes import actor_seed
     from services.actor.service import run_actor
     from services.service import ServiceOptions, setup_logging
 
@@ -63,7 +58,7 @@ def actor_command(
         connect_timeout=connect_timeout,
     )
     if seed is None:
-        seed = default_seed(train_config.seed, actor_id)
+        seed = actor_seed(train_config.seed, actor_id)
     with hub_errors():
         run_actor(options, train_config, actor_id, seed)
 

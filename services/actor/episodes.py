@@ -139,6 +139,18 @@ def join_batches(batches: Iterable[TransitionBatch]) -> list[Trajectory]:
     return episodes
 
 
+def actor_id(index: int) -> str:
+    """The id of a run's ``index``-th actor, whether a local process or a Ray actor."""
+    return f"a{index}"
+
+
+def actor_seed(run_seed: int, actor_id: str) -> int:
+    """The seed of actor ``actor_id`` of a run seeded ``run_seed``: its own, the same every
+    time and however it is launched, since it seeds the actor's whole exploration (its
+    env's starts, its random-phase actions and its policy's noise)."""
+    return zlib.crc32(f"{run_seed}/{actor_id}".encode())
+
+
 def uncertainty_seed(seed: int, episode: int) -> int:
     """The torch seed episode ``episode`` is scored under (see :func:`episode_uncertainty`)."""
     return zlib.crc32(f"{seed}/{episode}/uncertainty".encode())
