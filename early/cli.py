@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextvars
 import dataclasses
 import json
 import sys
@@ -15,6 +16,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeRemainingColumn
 
 # typer vendors its own click: its parameter sources are not the click package's.
+from typer._click import exceptions as click_errors
 from typer._click.core import Parameter, ParameterSource
 
 from early import __version__
@@ -174,8 +176,19 @@ class TrainProgress:
         )
 
 
+# What a usage error is about when `early train`'s checks run for another command (an
+# experiment's --train-args of one method): the message says so before naming the flag.
+_FAILING_FOR: contextvars.ContextVar[str | None] = contextvars.ContextVar(
+    "failing_for", default=None
+)
+# The ctx.meta key that makes `early train` return once every option is checked.
+CHECK_ONLY = "early.train.check_only"
+
+
 def _fail(message: str) -> None:
     """A usage error: one line naming the option, exit code 2, before anything is written."""
+    if (where := _FAILING_FOR.get()) is not None:
+        message = f"{where}: {message}"
     console.print(f"[red]error:[/red] {message}", soft_wrap=True, markup=True, highlight=False)
     raise typer.Exit(code=2)
 
@@ -770,6 +783,8 @@ def train(
     ):
         if value is not None:
             learner_args += [flag, str(value)]
+    if ctx.meta.get(CHECK_ONLY):
+        return  # the task's solvability is the experiment's to check once per task
     if demonstrator != "human" and (problem := unsolvable_task_problem(chosen_task)):
         _fail(f"--task {task}: {problem}")
     run_dir = run_dir or default_run_dir(task, method, seed)
@@ -967,6 +982,28 @@ class ExperimentProgress:
             self.bar.update(self.rows[name], completed=step or 0, detail=detail)
 
 
+def check_train_args(config: Any) -> None:
+    """Every run's ``early train`` arguments of an experiment (an ``ExperimentConfig``)
+    through train's own checks, one (task, method) at a time, before any run starts: an
+    option that does not apply to a method, or a bad value, fails naming both."""
+    from early.experiment import GridRun
+
+    train_command = typer.main.get_command(app).get_command(None, "train")  # type: ignore[attr-defined]
+    for task in config.tasks:
+        for method in config.methods:
+            where = f"--train-args for {method}" + (f" on {task}" if len(config.tasks) > 1 else "")
+            args = config.train_args_of(GridRun(task, method, config.seeds[0]))
+            token = _FAILING_FOR.set(where)
+            try:
+                with train_command.make_context("early train", [*args, "--run-dir", "-"]) as ctx:
+                    ctx.meta[CHECK_ONLY] = True
+                    train_command.invoke(ctx)
+            except click_errors.ClickException as error:
+                _fail(error.format_message())
+            finally:
+                _FAILING_FOR.reset(token)
+
+
 def _split(text: str) -> list[str]:
     return [part.strip() for part in text.split(",") if part.strip()]
 
@@ -1038,6 +1075,7 @@ def experiment(
         config.validate()
     except ExperimentError as error:
         _fail(str(error))
+    check_train_args(config)
     command = "early " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     count = len(config.grid())
     console.print(f"experiment: [bold]{out}[/bold], {count} run{'' if count == 1 else 's'}")

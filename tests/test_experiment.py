@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import signal
 import subprocess
@@ -10,9 +11,10 @@ import sys
 from pathlib import Path
 
 import pytest
+import typer
 from typer.testing import CliRunner
 
-from early.cli import app
+from early.cli import app, check_train_args
 from early.experiment import ExperimentConfig, ExperimentError, run_experiment, run_state
 from support import child_env, wait_for
 
@@ -180,6 +182,40 @@ def test_bad_grid_is_refused_before_anything_runs(tmp_path: Path):
     for part in ("unknown method(s) nope", "nav-9", "seeds listed twice"):
         assert part in message
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("train_args", "message"),
+    [
+        ("--alpha 0.1", "--train-args for bc: --alpha is a setting of SAC; bc does not use it"),
+        ("--history 5", "--train-args for bc: --history is a setting of the episode query rule"),
+        ("--alpha -1", "--train-args for early: Invalid value for '--alpha'"),
+        ("--bogus 3", "--train-args for early: No such option: --bogus"),
+        ("--actors 2", "--train-args for early: --actors is an option of the distributed"),
+    ],
+)
+def test_train_args_are_checked_per_method_before_any_run(
+    tmp_path: Path, train_args: str, message: str
+):
+    out = tmp_path / "exp"
+    args = ["experiment", "--out", str(out), "--tasks", "nav-1", "--methods", "early,bc"]
+    result = CliRunner().invoke(app, [*args, "--seeds", "0", "--train-args", train_args])
+    assert result.exit_code == 2, result.output
+    assert message in " ".join(result.output.split())  # rich wraps long lines
+    assert not out.exists()
+
+
+def test_train_args_that_suit_every_method_pass_the_check():
+    config = ExperimentConfig(
+        tasks=["nav-1", "nav-2"],
+        methods=["early", "sac-lfd", "gail"],
+        seeds=[0],
+        steps=2000,
+        train_args=["--alpha", "0.1", "--random-steps", "500"],
+    )
+    check_train_args(config)  # raises typer.Exit on any problem
+    with pytest.raises(typer.Exit):
+        check_train_args(dataclasses.replace(config, methods=["early", "ddpg-lfd"]))
 
 
 def test_config_rejects_options_the_grid_sets():
