@@ -30,6 +30,7 @@ from prometheus_client.parser import text_string_to_metric_families
 from services.bus import BusConfig, Keys, RejectCounter, open_session, subscribe
 from services.launcher import run_name_for
 from services.messages import LearnerStatus
+from services.query_broker.broker import STATE_FILE
 
 SPARK = "▁▂▃▄▅▆▇█"
 
@@ -59,12 +60,24 @@ class ServiceState:
 
 
 @dataclass
+class Held:
+    """A pending query and the demonstrator it was sent to (``None``: queued for one)."""
+
+    query_id: str
+    demonstrator: str | None
+    held_seconds: float | None  # since the request went to ``demonstrator``
+    pending_seconds: float  # since the query was made
+    attempts: int
+
+
+@dataclass
 class Queries:
     """The broker's view: what is asked and who can answer."""
 
     pending: int
     budget_remaining: int
     demonstrators_alive: int
+    held: list[Held] = field(default_factory=list)  # each pending query, oldest first
 
 
 @dataclass
@@ -112,6 +125,27 @@ def read_success(run_dir: Path) -> list[float]:
         return []
     column = lines[0].split(",").index("success_rate")
     return [float(line.split(",")[column]) for line in lines[1:] if line.strip()]
+
+
+def read_held(run_dir: Path) -> list[Held]:
+    """The pending queries of the broker's snapshot (``broker_state.json``), their ages
+    brought forward from when it was written to now."""
+    path = run_dir / STATE_FILE
+    try:
+        state = json.loads(path.read_text())
+    except (OSError, ValueError):  # not written yet, or a run from before holdings
+        return []
+    since = max(0.0, time.time() - float(state.get("updated_at", time.time())))
+    return [
+        Held(
+            query_id=h["query_id"],
+            demonstrator=h["worker_id"],
+            held_seconds=None if h["held_seconds"] is None else h["held_seconds"] + since,
+            pending_seconds=h["pending_seconds"] + since,
+            attempts=int(h["attempts"]),
+        )
+        for h in state.get("holdings", [])
+    ]
 
 
 def listen_to_bus(
@@ -198,6 +232,7 @@ def observe_run(run_dir: Path, window: float = 1.0) -> RunStatus:
                 pending=int(after.get("early_queries_pending", 0)),
                 budget_remaining=int(after.get("early_demo_budget_remaining", 0)),
                 demonstrators_alive=int(after.get("early_demonstrators_alive", 0)),
+                held=read_held(run_dir),
             )
         states.append(state)
     return RunStatus(
@@ -235,6 +270,17 @@ def _status_dict(status: LearnerStatus) -> dict[str, Any]:
     return view
 
 
+def describe_held(held: Held) -> str:
+    """One pending query as a line: who holds it since when, or how long it has queued."""
+    tries = f"attempt {held.attempts}" if held.attempts else "not sent yet"
+    if held.demonstrator is None or held.held_seconds is None:
+        return f"{held.query_id} queued for {held.pending_seconds:.0f} s ({tries})"
+    return (
+        f"{held.query_id} held by {held.demonstrator} for {held.held_seconds:.0f} s "
+        f"({tries}, pending {held.pending_seconds:.0f} s)"
+    )
+
+
 def render(status: RunStatus) -> Any:
     """A rich renderable of ``status``: the learner's line, a success sparkline, the
     broker's queries and a table of the services."""
@@ -263,6 +309,8 @@ def render(status: RunStatus) -> Any:
                 f"{q.demonstrators_alive} demonstrators alive"
             )
         )
+        for held in q.held:
+            lines.append(Text("  " + describe_held(held)))
     if status.services:
         table = Table("role", "name", "host", "pid", "alive", "restarts", "rate", "cpu", "MB")
         for s in status.services:

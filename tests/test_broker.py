@@ -44,6 +44,7 @@ from services.bus import (
 from services.messages import Demo, DemoAck, DemoRequest, EpisodeSummary
 from services.query_broker import BudgetExceeded, Dispatcher, Send
 from services.query_broker.broker import Broker
+from services.query_broker.dispatcher import Holding
 from services.service import ServiceOptions, ServiceRuntime
 from support import metric, sample, scrape, wait_for
 
@@ -125,6 +126,25 @@ def test_a_lost_worker_s_request_goes_to_another_or_waits_for_one():
     assert sent(d.on_worker_down("a", now=14.0)) == []  # q0001 waits: c is busy
     assert sent(d.on_ack("q0002", True, now=15.0).sends) == [("c", "q0001", 2, "worker_lost")]
     assert d.on_worker_down("ghost", now=16.0) == []
+
+
+def test_holdings_name_who_holds_each_pending_query_and_since_when():
+    d = dispatcher(10, "a")
+    d.on_query("q0001", FEATURE, now=10.0)
+    d.on_query("q0002", FEATURE, now=12.0)  # queued: a is busy
+    assert d.holdings(now=15.0) == [
+        Holding("q0001", "a", 5.0, 5.0, 1),
+        Holding("q0002", None, None, 3.0, 0),
+    ]
+    d.on_worker_up("b", now=16.0)  # takes q0002
+    d.on_tick(now=10.0 + TIMEOUT)  # q0001 timed out at a: sent to a again, held anew
+    assert d.holdings(now=10.0 + TIMEOUT + 1) == [
+        Holding("q0001", "a", 1.0, TIMEOUT + 1, 2),
+        Holding("q0002", "b", 25.0, 29.0, 1),
+    ]
+    d.on_worker_down("b", now=42.0)  # q0002 back in the queue, held by nobody
+    d.on_ack("q0001", True, now=43.0)  # ... until a is free again
+    assert d.holdings(now=44.0) == [Holding("q0002", "a", 1.0, 32.0, 2)]
 
 
 def test_duplicate_unknown_and_refused_acks_change_nothing():

@@ -6,9 +6,22 @@ import json
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
-from support import child_env, wait_for
+from prometheus_client import CollectorRegistry
+
+from services.bus import (
+    DEMONSTRATOR,
+    BusConfig,
+    Keys,
+    RejectCounter,
+    declare_alive,
+    open_session,
+    subscribe,
+)
+from services.messages import DemoRequest
+from support import Inbox, child_env, wait_for
 
 EARLY = [sys.executable, "-m", "services"]
 
@@ -62,12 +75,70 @@ def test_status_names_every_service_and_the_learners_step(tmp_path: Path):
         # The human view is a table with every service.
         text = status(str(run_dir), env=env).stdout
         assert "learner" in text and "actor-0" in text and "oracle-0" in text
+        see_who_holds_each_query(run_dir, hub, "watched", env)
     finally:
         run.send_signal(signal.SIGTERM)
         run.wait(timeout=120)
     after = json.loads(status(str(run_dir), "--json", env=env).stdout)
     assert after["state"] == "interrupted"
     assert not any(s["alive"] for s in after["services"])
+
+
+def held_by(run_dir: Path, worker: str, env: dict[str, str]) -> tuple[dict, float, float] | None:
+    """A pending query ``status --json`` says ``worker`` holds, with when the call began
+    and ended, or None."""
+    began = time.time()
+    result = status(str(run_dir), "--json", env=env)
+    ended = time.time()
+    if result.returncode != 0 or json.loads(result.stdout)["queries"] is None:
+        return None
+    held = json.loads(result.stdout)["queries"]["held"]
+    mine = [h for h in held if h["demonstrator"] == worker]
+    return (mine[0], began, ended) if mine else None
+
+
+def see_who_holds_each_query(run_dir: Path, hub: str, run: str, env: dict[str, str]) -> None:
+    """Join the run as a demonstrator that takes requests and never answers: the broker
+    sends it a query once the oracle has been busier more recently, and status must name
+    it as that query's holder, for as long as it has held it."""
+    worker = "played-0"
+    session = open_session(BusConfig(mode="client", connect=[hub]))
+    try:
+        keys, requests = Keys(run), Inbox()
+        received: dict[tuple[str, int], float] = {}
+
+        def on_request(request: DemoRequest) -> None:
+            received.setdefault((request.query_id, request.attempt), time.time())
+            requests(request)
+
+        rejected = RejectCounter("test", registry=CollectorRegistry())
+        subscription = subscribe(
+            session, keys.demo_request(worker), DemoRequest, on_request, rejected
+        )
+        token = declare_alive(session, keys, DEMONSTRATOR, worker)
+        assert requests.wait(1, timeout=600), (
+            "the broker never sent the played demonstrator a query"
+        )
+        view, began, ended = wait_for(
+            "status to name the played demonstrator as a query's holder",
+            lambda: held_by(run_dir, worker, env),
+            300,  # a status call takes a minute on a loaded machine
+            every=0.5,
+        )
+        sent_at = received[(view["query_id"], view["attempts"])]
+        # Its age is read from the broker's snapshot (written at most a second or so late).
+        assert began - sent_at - 3.0 <= view["held_seconds"] <= ended - sent_at + 3.0
+        assert view["pending_seconds"] >= view["held_seconds"]
+        text = wait_for(
+            "the table to name it",
+            lambda: (out := status(str(run_dir), env=env).stdout) * (f"held by {worker}" in out),
+            300,
+        )
+        assert "held by played-0 for" in text
+        del token
+        subscription.undeclare()
+    finally:
+        session.close()
 
 
 def test_status_refuses_what_it_cannot_look_at(tmp_path: Path):

@@ -30,6 +30,7 @@ import math
 import queue
 import time
 from collections.abc import Callable
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -359,6 +360,8 @@ class Broker:
             log.exception("could not publish the broker status")
 
     def _publish(self, sends: list[Send]) -> None:
+        if sends:  # who holds which query changed: the snapshot says so within a second
+            self._dirty = True
         for send in sends:
             if send.reason != "new":
                 self.metrics.resends.labels(send.reason).inc()
@@ -430,6 +433,7 @@ class Broker:
             "learner_env_step": self.learner_step,
             "rule": rule,
             **self.dispatcher.snapshot(),
+            "holdings": [asdict(h) for h in self.dispatcher.holdings(self.clock())],
             "updated_at": time.time(),
         }
 

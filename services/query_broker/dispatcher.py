@@ -93,6 +93,7 @@ class Pending:
     attempts: int = 0
     worker: str | None = None
     deadline: float | None = None  # when the current request times out
+    sent: float | None = None  # when the current request went to ``worker``
     tried: list[str] = field(default_factory=list)  # workers sent a copy, in order
     next_reason: SendReason = "new"
     demo: DemoFacts | None = None  # the first copy of its demo seen on the bus
@@ -115,6 +116,17 @@ class Answered:
     @property
     def demo_length(self) -> int | None:
         return None if self.demo is None else self.demo.length
+
+
+@dataclass(frozen=True)
+class Holding:
+    """Who holds a pending query now, and for how long (``early status`` shows it)."""
+
+    query_id: str
+    worker_id: str | None  # None while it waits in the queue for a free demonstrator
+    held_seconds: float | None  # since the current request went to ``worker_id``
+    pending_seconds: float  # since the query was made
+    attempts: int
 
 
 @dataclass(frozen=True)
@@ -177,6 +189,19 @@ class Dispatcher:
     @property
     def alive(self) -> list[str]:
         return sorted(self.workers)
+
+    def holdings(self, now: float) -> list[Holding]:
+        """Each pending query, oldest first, with the demonstrator holding it."""
+        return [
+            Holding(
+                e.query_id,
+                e.worker,
+                None if e.sent is None else now - e.sent,
+                now - e.issued,
+                e.attempts,
+            )
+            for e in sorted(self.pending.values(), key=lambda e: e.issued)
+        ]
 
     def busy_with(self, worker_id: str) -> str | None:
         worker = self.workers.get(worker_id)
@@ -287,7 +312,7 @@ class Dispatcher:
     # ----------------------------------------------------------------- the policy
 
     def _requeue(self, entry: Pending, reason: SendReason) -> None:
-        entry.worker, entry.deadline, entry.next_reason = None, None, reason
+        entry.worker, entry.deadline, entry.sent, entry.next_reason = None, None, None, reason
         self.queue.appendleft(entry.query_id)  # a resend is older than anything queued
 
     def _free(self, worker_id: str, now: float) -> None:
@@ -328,7 +353,7 @@ class Dispatcher:
     def _send(self, entry: Pending, worker_id: str, now: float) -> Send:
         entry.attempts += 1
         timeout = self.human_timeout if is_human(worker_id) else self.request_timeout
-        entry.worker, entry.deadline = worker_id, now + timeout
+        entry.worker, entry.deadline, entry.sent = worker_id, now + timeout, now
         if worker_id not in entry.tried:
             entry.tried.append(worker_id)
         self.workers[worker_id].busy = entry.query_id
