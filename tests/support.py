@@ -20,7 +20,16 @@ from typing import Any, TypeVar
 
 from prometheus_client.parser import text_string_to_metric_families
 
+from services.messages import LearnerStatus
+
 T = TypeVar("T")
+
+
+def learner_done(env_step: int) -> LearnerStatus:
+    """The status a learner sends when its run is over at ``env_step``: actors stop on it."""
+    nothing = {name: 0 for name in ("updates", "demos_used", "demo_budget")}
+    nothing |= {"success_rate": 0.0, "steps_per_second": 0.0}
+    return LearnerStatus(env_step=env_step, total_steps=env_step, done=True, **nothing)
 
 
 def child_env(tmp_path: Path) -> dict[str, str]:

@@ -26,23 +26,14 @@ from prometheus_client import CollectorRegistry
 from early.config import TrainConfig
 from early.envs import ACTION_DIM, OBS_DIM, NavEnv, load_task
 from early.sac import SAC
+from services import bus
 from services.actor.episodes import actor_id, actor_seed, join_batches
-from services.bus import (
-    BusConfig,
-    Keys,
-    RejectCounter,
-    free_port,
-    loopback_endpoint,
-    open_session,
-    publisher,
-    subscribe,
-)
 from services.launcher import EmbeddedOptions, plan_ray_services, plan_services
 from services.learner.weights import sac_tensors
-from services.messages import Credit, EpisodeSummary, LearnerStatus, TransitionBatch, Weights
+from services.messages import Credit, EpisodeSummary, TransitionBatch, Weights
 from services.ray_pool import service_target
 from services.service import ServiceOptions
-from support import Inbox, child_env, wait_for
+from support import Inbox, child_env, learner_done, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = 300  # a few episodes of nav-1, policy actions from the first step
@@ -53,17 +44,17 @@ class PlayedLearner:
     """Weights and credit out to actor ``a0`` of ``run``; its batches and summaries in."""
 
     def __init__(self, hub: zenoh.Session, run: str, weights: Weights):
-        keys = Keys(run)
-        rejected = RejectCounter("test", registry=CollectorRegistry())
+        keys = bus.Keys(run)
+        rejected = bus.RejectCounter("test", registry=CollectorRegistry())
         self.weights = weights
         self.batches, self.summaries = Inbox(), Inbox()
         self.subscriptions = [
-            subscribe(hub, keys.transitions, TransitionBatch, self.batches, rejected),
-            subscribe(hub, keys.episodes, EpisodeSummary, self.summaries, rejected),
+            bus.subscribe(hub, keys.transitions, TransitionBatch, self.batches, rejected),
+            bus.subscribe(hub, keys.episodes, EpisodeSummary, self.summaries, rejected),
         ]
-        self.weights_out = publisher(hub, keys.weights, reliable=True)
-        self.credit_out = publisher(hub, keys.credit(actor_id(0)), reliable=True)
-        self.status_out = publisher(hub, keys.status, reliable=True)
+        self.weights_out = bus.publisher(hub, keys.weights, reliable=True)
+        self.credit_out = bus.publisher(hub, keys.credit(actor_id(0)), reliable=True)
+        self.status_out = bus.publisher(hub, keys.status, reliable=True)
 
     def serve(self) -> bool:
         """Send the weights and the credit again (a first send may reach no one); whether
@@ -73,17 +64,7 @@ class PlayedLearner:
         return any(b.env_steps == STEPS for b in self.batches.snapshot())
 
     def finish(self) -> None:
-        done = LearnerStatus(
-            env_step=STEPS,
-            total_steps=STEPS,
-            updates=0,
-            success_rate=0.0,
-            demos_used=0,
-            demo_budget=0,
-            steps_per_second=0.0,
-            done=True,
-        )
-        self.status_out.send(done)
+        self.status_out.send(learner_done(STEPS))
 
     def steps(self) -> list[TransitionBatch]:
         """The batches, each once (an actor out of credit resends its last), in order."""
@@ -105,7 +86,7 @@ def test_a_ray_actor_explores_exactly_as_the_local_actor_of_the_same_seed(tmp_pa
     sac = SAC(OBS_DIM, ACTION_DIM, NavEnv(load_task("nav-1")).observation_space.high, config.sac)
     weights = Weights(policy_version=0, tensors=sac_tensors(sac))
 
-    endpoint = loopback_endpoint()
+    endpoint = bus.loopback_endpoint()
     # What each launch path hands to the actor.
     plan = plan_services(config_path, tmp_path, "local", endpoint, options)
     [local] = [s for s in plan if s.role == "actor"]
@@ -114,14 +95,14 @@ def test_a_ray_actor_explores_exactly_as_the_local_actor_of_the_same_seed(tmp_pa
     assert "--seed" not in local.command  # the process takes actor_seed(run seed, id) itself
     assert hosted.extra == {"seed": actor_seed(config.seed, hosted.ident)}
 
-    hub = open_session(BusConfig.hub(endpoint))
+    hub = bus.open_session(bus.BusConfig.hub(endpoint))
     learners = {run: PlayedLearner(hub, run, weights) for run in ("local", "ray")}
     log = tmp_path / "local-actor.log"
     with log.open("wb") as out:
         process = subprocess.Popen(
             local.command, cwd=ROOT, env=child_env(tmp_path), stdout=out, stderr=subprocess.STDOUT
         )
-    ray_options = ServiceOptions(run="ray", connect=[endpoint], metrics_port=free_port())
+    ray_options = ServiceOptions(run="ray", connect=[endpoint], metrics_port=bus.free_port())
     thread = threading.Thread(
         target=service_target("actor", hosted.ident, ray_options, config, hosted.extra)
     )

@@ -48,8 +48,8 @@ from services.bus import (
     subscribe,
 )
 from services.learner.weights import sac_tensors
-from services.messages import Credit, EpisodeSummary, LearnerStatus, TransitionBatch, Weights
-from support import Inbox, metric, wait_for
+from services.messages import Credit, EpisodeSummary, TransitionBatch, Weights
+from support import Inbox, learner_done, metric, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 ACTOR, SEED = "a-test", 7
@@ -250,18 +250,7 @@ def test_the_actor_stays_within_credit_and_reports_what_it_did(
         assert summary.uncertainty == pytest.approx(expected, rel=1e-5, abs=1e-6)
 
     # A done status ends it, cleanly.
-    played.status_out.send(
-        LearnerStatus(
-            env_step=1200,
-            total_steps=1200,
-            updates=0,
-            success_rate=0.0,
-            demos_used=0,
-            demo_budget=0,
-            steps_per_second=0.0,
-            done=True,
-        )
-    )
+    played.status_out.send(learner_done(1200))
     assert process.wait(timeout=30) == 0, log.read_text()[-3000:]
 
 
