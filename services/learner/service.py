@@ -7,10 +7,10 @@ It trains exactly as the inline loop does, one SAC update per env step (times
     summary = run_learner(ServiceOptions(run="run-42", connect=["tcp/127.0.0.1:7447"]),
                           TrainConfig(method="sac", steps=100_000), Path("runs/run-42"))
 
-Threads. zenoh's callbacks only put events on a queue; the replay buffer and SAC
-are touched by the main loop alone. Demos are the exception: the callback
-stores a demo durably (SQLite) and acks it at once, so an ack never waits for a
-long evaluation, and queues it for the main loop to learn from.
+Threads. zenoh's callbacks only put events (:mod:`services.learner.events`) on a
+queue; the replay buffer and SAC are touched by the main loop alone. Demos are the
+exception: the callback stores a demo durably (SQLite) and acks it at once, so an
+ack never waits for a long evaluation, and queues it for the main loop to learn from.
 
 The main loop, in the order the inline loop does things: take the next episode,
 train until the updates owed for it are done, then evaluate if an ``eval_every``
@@ -55,9 +55,15 @@ from early.config import TrainConfig
 from early.learner import Learner
 from early.methods import UPFRONT_METHODS
 from early.run_dir import RunDirectory
-from early.trajectory import Trajectory
 from services.actor.episodes import batch_trajectory
 from services.bus import TEACHER, check_chunk, publisher, subscribe, watch_alive
+from services.learner.events import (
+    ActorLiveness,
+    BatchArrived,
+    DemoStored,
+    EpisodeReported,
+    LearnerEvent,
+)
 from services.learner.flow import (
     DEFAULT_PUBLISH_EVERY,
     DEFAULT_TRAIN_AHEAD,
@@ -159,7 +165,7 @@ class LearnerService:
         self.metrics.demos.inc(learner.demos_used)  # reloaded from the demo store
         # A resumed learner grants only the steps the run still lacks.
         self.flow = FlowControl(self.config.steps - learner.env_steps, window)
-        self.events: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
+        self.events: queue.SimpleQueue[LearnerEvent] = queue.SimpleQueue()
         self.arrived: deque[Arrival] = deque()
         self.current: Arrival | None = None  # the batch being trained on
         self.skipped = 0  # updates owed that could not run (no batch in the buffer)
@@ -213,13 +219,13 @@ class LearnerService:
         if len(batch.rewards) > self.learner.task.max_steps:
             self.runtime.rejected.reject(batch.KIND, "too_long", f"{len(batch.rewards)} steps")
             return
-        self.events.put(("batch", batch))
+        self.events.put(BatchArrived(batch))
 
     def _on_summary(self, summary: EpisodeSummary) -> None:
-        self.events.put(("summary", (summary, time.monotonic())))
+        self.events.put(EpisodeReported(summary, time.monotonic()))
 
     def _on_alive(self, role: str, ident: str, alive: bool) -> None:
-        self.events.put(("alive", (ident, alive)))
+        self.events.put(ActorLiveness(ident, alive))
 
     def _on_demo(self, demo: Demo) -> None:
         """Store, then ack (every copy: an ack can be lost), then queue it for learning.
@@ -244,7 +250,7 @@ class LearnerService:
         self.acks_out.send(DemoAck(query_id=demo.query_id, stored=True, duplicate=not fresh))
         if fresh:
             log.info("demo %s from %s stored", demo.query_id, demo.worker_id)
-            self.events.put(("demo", trajectory))
+            self.events.put(DemoStored(trajectory))
         else:
             self.metrics.duplicates.inc()
 
@@ -336,47 +342,51 @@ class LearnerService:
         except queue.Empty:
             return
         while True:
-            self.handle(*event)
+            self.handle(event)
             try:
                 event = self.events.get_nowait()
             except queue.Empty:
                 return
 
-    def handle(self, kind: str, item: Any) -> None:
-        if kind == "batch":
-            batch: TransitionBatch = item
-            lost = self.flow.lost_batches
-            count = self.flow.arrived(
-                batch.actor_id, batch.seq, batch.env_steps, len(batch.rewards)
-            )
-            self.metrics.lost.inc(self.flow.lost_batches - lost)
-            if count is not None:  # None: a copy resent by a waiting actor
-                self.arrived.append(Arrival(batch, count))
-        elif kind == "summary":
-            summary, at = item
-            lost = self.flow.lost_batches
-            # Senders that do not say which batch ended the episode sent it as one.
-            last = summary.last_batch if summary.last_batch >= 0 else summary.episode
-            self.flow.reported(summary.actor_id, last, summary.env_steps, at)
-            self.metrics.lost.inc(self.flow.lost_batches - lost)
-        elif kind == "demo":
-            trajectory: Trajectory = item
-            self.learner.learn_demo(trajectory)
-            self.metrics.demos.inc()
-        elif kind == "alive":
-            ident, alive = item
-            if alive:
-                if self.flow.join(ident):
-                    log.info("actor %s joined", ident)
-                    self._next_weights_retry = 0.0  # it needs weights now
-            else:
-                log.info("actor %s left", ident)
-                self.flow.leave(ident)
-                self.sent_grants.pop(ident, None)
-                self.scoring_critics.pop(ident, None)
-                publisher_ = self.credit_out.pop(ident, None)
-                if publisher_ is not None:
-                    publisher_.close()
+    def handle(self, event: LearnerEvent) -> None:
+        match event:
+            case BatchArrived(batch):
+                self._handle_batch(batch)
+            case EpisodeReported(summary, at):
+                self._handle_report(summary, at)
+            case DemoStored(trajectory):
+                self.learner.learn_demo(trajectory)
+                self.metrics.demos.inc()
+            case ActorLiveness(ident, alive):
+                self._handle_liveness(ident, alive)
+
+    def _handle_batch(self, batch: TransitionBatch) -> None:
+        lost = self.flow.lost_batches
+        count = self.flow.arrived(batch.actor_id, batch.seq, batch.env_steps, len(batch.rewards))
+        self.metrics.lost.inc(self.flow.lost_batches - lost)
+        if count is not None:  # None: a copy resent by a waiting actor
+            self.arrived.append(Arrival(batch, count))
+
+    def _handle_report(self, summary: EpisodeSummary, at: float) -> None:
+        lost = self.flow.lost_batches
+        # Senders that do not say which batch ended the episode sent it as one.
+        last = summary.last_batch if summary.last_batch >= 0 else summary.episode
+        self.flow.reported(summary.actor_id, last, summary.env_steps, at)
+        self.metrics.lost.inc(self.flow.lost_batches - lost)
+
+    def _handle_liveness(self, ident: str, alive: bool) -> None:
+        if alive:
+            if self.flow.join(ident):
+                log.info("actor %s joined", ident)
+                self._next_weights_retry = 0.0  # it needs weights now
+        else:
+            log.info("actor %s left", ident)
+            self.flow.leave(ident)
+            self.sent_grants.pop(ident, None)
+            self.scoring_critics.pop(ident, None)
+            publisher_ = self.credit_out.pop(ident, None)
+            if publisher_ is not None:
+                publisher_.close()
 
     def learn_from(self, arrival: Arrival) -> None:
         """The batch into the agent buffer: its steps count, its updates become owed."""
