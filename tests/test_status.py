@@ -27,8 +27,10 @@ EARLY = [sys.executable, "-m", "services"]
 
 
 def status(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    # Generous: beside CPU-bound jobs on two cores one call (torch's import, a one-second
+    # look at the bus, two scrapes) was measured at a minute.
     return subprocess.run(
-        [*EARLY, "status", *args], capture_output=True, text=True, timeout=120, env=env
+        [*EARLY, "status", *args], capture_output=True, text=True, timeout=300, env=env
     )
 
 
