@@ -23,12 +23,12 @@ import numpy as np
 from early.baselines.i_arld import IARLDTeacher, Takeover
 from early.checkpoint import CheckpointError, CheckpointSchedule
 from early.config import TrainConfig
-from early.envs import NavEnv
+from early.envs import NavEnv, random_action
 from early.learner import Learner, ProgressCallback
 from early.methods import METHODS, make_query_rule, upfront_demo_starts, validate
 from early.oracle import RRTStarOracle
 from early.query import query_id
-from early.run_dir import RunDirectory
+from early.run_dir import QueryRow, RunDirectory
 from early.trajectory import EpisodeRecorder, Trajectory
 
 __all__ = ["train"]
@@ -84,11 +84,8 @@ def train(
 
     def record_query(query_id: str, demo: Trajectory, **why: float | None) -> None:
         """A row of queries.csv: where the demo started (and, if a rule asked, why)."""
-        x, y, xg, yg = (float(v) for v in demo.initial_state)
-        run.queries.append(
-            {"env_step": learner.env_steps, "query_id": query_id, "x": x, "y": y}
-            | {"x_goal": xg, "y_goal": yg, **why, "demo_length": demo.length}
-        )
+        start, step = demo.initial_state, learner.env_steps
+        run.add_query(QueryRow.at(query_id, start, step, demo_length=demo.length, **why))
 
     status = "completed"
     if learner.resumed is None:
@@ -125,7 +122,7 @@ def train(
             if takeover is not None:
                 action = takeover.actions[len(shown.actions)]
             elif learner.env_steps < config.random_steps:
-                action = action_rng.uniform(-1.0, 1.0, size=2).astype(np.float32)
+                action = random_action(action_rng)
             else:
                 action = policy_action
             next_obs, reward, terminated, truncated, _ = env.step(action)

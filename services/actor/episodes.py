@@ -24,6 +24,7 @@ from collections.abc import Iterable
 import numpy as np
 import torch
 
+from early.envs import OBS_DIM
 from early.sac import Actor, SACConfig, TwinQ
 from early.trajectory import EpisodeRecorder, Trajectory
 from early.uncertainty import trajectory_uncertainty
@@ -45,7 +46,7 @@ class BatchCutter:
         self.actor_id = actor_id
         self.batch_steps = batch_steps
         self.seq = 0  # the next batch's number, counted over all episodes
-        self._episode = EpisodeRecorder(np.zeros(4, dtype=np.float32))  # until start()
+        self._episode = EpisodeRecorder(np.zeros(OBS_DIM, dtype=np.float32))  # until start()
         self._sent = 0  # steps of this episode already cut into batches
 
     def start(self, observation: np.ndarray) -> None:
@@ -136,6 +137,18 @@ def join_batches(batches: Iterable[TransitionBatch]) -> list[Trajectory]:
             )
             part = []
     return episodes
+
+
+def actor_id(index: int) -> str:
+    """The id of a run's ``index``-th actor, whether a local process or a Ray actor."""
+    return f"a{index}"
+
+
+def actor_seed(run_seed: int, actor_id: str) -> int:
+    """The seed of actor ``actor_id`` of a run seeded ``run_seed``: its own, the same every
+    time and however it is launched, since it seeds the actor's whole exploration (its
+    env's starts, its random-phase actions and its policy's noise)."""
+    return zlib.crc32(f"{run_seed}/{actor_id}".encode())
 
 
 def uncertainty_seed(seed: int, episode: int) -> int:
