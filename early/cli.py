@@ -109,6 +109,7 @@ class TrainProgress:
         self.plain = not console.is_terminal if plain is None else plain
         self.eval_every = max(1, eval_every)
         self.last_line: int | None = None  # the evaluation the last plain line reported
+        self.note = ""  # the last note a plain line said
         self.expert_started = False
         self.bar = Progress(
             TextColumn("[bold]{task.description}"),
@@ -153,10 +154,14 @@ class TrainProgress:
             visible=True,
             total=report.total_steps,
             completed=report.env_step,
-            detail=f"success {success}  demos {demos}  {speed} steps/s",
+            detail=f"success {success}  demos {demos}  {speed} steps/s"
+            + (f"  [red]{report.note}[/red]" if report.note else ""),
         )
         if self.plain:
             self._line(report, success, demos)
+            if report.note and not self.note:  # at once: a stuck run has no evaluations
+                console.print(f"step {report.env_step}: {report.note}", soft_wrap=True)
+            self.note = report.note
 
     def _line(self, report: LearnerProgress, success: str, demos: str) -> None:
         """One line per evaluation: distributed runs report more often than they evaluate."""

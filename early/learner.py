@@ -74,6 +74,7 @@ class Progress:
     demo_budget: int
     steps_per_second: float
     phase: str = "train"
+    note: str = ""  # what keeps the run from going as it should, e.g. no demonstrator alive
 
 
 ProgressCallback = Callable[[Progress], None]
@@ -354,6 +355,10 @@ class Learner:
             )
         return fresh
 
+    def has_demo(self, query_id: str) -> bool:
+        """Whether a demo of ``query_id`` is stored (by this start or an earlier one)."""
+        return query_id in self.store
+
     def add_task_load(self, row: dict[str, Any]) -> None:
         """One teaching session's NASA-TLX form into ``task_load.csv``.
 
@@ -482,8 +487,11 @@ class Learner:
         )
         tmp.replace(target)
 
-    def finish(self, status: str = "completed") -> dict[str, Any]:
-        """Write the checkpoint, ``summary.json`` and the learning curve; return the summary."""
+    def finish(
+        self, status: str = "completed", extra: dict[str, Any] | None = None
+    ) -> dict[str, Any]:
+        """Write the checkpoint, ``summary.json`` (with ``extra``, a service's own figures)
+        and the learning curve; return the summary."""
         wall = time.perf_counter() - self.started
         self.checkpoint()
         summary = {
@@ -506,6 +514,7 @@ class Learner:
             "protocols": {
                 p: protocol_figures(h, self.experts[p]) for p, h in self.histories.items()
             },
+            **(extra or {}),
         }
         self.run.write_json("summary.json", summary)
         self.events.close()

@@ -33,6 +33,8 @@ scouting stays off: it crosses into whatever else is on the LAN.
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import json
 import logging
 import random
@@ -210,6 +212,11 @@ class Keys:
         return f"{self.root}/demo/request/{check_chunk('worker id', worker)}"
 
     @property
+    def demo_requests(self) -> str:
+        """Every demonstrator's requests (the learner learns the issued query ids here)."""
+        return f"{self.root}/demo/request/*"
+
+    @property
     def demo_answer(self) -> str:
         return f"{self.root}/demo/answer"
 
@@ -261,6 +268,10 @@ class Keys:
 
 # --------------------------------------------------------------------------- rejections
 
+# Reasons past the codec's: the handler raised, the codec itself failed, a sealed key's
+# payload had no seal, a demo answered no query the broker issued, or one stored already.
+RECEIVER_REASONS = ("decode_error", "handler_error", "unsealed", "unknown_query", "duplicate")
+
 _counters_lock = threading.Lock()
 _counters: dict[int, tuple[CollectorRegistry, Counter]] = {}
 
@@ -300,7 +311,7 @@ class RejectCounter:
     def expect(self, kind: str) -> None:
         """Give every reason a payload of ``kind`` can be dropped for a series at zero, so
         a rate over it is defined (and alerts can fire) before the first rejection."""
-        for reason in (*REASONS, "decode_error", "handler_error"):
+        for reason in (*REASONS, *RECEIVER_REASONS):
             self._counter.labels(self.service, kind, reason)
 
     def reject(
@@ -333,6 +344,33 @@ class RejectCounter:
         return value or 0.0
 
 
+# --------------------------------------------------------------------------- seals
+
+
+class Seal:
+    """An HMAC of each payload under the run's key, sent as the sample's attachment.
+
+    What only one role may say (the learner's status, the broker's requests) is sealed
+    by its sender and checked by its receivers, so a process that joined the bus
+    without the run's key cannot end the run or make a query up::
+
+        seal = Seal(b"the run's key")
+        out = publisher(session, keys.status, reliable=True, seal=seal)
+        subscribe(session, keys.status, LearnerStatus, on_status, rejected, seal=seal)
+    """
+
+    def __init__(self, key: bytes):
+        if not key:
+            raise ValueError("a seal needs a non-empty key")
+        self._key = key
+
+    def of(self, payload: bytes | bytearray | memoryview) -> bytes:
+        return hmac.new(self._key, payload, hashlib.sha256).digest()
+
+    def holds(self, payload: bytes, attachment: bytes | None) -> bool:
+        return attachment is not None and hmac.compare_digest(self.of(payload), attachment)
+
+
 # --------------------------------------------------------------------------- pub / sub
 
 
@@ -343,11 +381,13 @@ def subscribe(
     on_message: Callable[[M], None],
     rejected: RejectCounter,
     max_bytes: int | None = None,
+    seal: Seal | None = None,
 ) -> zenoh.Subscriber:
     """Call ``on_message`` with every valid ``message_type`` put on ``key``; drop the rest.
 
     ``on_message`` runs on a Python thread of zenoh's, one message at a time per
-    subscriber: keep it short (append to a queue) or it holds up delivery.
+    subscriber: keep it short (append to a queue) or it holds up delivery. With a
+    ``seal``, a payload without its seal is dropped as ``unsealed``.
     """
     kind = message_type.KIND
     limit = message_type.MAX_BYTES if max_bytes is None else max_bytes
@@ -360,7 +400,12 @@ def subscribe(
         try:
             if len(sample.payload) > limit:  # before copying it out of zenoh
                 raise BadMessage("too_large", f"{len(sample.payload)} bytes > {limit}")
-            msg = decode(sample.payload.to_bytes(), message_type, limit)
+            payload = sample.payload.to_bytes()
+            if seal is not None:
+                attachment = sample.attachment
+                if not seal.holds(payload, None if attachment is None else attachment.to_bytes()):
+                    raise BadMessage("unsealed", "no seal of the run's key")
+            msg = decode(payload, message_type, limit)
         except BadMessage as err:
             rejected.reject(kind, err.reason, err.detail, where)
             return
@@ -383,9 +428,10 @@ MATCH_SETTLE_SECONDS = 0.1
 class Publisher:
     """A declared zenoh publisher that sends messages; see :func:`publisher`."""
 
-    def __init__(self, zenoh_publisher: zenoh.Publisher, reliable: bool):
+    def __init__(self, zenoh_publisher: zenoh.Publisher, reliable: bool, seal: Seal | None = None):
         self._pub = zenoh_publisher
         self.reliable = reliable
+        self.seal = seal
 
     @property
     def key(self) -> str:
@@ -394,13 +440,17 @@ class Publisher:
     def send(self, msg: Message) -> int:
         """Encode and publish ``msg``; the number of bytes put."""
         payload = encode(msg)
-        self._pub.put(payload)
+        self.put(payload)
         return len(payload)
 
     def put(self, payload: bytes | bytearray | zenoh.ZBytes) -> None:
         """Publish bytes already encoded (a resend, a :class:`~services.learner.weights.
         WeightsWire` payload, or a test's malformed payload); zenoh copies a bytearray."""
-        self._pub.put(payload)
+        if self.seal is None:
+            self._pub.put(payload)
+            return
+        raw = payload.to_bytes() if isinstance(payload, zenoh.ZBytes) else payload
+        self._pub.put(payload, attachment=self.seal.of(raw))
 
     @property
     def matching(self) -> bool:
@@ -437,12 +487,14 @@ def publisher(
     key: str,
     reliable: bool,
     priority: zenoh.Priority | None = None,
+    seal: Seal | None = None,
 ) -> Publisher:
     """Declare a publisher: ``reliable`` for anything that must not be lost.
 
     Reliable publishers (demos, requests, acks, weights, credit, summaries) use
     reliable transport and ``BLOCK`` congestion control: a full queue makes
     ``put`` wait rather than drop (``DROP`` lost 17% of a fast burst on loopback).
+    A ``seal`` is attached to every payload (see :class:`Seal`).
     Best-effort publishers (roll-out transitions) use ``DROP`` at a lower priority:
     an actor that outruns the learner should lose off-policy data rather than stall
     its own loop, the loss is visible in :attr:`TransitionBatch.seq`, and credit
@@ -462,7 +514,7 @@ def publisher(
             reliability=zenoh.Reliability.BEST_EFFORT,
             priority=priority or zenoh.Priority.DATA_LOW,
         )
-    return Publisher(zpub, reliable)
+    return Publisher(zpub, reliable, seal)
 
 
 # --------------------------------------------------------------------------- liveliness

@@ -41,9 +41,18 @@ from early.learner import Progress
 from early.methods import validate
 from early.run_dir import write_json_atomic
 from early.torch_setup import THREADS_ENV
-from services.bus import BusConfig, Keys, RejectCounter, free_port, open_session, subscribe
+from services.bus import (
+    BusConfig,
+    Keys,
+    RejectCounter,
+    Seal,
+    free_port,
+    open_session,
+    subscribe,
+)
+from services.learner.demonstrators import absence_note
 from services.messages import LearnerStatus
-from services.service import LAUNCHER_PID_ENV, torch_threads
+from services.service import LAUNCHER_PID_ENV, RUN_KEY_ENV, torch_threads
 from services.supervision import CrashLoop, RestartPolicy
 
 if TYPE_CHECKING:
@@ -160,14 +169,14 @@ def plan_services(
 
 
 def start_ray_services(
-    config: TrainConfig, run: str, endpoint: str, options: EmbeddedOptions
+    config: TrainConfig, run: str, endpoint: str, options: EmbeddedOptions, run_key: str
 ) -> RayPool:
     """Actors and RRT* workers as Ray actors that connect to this run's hub."""
     from services.ray_pool import RayPool
     from services.service import ServiceOptions
 
     pool = RayPool(options.ray_address)
-    service_options = ServiceOptions(run=run, connect=[endpoint])
+    service_options = ServiceOptions(run=run, connect=[endpoint], run_key=run_key)
     for i in range(options.oracle_workers if options.planners else 0):
         pool.start("demonstrator", f"rrt-{i}", service_options, config)
     for i in range(options.actors):
@@ -309,6 +318,8 @@ def run_embedded(
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     hub = open_session(BusConfig.hub(endpoint))
     done = threading.Event()
+    # Only the services started here hold it: a status they did not seal is not the learner's.
+    run_key = secrets.token_urlsafe(32)
 
     def on_status(status: LearnerStatus) -> None:
         if progress is not None:
@@ -320,17 +331,26 @@ def run_embedded(
                     status.demos_used,
                     status.demo_budget,
                     status.steps_per_second,
+                    note=absence_note(
+                        status.no_demonstrator, status.demos_used, status.demo_budget
+                    ),
                 )
             )
         if status.done:
             done.set()
 
     subscriber = subscribe(
-        hub, Keys(run).status, LearnerStatus, on_status, RejectCounter("launcher")
+        hub,
+        Keys(run).status,
+        LearnerStatus,
+        on_status,
+        RejectCounter("launcher"),
+        seal=Seal(run_key.encode()),
     )
     services = plan_services(config_path, run_dir, run, endpoint, options)
     # The services stop by themselves if this process dies without stopping them.
     env = {**os.environ, "PYTHONUNBUFFERED": "1", LAUNCHER_PID_ENV: str(os.getpid())}
+    env[RUN_KEY_ENV] = run_key
     if options.people:
         # To the station by its environment, never its command line (visible to every user).
         env.setdefault("EARLY_TEACHING_TOKEN", secrets.token_urlsafe(32))
@@ -373,7 +393,7 @@ def run_embedded(
         listed()
         if options.ray:
             # Ray takes a while to start its workers; the local services are listed already.
-            pool = start_ray_services(config, run, endpoint, options)
+            pool = start_ray_services(config, run, endpoint, options, run_key)
             ray_services = pool.describe()
             listed()
         supervise(services, run_dir, done, start, listed, restarts_total, options.policy)

@@ -433,7 +433,8 @@ class LearnerStatus(Message):
     """The learner's progress, a few times a second: what the launcher's progress bar shows.
 
     ``success_rate`` is -1 before the first evaluation; ``done`` is set once, when
-    the run directory's summary is written.
+    the run directory's summary is written. Sealed by the learner (see
+    :class:`services.bus.Seal`): receivers with the run's key take no one else's.
     """
 
     env_step: int
@@ -444,8 +445,15 @@ class LearnerStatus(Message):
     demo_budget: int
     steps_per_second: float
     done: bool
+    demonstrators: int = 0  # demonstrators with a liveliness token
+    # Seconds since the last demonstrator went while demos are still owed (0: not so).
+    no_demonstrator: float = 0.0
     sent_at: float = field(default_factory=now)
     version: int = SCHEMA_VERSION
+
+    def check(self) -> None:
+        if self.no_demonstrator < 0:
+            raise BadMessage("bad_value", "no_demonstrator must not be negative")
 
 
 # --------------------------------------------------------------------------- the codec

@@ -31,13 +31,20 @@ import zenoh
 from prometheus_client import CollectorRegistry, ProcessCollector, start_http_server
 
 from early.torch_setup import threads_from_environment, usable_cores
-from services.bus import BusConfig, Keys, RejectCounter, declare_alive, open_session
+from services.bus import BusConfig, Keys, RejectCounter, Seal, declare_alive, open_session
 
 log = logging.getLogger(__name__)
 
 # Set by the embedded launcher for the services it starts: its pid.
 LAUNCHER_PID_ENV = "EARLY_LAUNCHER_PID"
 LAUNCHER_CHECK_EVERY = 1.0  # seconds between two looks at whether the launcher is alive
+# The run's secret key (see services.bus.Seal): the launcher makes one per launch; in a
+# run of hand-started services each one is given the same (none: nothing is sealed).
+RUN_KEY_ENV = "EARLY_RUN_KEY"
+
+
+def run_key_from_environment() -> str | None:
+    return os.environ.get(RUN_KEY_ENV) or None
 
 
 def torch_threads(role: str) -> int:
@@ -75,6 +82,13 @@ class ServiceOptions:
     metrics_port: int = 0
     metrics_host: str = "127.0.0.1"
     connect_timeout: float = 20.0  # seconds to keep trying to reach the hub or router
+    # From the environment, never the command line (visible to every user).
+    run_key: str | None = field(default_factory=run_key_from_environment, repr=False)
+
+    @property
+    def seal(self) -> Seal | None:
+        """What seals the learner's status and the broker's requests (None: no run key)."""
+        return None if self.run_key is None else Seal(self.run_key.encode())
 
     def bus_config(self) -> BusConfig:
         return BusConfig(mode=self.mode, listen=list(self.listen), connect=list(self.connect))

@@ -29,6 +29,7 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from services.bus import BusConfig, Keys, RejectCounter, open_session, subscribe
 from services.launcher import run_name_for
+from services.learner.demonstrators import absence_note
 from services.messages import LearnerStatus
 
 SPARK = "▁▂▃▄▅▆▇█"
@@ -231,6 +232,8 @@ def _status_dict(status: LearnerStatus) -> dict[str, Any]:
         "demo_budget": status.demo_budget,
         "steps_per_second": round(status.steps_per_second, 1),
         "done": status.done,
+        "demonstrators": status.demonstrators,
+        "no_demonstrator": round(status.no_demonstrator, 1),
     }
     return view
 
@@ -253,6 +256,9 @@ def render(status: RunStatus) -> Any:
                 f"success {success}, demos {ls['demos_used']} of {ls['demo_budget']}"
             )
         )
+        note = absence_note(ls["no_demonstrator"], ls["demos_used"], ls["demo_budget"])
+        if note:
+            lines.append(Text(f"learner: {note}", style="bold red"))
     if status.success:
         lines.append(Text(f"success  {sparkline(status.success)}  last {status.success[-1]:.3f}"))
     if status.queries:

@@ -31,6 +31,7 @@ from services.bus import (
     Keys,
     RejectCounter,
     ReliableSender,
+    Seal,
     declare_alive,
     ephemeral_ports,
     free_port,
@@ -423,6 +424,26 @@ def test_bad_payloads_are_counted_and_dropped_and_the_subscriber_keeps_working(
     assert len(logged) == len(set(reasons) | {"not_msgpack", "wrong_kind", "too_large"}) + 1
     out.send(dataclasses.replace(SUMMARY, episode=15))
     assert inbox.wait(2, WAIT)
+
+
+def test_a_sealed_subscriber_takes_only_what_the_runs_key_sealed(
+    pair: tuple[zenoh.Session, zenoh.Session], rejected: RejectCounter
+):
+    sender, receiver = pair
+    inbox = Inbox()
+    seal = Seal(b"the run's key")
+    subscribe(receiver, keys.episodes, EpisodeSummary, inbox, rejected, seal=seal)
+    sealed = publisher(sender, keys.episodes, reliable=True, seal=seal)
+    plain = publisher(sender, keys.episodes, reliable=True)
+    other = publisher(sender, keys.episodes, reliable=True, seal=Seal(b"another run's key"))
+    assert sealed.wait_matching(WAIT)
+    plain.send(dataclasses.replace(SUMMARY, episode=1))
+    other.send(dataclasses.replace(SUMMARY, episode=2))
+    sealed.send(dataclasses.replace(SUMMARY, episode=3))
+    assert inbox.wait(1, WAIT)
+    time.sleep(0.2)  # the two unsealed copies went first, on other publishers: let them land
+    assert [m.episode for m in inbox.items] == [3]
+    assert rejected.count("episode", "unsealed") == 2
 
 
 def test_a_burst_on_a_reliable_publisher_all_arrives(

@@ -56,6 +56,7 @@ from services.messages import (
     Credit,
     Demo,
     DemoAck,
+    DemoRequest,
     LearnerStatus,
     TransitionBatch,
     Weights,
@@ -140,7 +141,9 @@ def test_a_demo_longer_than_the_tasks_episodes_is_refused_before_it_is_stored():
     acks: list[DemoAck] = []
     rejected = RejectCounter("learner", registry=CollectorRegistry())
     learner = SimpleNamespace(
-        task=task, store_demo=lambda query_id, *args, **kwargs: stored.append(query_id) or True
+        task=task,
+        store_demo=lambda query_id, *args, **kwargs: stored.append(query_id) or True,
+        has_demo=lambda query_id: query_id in stored,
     )
     # The service's state that _on_demo touches, without a bus or a run.
     service = SimpleNamespace(
@@ -149,6 +152,7 @@ def test_a_demo_longer_than_the_tasks_episodes_is_refused_before_it_is_stored():
         acks_out=SimpleNamespace(send=acks.append),
         metrics=SimpleNamespace(store_seconds=SimpleNamespace(observe=lambda seconds: None)),
         events=queue.SimpleQueue(),
+        issued={"q-long", "q-full"},
         _demo_lock=threading.Lock(),
         _closed=False,
     )
@@ -320,7 +324,20 @@ def test_a_demo_is_stored_before_its_ack_and_learned_once(cluster: Cluster):
     sender = ReliableSender(
         cluster.hub, cluster.keys.demo_answer, cluster.keys.demo_ack, cluster.rejected, 2.0, 10
     )
+    # The learner stores demos only for query ids a request carried, as the broker's do.
+    requests = publisher(cluster.hub, cluster.keys.demo_request("rrt-test"), reliable=True)
     try:
+        assert requests.wait_matching(30.0)
+        requests.send(
+            DemoRequest(
+                query_id="q-test-1",
+                feature=start.astype(np.float32),
+                attempt=1,
+                issued_at=time.time(),
+                deadline=time.time() + 60.0,
+                env_step=0,
+            )
+        )
         assert sender.wait_matching(30.0)  # so the first copy counts: see test_bus's settle
         demo = Demo.from_trajectory("q-test-1", "rrt-test", trajectory, {"planner": "rrt*"})
         first = sender.send(demo)
@@ -329,6 +346,7 @@ def test_a_demo_is_stored_before_its_ack_and_learned_once(cluster: Cluster):
         assert again.ack.stored and again.ack.duplicate
     finally:
         sender.close()
+        requests.close()
     # Stored before the ack: the file already holds it, exactly once.
     store = DemoStore(cluster.run_dir / "demos.sqlite")
     try:
@@ -340,7 +358,9 @@ def test_a_demo_is_stored_before_its_ack_and_learned_once(cluster: Cluster):
     port = cluster.services["learner"].metrics_port
     assert metric(port, "early_learner_demos_total") == 1
     assert metric(port, "early_learner_demos_duplicate_total") == 1
-    assert metric(port, "early_learner_demo_store_seconds_count") == 2  # both copies
+    assert metric(port, "early_learner_demo_store_seconds_count") == 1  # the copy is not written
+    rejected = {"service": "learner", "kind": "demo", "reason": "duplicate"}
+    assert metric(port, "early_rejected_messages_total", **rejected) == 1
     wait_for(
         "the demo in the demo buffer",
         lambda: metric(port, "early_learner_replay_demo_size") == trajectory.length,

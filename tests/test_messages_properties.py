@@ -50,6 +50,7 @@ from services.messages import (
     REASONS,
     ArraySpec,
     BadMessage,
+    LearnerStatus,
     Message,
     MetaValue,
     TaskLoad,
@@ -139,7 +140,7 @@ def field_values(cls: type[Message], name: str, spec: Any, dims: dict[str, int])
         low, high = cls._RANGES[name]
         return st.integers(low, high)
     if spec is float:
-        if cls is TaskLoad and name == "session_seconds":
+        if (cls, name) in ((TaskLoad, "session_seconds"), (LearnerStatus, "no_demonstrator")):
             return st.floats(min_value=0, allow_infinity=False)
         return FINITE
     if spec is bool:

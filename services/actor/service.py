@@ -240,7 +240,14 @@ class RolloutWorker:
         self.subscriptions = [
             subscribe(session, keys.weights, Weights, feed.on_weights, rejected),
             subscribe(session, keys.credit(actor_id), Credit, feed.on_credit, rejected),
-            subscribe(session, keys.status, LearnerStatus, feed.on_status, rejected),
+            subscribe(
+                session,
+                keys.status,
+                LearnerStatus,
+                feed.on_status,
+                rejected,
+                seal=runtime.options.seal,
+            ),
         ]
 
     def run(self) -> None:

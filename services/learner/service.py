@@ -53,11 +53,12 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from early.checkpoint import CheckpointSchedule
 from early.config import TrainConfig
 from early.learner import Learner
-from early.methods import UPFRONT_METHODS
+from early.methods import METHODS, UPFRONT_METHODS
 from early.run_dir import RunDirectory
 from early.trajectory import Trajectory
 from services.actor.episodes import batch_trajectory
-from services.bus import TEACHER, check_chunk, publisher, subscribe, watch_alive
+from services.bus import DEMONSTRATOR, TEACHER, check_chunk, publisher, subscribe, watch_alive
+from services.learner.demonstrators import NO_DEMONSTRATOR_AFTER, DemonstratorWatch
 from services.learner.flow import (
     DEFAULT_PUBLISH_EVERY,
     DEFAULT_TRAIN_AHEAD,
@@ -70,11 +71,13 @@ from services.messages import (
     Credit,
     Demo,
     DemoAck,
+    DemoRequest,
     EpisodeSummary,
     LearnerStatus,
     TaskLoad,
     TransitionBatch,
 )
+from services.query_broker.broker import STATE_FILE as BROKER_STATE_FILE
 from services.service import ServiceOptions, ServiceRuntime
 
 log = logging.getLogger(__name__)
@@ -145,6 +148,7 @@ class LearnerService:
         task_load_wait: float = 0.0,
         train_ahead: int = DEFAULT_TRAIN_AHEAD,
         incarnation: int = 0,
+        issued: set[str] | None = None,
     ):
         self.runtime = runtime
         self.task_load_wait = task_load_wait
@@ -180,20 +184,33 @@ class LearnerService:
         self._next_status = self._next_credit = self._next_weights_retry = 0.0
         self._demo_lock = threading.Lock()
         self._closed = False
+        # The query ids the broker asked demos for: a demo answers one of them or none.
+        self.issued: set[str] = set(issued or ())
+        self.demonstrators = DemonstratorWatch(time.monotonic())
+        self._absence_said = False  # the log says once per gap that no demo can come
+        self._wants_demos = METHODS[self.config.method].rule is not None or (
+            self.config.method in UPFRONT_METHODS
+        )
 
         session, keys = runtime.session, runtime.keys
         assert session is not None
+        seal = runtime.options.seal
         self.weights_out = publisher(session, keys.weights, reliable=True)
-        self.status_out = publisher(session, keys.status, reliable=True)
+        self.status_out = publisher(session, keys.status, reliable=True, seal=seal)
         self.acks_out = publisher(session, keys.demo_ack, reliable=True)
         self.task_load_acks = publisher(session, keys.task_load_ack, reliable=True)
         self.credit_out: dict[str, Any] = {}
         rejected = runtime.rejected
         self.subscriptions = [
+            # Before the demos: a request is known by the time its answer can come.
+            subscribe(
+                session, keys.demo_requests, DemoRequest, self._on_request, rejected, seal=seal
+            ),
             subscribe(session, keys.transitions, TransitionBatch, self._on_batch, rejected),
             subscribe(session, keys.episodes, EpisodeSummary, self._on_summary, rejected),
             subscribe(session, keys.demo_answer, Demo, self._on_demo, rejected),
             watch_alive(session, keys, self._on_alive, role="actor"),
+            watch_alive(session, keys, self._on_demonstrator, role=DEMONSTRATOR),
         ]
         # Kept past finish(): a person rates the session once the run is over.
         self.teaching = [
@@ -221,21 +238,49 @@ class LearnerService:
     def _on_alive(self, role: str, ident: str, alive: bool) -> None:
         self.events.put(("alive", (ident, alive)))
 
+    def _on_demonstrator(self, role: str, ident: str, alive: bool) -> None:
+        with self._demo_lock:
+            self.demonstrators.changed(ident, alive, time.monotonic())
+
+    def demonstrators_absent(self, now: float) -> float:
+        """Seconds without a demonstrator while demos are owed (0 if one is alive or none
+        is owed)."""
+        if not self._wants_demos or self.learner.demos_used >= self.config.demo_budget:
+            return 0.0
+        with self._demo_lock:
+            return self.demonstrators.absent_for(now)
+
+    def _on_request(self, request: DemoRequest) -> None:
+        with self._demo_lock:
+            self.issued.add(request.query_id)
+
     def _on_demo(self, demo: Demo) -> None:
         """Store, then ack (every copy: an ack can be lost), then queue it for learning.
 
         A demo longer than the task's episodes is refused (``stored=False``, so its sender
         stops resending) before anything is stored: the codec only bounds it by
-        :data:`~services.messages.MAX_EPISODE_STEPS`, as it does not know the task.
+        :data:`~services.messages.MAX_EPISODE_STEPS`, as it does not know the task. A
+        copy of a stored demo is acked and counted as a ``duplicate`` rejection; a demo
+        for a query id no request carried is counted as ``unknown_query`` and not acked
+        (were its request only late, a resent copy is stored).
         """
+        rejected = self.runtime.rejected
         if len(demo.actions) > self.learner.task.max_steps:
-            self.runtime.rejected.reject(demo.KIND, "too_long", f"{len(demo.actions)} steps")
+            rejected.reject(demo.KIND, "too_long", f"{len(demo.actions)} steps")
             self.acks_out.send(DemoAck(query_id=demo.query_id, stored=False, duplicate=False))
             return
         trajectory = demo.trajectory
         with self._demo_lock:
             if self._closed:
                 return  # not stored, so not acked: the sender keeps it
+            if self.learner.has_demo(demo.query_id):
+                self.metrics.duplicates.inc()
+                rejected.reject(demo.KIND, "duplicate", demo.query_id)
+                self.acks_out.send(DemoAck(query_id=demo.query_id, stored=True, duplicate=True))
+                return
+            if demo.query_id not in self.issued:
+                rejected.reject(demo.KIND, "unknown_query", demo.query_id[:40])
+                return
             start = time.perf_counter()
             fresh = self.learner.store_demo(
                 demo.query_id, trajectory, source=demo.worker_id, meta=dict(demo.meta)
@@ -546,8 +591,20 @@ class LearnerService:
         return self.version
 
     def publish_status(self, done: bool = False) -> None:
-        self._next_status = time.monotonic() + STATUS_EVERY
+        now = time.monotonic()
+        self._next_status = now + STATUS_EVERY
         learner = self.learner
+        absent = self.demonstrators_absent(now)
+        if absent >= NO_DEMONSTRATOR_AFTER and not self._absence_said:
+            log.warning(
+                "no demonstrator alive for %.0f s: %d of %d demos cannot come until one is",
+                absent,
+                self.config.demo_budget - learner.demos_used,
+                self.config.demo_budget,
+            )
+        self._absence_said = absent >= NO_DEMONSTRATOR_AFTER
+        with self._demo_lock:
+            alive = len(self.demonstrators.alive)
         rate = learner.last_success_rate
         elapsed = time.perf_counter() - learner.started
         self.status_out.send(
@@ -560,6 +617,8 @@ class LearnerService:
                 demo_budget=self.config.demo_budget,
                 steps_per_second=learner.env_steps / max(elapsed, 1e-9),
                 done=done,
+                demonstrators=alive,
+                no_demonstrator=absent,
             )
         )
 
@@ -583,7 +642,10 @@ class LearnerService:
             subscription.undeclare()
         if self.checkpointed != (self.learner.env_steps, self.learner.sac.updates):
             self.save_checkpoint()
-        summary = self.learner.finish(status)
+        with self._demo_lock:
+            absent = self.demonstrators.absent_total(time.monotonic())
+        # A run that ends short of its demos says whether it had anyone to ask.
+        summary = self.learner.finish(status, {"no_demonstrator_seconds": round(absent, 1)})
         if status == "completed" and self.task_load_wait > 0:
             self.wait_for_task_loads()
         for subscription in self.teaching:
@@ -607,6 +669,18 @@ INCARNATION_FILE = "learner.json"  # in the run directory: how often its learner
 # Versions of one start of the learner: start k numbers its weights from k * VERSION_STRIDE,
 # which keeps 2**21 starts of 2**32 versions each within the messages' counter bound.
 VERSION_STRIDE = 2**32
+
+
+def issued_queries(run_dir: Path) -> set[str]:
+    """The query ids of the broker's snapshot in ``run_dir`` (an embedded run shares it),
+    so a restarted learner knows the queries asked before it started."""
+    path = Path(run_dir) / BROKER_STATE_FILE
+    try:
+        state = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return set()
+    entries = [*state.get("pending", []), *state.get("answered", [])]
+    return {str(entry["query_id"]) for entry in entries if "query_id" in entry}
 
 
 def next_incarnation(run_dir: Path) -> int:
@@ -667,6 +741,7 @@ def run_learner(
             task_load_wait,
             train_ahead,
             incarnation=incarnation,
+            issued=issued_queries(run_dir),
         )
         if resume:
             log.info(

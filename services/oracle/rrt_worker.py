@@ -272,6 +272,7 @@ def run_rrt_worker(
             DemoRequest,
             worker.on_request,
             runtime.rejected,
+            seal=options.seal,
         )
         thread = threading.Thread(target=worker.serve, name=f"oracle-{worker_id}", daemon=True)
         thread.start()

@@ -177,7 +177,14 @@ class Broker:
             subscribe(session, keys.episodes, EpisodeSummary, enqueue("episode"), rejected),
             subscribe(session, keys.demo_answer, Demo, enqueue("demo"), rejected),
             subscribe(session, keys.demo_ack, DemoAck, enqueue("ack"), rejected),
-            subscribe(session, keys.status, LearnerStatus, enqueue("status"), rejected),
+            subscribe(
+                session,
+                keys.status,
+                LearnerStatus,
+                enqueue("status"),
+                rejected,
+                seal=self.runtime.options.seal,
+            ),
             subscribe(session, keys.demo_return, DemoReturn, enqueue("return"), rejected),
             watch_alive(
                 session,
@@ -387,7 +394,9 @@ class Broker:
         if pub is None:
             assert self.runtime.session is not None
             key = self.runtime.keys.demo_request(worker_id)
-            pub = self._requests[worker_id] = publisher(self.runtime.session, key, reliable=True)
+            pub = self._requests[worker_id] = publisher(
+                self.runtime.session, key, reliable=True, seal=self.runtime.options.seal
+            )
             # A worker subscribes before it shows its token, so this is quick; a put before
             # the route is known would reach no one and wait for the timeout.
             if not pub.wait_matching(2.0):

@@ -211,9 +211,17 @@ class TeachingStation:
                 DemoRequest,
                 handover(self._on_request),
                 rejected,
+                seal=self.runtime.options.seal,
             ),
             subscribe(session, keys.demo_ack, DemoAck, handover(self._on_ack), rejected),
-            subscribe(session, keys.status, LearnerStatus, handover(self._on_status), rejected),
+            subscribe(
+                session,
+                keys.status,
+                LearnerStatus,
+                handover(self._on_status),
+                rejected,
+                seal=self.runtime.options.seal,
+            ),
             subscribe(
                 session, keys.broker_status, BrokerStatus, handover(self._on_history), rejected
             ),
