@@ -49,14 +49,18 @@ from services.bus import (
     free_port,
     open_session,
     subscribe,
+    watch_alive,
 )
 from services.learner.demonstrators import absence_note
 from services.messages import LearnerStatus
 from services.service import LAUNCHER_PID_ENV, RUN_KEY_ENV, torch_threads
-from services.supervision import CrashLoop, RestartPolicy
+from services.supervision import CrashLoop, Liveliness, RestartPolicy
 
 if TYPE_CHECKING:
     from services.ray_pool import RayPool
+
+
+RAY_CHECK_EVERY = 2.0  # seconds between two looks at the Ray actors
 
 
 class LaunchError(RuntimeError):
@@ -99,6 +103,7 @@ class ServiceProcess:
     role: str
     command: list[str]
     metrics_port: int
+    token: tuple[str, str] = ("", "")  # the (role, id) of its liveliness token
     process: subprocess.Popen | None = None
     log: IO[bytes] | None = None
     restarts: int = 0
@@ -127,10 +132,10 @@ def plan_services(
     common = ["--run", run, "--config", str(config_path), "--connect", endpoint]
     services: list[ServiceProcess] = []
 
-    def add(name: str, role: str, module: str, *args: str) -> None:
+    def add(name: str, role: str, module: str, *args: str, token: tuple[str, str]) -> None:
         port = free_port()
         command = _module_command(module, *common, "--metrics-port", str(port), *args)
-        services.append(ServiceProcess(name, role, command, port))
+        services.append(ServiceProcess(name, role, command, port, token))
 
     learner_args, broker_args = list(options.learner_args), []
     if options.resume:
@@ -140,8 +145,25 @@ def plan_services(
         broker_args += ["--human-timeout", str(options.human_timeout)]
         if options.planners:
             broker_args += ["--fallback-after", str(options.human_timeout)]
-    add("learner", "learner", "services.learner", "--run-dir", str(run_dir), *learner_args)
-    add("broker", "broker", "services.query_broker", "--run-dir", str(run_dir), *broker_args)
+    learner_token, broker_token = ("learner", "0"), ("broker", "0")
+    add(
+        "learner",
+        "learner",
+        "services.learner",
+        "--run-dir",
+        str(run_dir),
+        *learner_args,
+        token=learner_token,
+    )
+    add(
+        "broker",
+        "broker",
+        "services.query_broker",
+        "--run-dir",
+        str(run_dir),
+        *broker_args,
+        token=broker_token,
+    )
     if options.people:  # a local process even under Ray: the person is at this machine
         add(
             "teach-0",
@@ -150,6 +172,7 @@ def plan_services(
             *("--kind", "human", "--worker-id", "human-0"),
             *("--host", options.teach_host, "--port", str(options.teach_port)),
             *("--teach-rate", str(options.teach_rate)),
+            token=("teaching", "human-0"),
         )
     if options.ray:
         return services
@@ -162,9 +185,12 @@ def plan_services(
             "rrt",
             "--worker-id",
             f"rrt-{i}",
+            token=("oracle", f"rrt-{i}"),
         )
     for i in range(options.actors):
-        add(f"actor-{i}", "actor", "services.actor", "--actor-id", f"a{i}")
+        add(
+            f"actor-{i}", "actor", "services.actor", "--actor-id", f"a{i}", token=("actor", f"a{i}")
+        )
     return services
 
 
@@ -216,6 +242,7 @@ def write_services_json(
                 "pid": hosted["pid"],
                 "metrics_url": hosted["metrics_url"],
                 "ray": True,
+                "restarts": hosted.get("restarts", 0),
             }
         )
     listing: dict[str, Any] = {"hub": endpoint, "services": entries}
@@ -396,7 +423,30 @@ def run_embedded(
             pool = start_ray_services(config, run, endpoint, options, run_key)
             ray_services = pool.describe()
             listed()
-        supervise(services, run_dir, done, start, listed, restarts_total, options.policy)
+
+        def check_ray() -> None:
+            nonlocal ray_services
+            assert pool is not None
+            restarted = pool.check()
+            for ident in restarted:
+                role = "actor" if ident.startswith("a") else "demonstrator"
+                restarts_total.labels(role=role).inc()
+                print(f"{ident} was started again under Ray", file=sys.stderr, flush=True)
+            if restarted:
+                ray_services = pool.described()
+                listed()  # a restarted Ray actor's new metrics port
+
+        supervise(
+            services,
+            run_dir,
+            done,
+            start,
+            listed,
+            restarts_total,
+            options.policy,
+            watch=lambda on_change: watch_alive(hub, Keys(run), on_change),
+            check_pool=check_ray if pool is not None else None,
+        )
         learner = services[0].process
         assert learner is not None
         learner.wait(timeout=60)
@@ -410,6 +460,8 @@ def run_embedded(
         hub.close()
     summary = json.loads((run_dir / "summary.json").read_text())
     summary["restarts"] = {service.name: service.restarts for service in services}
+    if pool is not None:
+        summary["restarts"] |= pool.restarts
     write_json_atomic(run_dir / "summary.json", summary)
     return summary
 
@@ -422,24 +474,81 @@ def supervise(
     listed: Callable[[], None],
     restarts_total: Counter,
     policy: RestartPolicy,
+    watch: Callable[[Callable[[str, str, bool], None]], Any] | None = None,
+    liveliness: Liveliness | None = None,
+    check_pool: Callable[[], None] | None = None,
 ) -> None:
     """Start again every service that exits before the run is complete, until it is.
 
     The learner comes back from its checkpoint (``--resume``) and the actors with it:
-    their credit was counted in the learner that died. :class:`LaunchError` when a
-    service crash-loops (:class:`services.supervision.RestartPolicy`).
+    their credit was counted in the learner that died. A service whose process lives
+    but whose liveliness token stays gone (``watch`` subscribes to the run's tokens; see
+    :class:`services.supervision.Liveliness`) is killed, and so started again too.
+    ``check_pool`` looks at the Ray actors every few seconds.
+    :class:`LaunchError` when a service crash-loops
+    (:class:`services.supervision.RestartPolicy`).
     """
     due: dict[str, float] = {}  # services waiting out their back-off: when they start
+    tokens = {service.token: service.name for service in services}
+    liveliness = liveliness or Liveliness()
+    lock = threading.Lock()
+
+    def on_token(role: str, ident: str, alive: bool) -> None:
+        if (name := tokens.get((role, ident))) is not None:
+            with lock:
+                liveliness.changed(name, alive, time.monotonic())
+
+    subscriber = watch(on_token) if watch is not None else None
+    try:
+        _supervise(
+            services,
+            run_dir,
+            done,
+            start,
+            listed,
+            restarts_total,
+            policy,
+            due,
+            liveliness,
+            lock,
+            check_pool,
+        )
+    finally:
+        if subscriber is not None:
+            subscriber.undeclare()
+
+
+def _supervise(
+    services: list[ServiceProcess],
+    run_dir: Path,
+    done: threading.Event,
+    start: Callable[[ServiceProcess], None],
+    listed: Callable[[], None],
+    restarts_total: Counter,
+    policy: RestartPolicy,
+    due: dict[str, float],
+    liveliness: Liveliness,
+    lock: threading.Lock,
+    check_pool: Callable[[], None] | None,
+) -> None:
+    next_pool_check = time.monotonic() + RAY_CHECK_EVERY
 
     def log_of(service: ServiceProcess) -> Path:
         return run_dir / "logs" / f"{service.name}.log"
 
     while not done.wait(0.25):
         now = time.monotonic()
+        if check_pool is not None and now >= next_pool_check:
+            check_pool()
+            next_pool_check = time.monotonic() + RAY_CHECK_EVERY
+        with lock:
+            unresponsive = set(liveliness.unresponsive(now))
         for service in services:
             if service.name in due:
                 if now >= due[service.name]:
                     del due[service.name]
+                    with lock:
+                        liveliness.started(service.name, now)
                     start(service)
                     service.restarts += 1
                     policy.restarted(service.name)
@@ -448,6 +557,19 @@ def supervise(
                 continue
             assert service.process is not None
             code = service.process.poll()
+            if code is None and service.name in unresponsive:
+                with lock:
+                    gone = liveliness.gone_for(service.name, now)
+                print(
+                    f"{service.name} (pid {service.process.pid}) lives but its liveliness token "
+                    f"is gone for {gone:.0f} s; killing it (see {log_of(service)})",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                service.process.kill()
+                code = service.process.wait()
+                with lock:
+                    liveliness.started(service.name, now)  # judged again once it is back
             if code is None:
                 continue
             if done.is_set() or (service.role == "learner" and code == 0 and _completed(run_dir)):

@@ -11,7 +11,13 @@ The launcher uses this with ``early train --ray`` (a local Ray instance) or
 
 Each Ray actor runs its service on a thread started in its constructor, so when
 Ray restarts a dead actor (``max_restarts=-1``) the service comes back by
-itself, under the same id, and rejoins the bus.
+itself, under the same id, and rejoins the bus. A service thread that ends while
+its actor lives (it raised) is no such death, so :meth:`RayPool.check` kills that
+actor for Ray to restart, and reports every actor whose process changed, with its
+new metrics URL, for the launcher to list::
+
+    restarted = pool.check()    # ["a1"]: its thread had stopped, or Ray restarted it
+    pool.described()            # each actor's id, pid, metrics URL and restarts
 """
 
 from __future__ import annotations
@@ -88,6 +94,8 @@ class RayPool:
                 runtime_env={"env_vars": {THREADS_ENV: str(torch_threads("actor"))}},
             )
         self.handles: dict[str, Any] = {}
+        self._described: dict[str, dict[str, Any]] = {}  # the last look at each actor
+        self.restarts: dict[str, int] = {}
 
     def start(
         self, role: str, ident: str, options: ServiceOptions, config: TrainConfig, **extra: Any
@@ -96,6 +104,7 @@ class RayPool:
             role, ident, dataclasses.asdict(options), config.to_dict(), extra
         )
         self.handles[ident] = handle
+        self.restarts[ident] = 0
         return handle
 
     def describe(self, timeout: float = 180.0) -> list[dict[str, Any]]:
@@ -103,10 +112,35 @@ class RayPool:
         idents = list(self.handles)
         pids = ray.get([self.handles[i].pid.remote() for i in idents], timeout=timeout)
         urls = ray.get([self.handles[i].metrics_url.remote() for i in idents], timeout=timeout)
-        return [
-            {"ident": i, "pid": p, "metrics_url": u}
-            for i, p, u in zip(idents, pids, urls, strict=True)
-        ]
+        for i, p, u in zip(idents, pids, urls, strict=True):
+            self._described[i] = {"ident": i, "pid": p, "metrics_url": u}
+        return self.described()
+
+    def described(self) -> list[dict[str, Any]]:
+        return [entry | {"restarts": self.restarts[i]} for i, entry in self._described.items()]
+
+    def check(self, timeout: float = 2.0) -> list[str]:
+        """The actors started again since the last look: by Ray (their process died) or
+        here (their service thread had ended). An actor that does not answer within
+        ``timeout`` (Ray is restarting it) is looked at next time."""
+        changed: list[str] = []
+        for ident, handle in self.handles.items():
+            try:
+                running, pid, url = ray.get(
+                    [handle.running.remote(), handle.pid.remote(), handle.metrics_url.remote()],
+                    timeout=timeout,
+                )
+            except Exception:  # dead, restarting or slow: Ray's business until it answers
+                continue
+            known = self._described.get(ident)
+            if known is not None and known["pid"] != pid:
+                self.restarts[ident] += 1
+                changed.append(ident)
+            self._described[ident] = {"ident": ident, "pid": pid, "metrics_url": url}
+            if not running:
+                # Its service raised while the actor lives: Ray restarts a killed actor.
+                ray.kill(handle, no_restart=False)
+        return changed
 
     def shutdown(self) -> None:
         for handle in self.handles.values():

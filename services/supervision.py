@@ -48,3 +48,41 @@ class RestartPolicy:
 
     def restarted(self, name: str) -> None:
         self.restarts[name] = self.restarts.get(name, 0) + 1
+
+
+@dataclass
+class Liveliness:
+    """Which services live as processes but not on the bus: their token gone too long.
+
+    A service whose token was seen and then went (a stopped process, a wedged
+    session: zenoh drops a session that misses its lease) and stays gone for
+    ``lost_after`` seconds is unresponsive, and is killed to be started again. A
+    service is judged only once its token was seen since it was last started::
+
+        watch = Liveliness(lost_after=15.0)
+        watch.started("broker", now=0.0)
+        watch.changed("broker", alive=True, now=2.0)
+        watch.changed("broker", alive=False, now=10.0)
+        watch.unresponsive(now=30.0)          # ["broker"]
+    """
+
+    lost_after: float = 15.0
+    _gone_since: dict[str, float] = field(default_factory=dict)
+    _seen: set[str] = field(default_factory=set)
+
+    def started(self, name: str, now: float) -> None:
+        self._seen.discard(name)
+        self._gone_since.pop(name, None)
+
+    def changed(self, name: str, alive: bool, now: float) -> None:
+        if alive:
+            self._seen.add(name)
+            self._gone_since.pop(name, None)
+        elif name in self._seen:
+            self._gone_since.setdefault(name, now)
+
+    def unresponsive(self, now: float) -> list[str]:
+        return sorted(n for n, t in self._gone_since.items() if now - t >= self.lost_after)
+
+    def gone_for(self, name: str, now: float) -> float:
+        return now - self._gone_since[name] if name in self._gone_since else 0.0

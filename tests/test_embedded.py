@@ -287,9 +287,24 @@ def test_ray_actors_are_restarted_when_killed(tmp_path: Path):
         "the Ray actor to send steps", lambda: learner_env_steps(run_dir) >= 200, 120, every=0.2
     )
     os.kill(hosted[0]["pid"], signal.SIGKILL)  # Ray restarts it; the run goes on
+    # services.json follows: the new process, its new metrics port, one restart.
+    again = wait_for(
+        "the restarted Ray actor listed",
+        lambda: [
+            s
+            for s in services(run_dir)
+            if s["name"] == hosted[0]["name"] and s["pid"] != hosted[0]["pid"]
+        ],
+        300,
+        every=0.2,
+    )[0]
+    assert again["restarts"] == 1 and again["metrics_url"] != hosted[0]["metrics_url"]
+    with urllib.request.urlopen(again["metrics_url"], timeout=10) as page:
+        assert b"early_actor_env_steps_total" in page.read()
     finish(process, timeout=300)
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["status"] == "completed" and summary["env_steps"] >= 1500
+    assert summary["restarts"][hosted[0]["name"]] == 1
 
 
 def test_ray_workers_get_the_threads_the_user_exported(monkeypatch: pytest.MonkeyPatch):

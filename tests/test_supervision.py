@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from early.demo_store import DemoStore
-from services.supervision import CrashLoop, RestartPolicy
+from services.supervision import CrashLoop, Liveliness, RestartPolicy
 from support import child_env, wait_for
 
 EARLY = [sys.executable, "-m", "services"]
@@ -187,3 +187,45 @@ def test_a_killed_learner_resumes_from_its_checkpoint_with_its_actors(tmp_path: 
 def learner_log(run_dir: Path) -> str:
     path = run_dir / "logs" / "learner.log"
     return path.read_text() if path.is_file() else ""
+
+
+def test_a_service_whose_token_stays_gone_is_unresponsive_once_seen():
+    watch = Liveliness(lost_after=15.0)
+    watch.started("broker", now=0.0)
+    watch.changed("broker", alive=False, now=1.0)  # not seen yet since its start: not judged
+    assert watch.unresponsive(now=100.0) == []
+    watch.changed("broker", alive=True, now=2.0)
+    watch.changed("broker", alive=False, now=10.0)
+    assert watch.unresponsive(now=24.0) == [] and watch.unresponsive(now=25.0) == ["broker"]
+    watch.changed("broker", alive=True, now=26.0)  # back in time: nothing to do
+    assert watch.unresponsive(now=60.0) == []
+    watch.changed("broker", alive=False, now=61.0)
+    watch.started("broker", now=62.0)  # killed and started again: judged afresh
+    assert watch.unresponsive(now=200.0) == [] and watch.gone_for("broker", 200.0) == 0.0
+
+
+def test_a_stopped_service_whose_token_is_gone_is_killed_and_started_again(tmp_path: Path):
+    """SIGSTOP: the process lives, but its session misses its lease and its token goes."""
+    run_dir = tmp_path / "run"
+    log = tmp_path / "train.log"
+    with training(run_dir, log, "--steps", "1250", "--actors", "1") as process:
+        alive = wait_for_first_evaluation(run_dir, log, process)
+        stopped = pid_of(run_dir, "broker")
+        os.kill(stopped, signal.SIGSTOP)
+        try:
+            wait_for(
+                "the stopped broker restarted",
+                lambda: restarts_scraped(run_dir).get("broker") == 1.0,
+                180,
+                alive=alive,
+                log=log,
+            )
+        finally:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(stopped, signal.SIGCONT)  # a test that fails leaves nothing stopped
+        assert pid_of(run_dir, "broker") != stopped
+        assert process.wait(timeout=900) == 0, log.read_text()[-3000:]
+    text = log.read_text()
+    assert f"broker (pid {stopped}) lives but its liveliness token is gone for" in text, text
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "completed" and summary["restarts"]["broker"] == 1
