@@ -589,10 +589,12 @@ class _Slot:
 class AckWaiter:
     """Subscribes to acks once; each sending thread waits for the ack of its own query id."""
 
-    def __init__(self, session: zenoh.Session, key: str, rejected: RejectCounter):
+    def __init__(
+        self, session: zenoh.Session, key: str, rejected: RejectCounter, seal: Seal | None = None
+    ):
         self._lock = threading.Lock()
         self._slots: dict[str, _Slot] = {}
-        self._sub = subscribe(session, key, DemoAck, self._on_ack, rejected)
+        self._sub = subscribe(session, key, DemoAck, self._on_ack, rejected, seal=seal)
 
     def expect(self, query_id: str) -> _Slot:
         """Start waiting for ``query_id``; call it before sending, so no ack is early."""
@@ -630,7 +632,8 @@ class AckWaiter:
 class ReliableSender:
     """Publish a message and resend it, same query id, until its ack arrives.
 
-    ``attempts=None`` resends until :meth:`cancel`. The receiver must be
+    ``attempts=None`` resends until :meth:`cancel`; with a ``seal``, only sealed acks
+    count (a forged one would stop the resends of a demo never stored). The receiver must be
     idempotent by query id (the learner's ``DemoStore.add`` is) and ack every
     copy, duplicates included, since an ack can be lost as well as a demo.
     """
@@ -643,6 +646,7 @@ class ReliableSender:
         rejected: RejectCounter,
         ack_timeout: float = 2.0,
         attempts: int | None = 5,
+        seal: Seal | None = None,
     ):
         if attempts is not None and attempts < 1:
             raise ValueError("attempts must be at least 1 (or None: until cancelled)")
@@ -650,7 +654,7 @@ class ReliableSender:
         self.attempts = attempts
         # The ack subscriber first: by the time the demo route has matched, the ack
         # route (declared earlier) has had at least as long to reach the receiver.
-        self._acks = AckWaiter(session, ack_key, rejected)
+        self._acks = AckWaiter(session, ack_key, rejected, seal)
         self._out = publisher(session, key, reliable=True)
 
     def wait_matching(self, timeout: float) -> bool:

@@ -238,7 +238,9 @@ class RolloutWorker:
         self.summaries_out = publisher(session, keys.episodes, reliable=True)
         feed = self.feed
         self.subscriptions = [
-            subscribe(session, keys.weights, Weights, feed.on_weights, rejected),
+            subscribe(
+                session, keys.weights, Weights, feed.on_weights, rejected, seal=runtime.options.seal
+            ),
             subscribe(session, keys.credit(actor_id), Credit, feed.on_credit, rejected),
             subscribe(
                 session,

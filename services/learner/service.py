@@ -195,10 +195,10 @@ class LearnerService:
         session, keys = runtime.session, runtime.keys
         assert session is not None
         seal = runtime.options.seal
-        self.weights_out = publisher(session, keys.weights, reliable=True)
+        self.weights_out = publisher(session, keys.weights, reliable=True, seal=seal)
         self.status_out = publisher(session, keys.status, reliable=True, seal=seal)
-        self.acks_out = publisher(session, keys.demo_ack, reliable=True)
-        self.task_load_acks = publisher(session, keys.task_load_ack, reliable=True)
+        self.acks_out = publisher(session, keys.demo_ack, reliable=True, seal=seal)
+        self.task_load_acks = publisher(session, keys.task_load_ack, reliable=True, seal=seal)
         self.credit_out: dict[str, Any] = {}
         rejected = runtime.rejected
         self.subscriptions = [

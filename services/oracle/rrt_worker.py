@@ -164,6 +164,7 @@ class RRTWorker:
             runtime.rejected,
             ack_timeout=ack_timeout,
             attempts=None,  # until acked or stopping: a demo is never dropped here
+            seal=runtime.options.seal,
         )
 
     def on_request(self, request: DemoRequest) -> None:

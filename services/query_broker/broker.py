@@ -176,7 +176,14 @@ class Broker:
         self._subscriptions = [
             subscribe(session, keys.episodes, EpisodeSummary, enqueue("episode"), rejected),
             subscribe(session, keys.demo_answer, Demo, enqueue("demo"), rejected),
-            subscribe(session, keys.demo_ack, DemoAck, enqueue("ack"), rejected),
+            subscribe(
+                session,
+                keys.demo_ack,
+                DemoAck,
+                enqueue("ack"),
+                rejected,
+                seal=self.runtime.options.seal,
+            ),
             subscribe(
                 session,
                 keys.status,

@@ -196,11 +196,24 @@ class TeachingStation:
 
             return on_message
 
+        seal = self.runtime.options.seal
         self._demo_sender = ReliableSender(
-            session, keys.demo_answer, keys.demo_ack, rejected, self.ack_timeout, attempts=None
+            session,
+            keys.demo_answer,
+            keys.demo_ack,
+            rejected,
+            self.ack_timeout,
+            attempts=None,
+            seal=seal,
         )
         self._form_sender = ReliableSender(
-            session, keys.task_load, keys.task_load_ack, rejected, self.ack_timeout, attempts=None
+            session,
+            keys.task_load,
+            keys.task_load_ack,
+            rejected,
+            self.ack_timeout,
+            attempts=None,
+            seal=seal,
         )
         self._senders = [self._demo_sender, self._form_sender]
         self._returns = publisher(session, keys.demo_return, reliable=True)
@@ -213,7 +226,7 @@ class TeachingStation:
                 rejected,
                 seal=self.runtime.options.seal,
             ),
-            subscribe(session, keys.demo_ack, DemoAck, handover(self._on_ack), rejected),
+            subscribe(session, keys.demo_ack, DemoAck, handover(self._on_ack), rejected, seal=seal),
             subscribe(
                 session,
                 keys.status,
