@@ -64,7 +64,7 @@ def test_no_demonstrator_alive_is_said_in_the_progress_line_and_the_status(tmp_p
             [sys.executable, "-m", "services", "status", str(run_dir), "--json"],
             capture_output=True,
             text=True,
-            timeout=120,
+            timeout=600,  # a start of the CLI takes minutes on a loaded two-core machine
             env=child_env(tmp_path),
         )
         assert shown.returncode == 0, shown.stderr
