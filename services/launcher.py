@@ -42,13 +42,26 @@ from early.methods import validate
 from early.run_dir import write_json_atomic
 from early.torch_setup import THREADS_ENV
 from services.actor.episodes import actor_id, actor_seed
-from services.bus import BusConfig, Keys, RejectCounter, free_port, open_session, subscribe
+from services.bus import (
+    BusConfig,
+    Keys,
+    RejectCounter,
+    Seal,
+    free_port,
+    open_session,
+    subscribe,
+    watch_alive,
+)
+from services.learner.demonstrators import absence_note
 from services.messages import LearnerStatus
-from services.service import LAUNCHER_PID_ENV, torch_threads
-from services.supervision import CrashLoop, RestartPolicy
+from services.service import LAUNCHER_PID_ENV, RUN_KEY_ENV, torch_threads
+from services.supervision import CrashLoop, Liveliness, RestartPolicy
 
 if TYPE_CHECKING:
     from services.ray_pool import RayPool
+
+
+RAY_CHECK_EVERY = 2.0  # seconds between two looks at the Ray actors
 
 
 class LaunchError(RuntimeError):
@@ -91,6 +104,7 @@ class ServiceProcess:
     role: str
     command: list[str]
     metrics_port: int
+    token: tuple[str, str] = ("", "")  # the (role, id) of its liveliness token
     process: subprocess.Popen | None = None
     log: IO[bytes] | None = None
     restarts: int = 0
@@ -119,10 +133,10 @@ def plan_services(
     common = ["--run", run, "--config", str(config_path), "--connect", endpoint]
     services: list[ServiceProcess] = []
 
-    def add(name: str, role: str, module: str, *args: str) -> None:
+    def add(name: str, role: str, module: str, *args: str, token: tuple[str, str]) -> None:
         port = free_port()
         command = _module_command(module, *common, "--metrics-port", str(port), *args)
-        services.append(ServiceProcess(name, role, command, port))
+        services.append(ServiceProcess(name, role, command, port, token))
 
     learner_args, broker_args = list(options.learner_args), []
     if options.resume:
@@ -132,8 +146,25 @@ def plan_services(
         broker_args += ["--human-timeout", str(options.human_timeout)]
         if options.planners:
             broker_args += ["--fallback-after", str(options.human_timeout)]
-    add("learner", "learner", "services.learner", "--run-dir", str(run_dir), *learner_args)
-    add("broker", "broker", "services.query_broker", "--run-dir", str(run_dir), *broker_args)
+    learner_token, broker_token = ("learner", "0"), ("broker", "0")
+    add(
+        "learner",
+        "learner",
+        "services.learner",
+        "--run-dir",
+        str(run_dir),
+        *learner_args,
+        token=learner_token,
+    )
+    add(
+        "broker",
+        "broker",
+        "services.query_broker",
+        "--run-dir",
+        str(run_dir),
+        *broker_args,
+        token=broker_token,
+    )
     if options.people:  # a local process even under Ray: the person is at this machine
         add(
             "teach-0",
@@ -142,6 +173,7 @@ def plan_services(
             *("--kind", "human", "--worker-id", "human-0"),
             *("--host", options.teach_host, "--port", str(options.teach_port)),
             *("--teach-rate", str(options.teach_rate)),
+            token=("teaching", "human-0"),
         )
     if options.ray:
         return services
@@ -154,10 +186,12 @@ def plan_services(
             "rrt",
             "--worker-id",
             f"rrt-{i}",
+            token=("oracle", f"rrt-{i}"),
         )
     for i in range(options.actors):
         # No --seed: the actor takes actor_seed(run seed, its id), as a Ray actor is given.
-        add(f"actor-{i}", "actor", "services.actor", "--actor-id", actor_id(i))
+        ident = actor_id(i)
+        add(f"actor-{i}", "actor", "services.actor", "--actor-id", ident, token=("actor", ident))
     return services
 
 
@@ -183,14 +217,14 @@ def plan_ray_services(config: TrainConfig, options: EmbeddedOptions) -> list[Hos
 
 
 def start_ray_services(
-    config: TrainConfig, run: str, endpoint: str, options: EmbeddedOptions
+    config: TrainConfig, run: str, endpoint: str, options: EmbeddedOptions, run_key: str
 ) -> RayPool:
     """Actors and RRT* workers as Ray actors that connect to this run's hub."""
     from services.ray_pool import RayPool
     from services.service import ServiceOptions
 
     pool = RayPool(options.ray_address)
-    service_options = ServiceOptions(run=run, connect=[endpoint])
+    service_options = ServiceOptions(run=run, connect=[endpoint], run_key=run_key)
     for hosted in plan_ray_services(config, options):
         pool.start(hosted.role, hosted.ident, service_options, config, **hosted.extra)
     return pool
@@ -227,6 +261,7 @@ def write_services_json(
                 "pid": hosted["pid"],
                 "metrics_url": hosted["metrics_url"],
                 "ray": True,
+                "restarts": hosted.get("restarts", 0),
             }
         )
     listing: dict[str, Any] = {"hub": endpoint, "services": entries}
@@ -329,6 +364,8 @@ def run_embedded(
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     hub = open_session(BusConfig.hub(endpoint))
     done = threading.Event()
+    # Only the services started here hold it: a status they did not seal is not the learner's.
+    run_key = secrets.token_urlsafe(32)
 
     def on_status(status: LearnerStatus) -> None:
         if progress is not None:
@@ -340,17 +377,26 @@ def run_embedded(
                     status.demos_used,
                     status.demo_budget,
                     status.steps_per_second,
+                    note=absence_note(
+                        status.no_demonstrator, status.demos_used, status.demo_budget
+                    ),
                 )
             )
         if status.done:
             done.set()
 
     subscriber = subscribe(
-        hub, Keys(run).status, LearnerStatus, on_status, RejectCounter("launcher")
+        hub,
+        Keys(run).status,
+        LearnerStatus,
+        on_status,
+        RejectCounter("launcher"),
+        seal=Seal(run_key.encode()),
     )
     services = plan_services(config_path, run_dir, run, endpoint, options)
     # The services stop by themselves if this process dies without stopping them.
     env = {**os.environ, "PYTHONUNBUFFERED": "1", LAUNCHER_PID_ENV: str(os.getpid())}
+    env[RUN_KEY_ENV] = run_key
     if options.people:
         # To the station by its environment, never its command line (visible to every user).
         env.setdefault("EARLY_TEACHING_TOKEN", secrets.token_urlsafe(32))
@@ -393,10 +439,32 @@ def run_embedded(
         listed()
         if options.ray:
             # Ray takes a while to start its workers; the local services are listed already.
-            pool = start_ray_services(config, run, endpoint, options)
+            pool = start_ray_services(config, run, endpoint, options, run_key)
             ray_services = pool.describe()
             listed()
-        supervise(services, run_dir, done, start, listed, restarts_total, options.policy)
+
+        def check_ray() -> None:
+            nonlocal ray_services
+            assert pool is not None
+            restarted = pool.check()
+            for ident in restarted:
+                restarts_total.labels(role=pool.roles[ident]).inc()
+                print(f"{ident} was started again under Ray", file=sys.stderr, flush=True)
+            if restarted:
+                ray_services = pool.described()
+                listed()  # a restarted Ray actor's new metrics port
+
+        supervise(
+            services,
+            run_dir,
+            done,
+            start,
+            listed,
+            restarts_total,
+            options.policy,
+            watch=lambda on_change: watch_alive(hub, Keys(run), on_change),
+            check_pool=check_ray if pool is not None else None,
+        )
         learner = services[0].process
         assert learner is not None
         learner.wait(timeout=60)
@@ -410,6 +478,8 @@ def run_embedded(
         hub.close()
     summary = json.loads((run_dir / "summary.json").read_text())
     summary["restarts"] = {service.name: service.restarts for service in services}
+    if pool is not None:
+        summary["restarts"] |= pool.restarts
     write_json_atomic(run_dir / "summary.json", summary)
     return summary
 
@@ -422,24 +492,81 @@ def supervise(
     listed: Callable[[], None],
     restarts_total: Counter,
     policy: RestartPolicy,
+    watch: Callable[[Callable[[str, str, bool], None]], Any] | None = None,
+    liveliness: Liveliness | None = None,
+    check_pool: Callable[[], None] | None = None,
 ) -> None:
     """Start again every service that exits before the run is complete, until it is.
 
     The learner comes back from its checkpoint (``--resume``) and the actors with it:
-    their credit was counted in the learner that died. :class:`LaunchError` when a
-    service crash-loops (:class:`services.supervision.RestartPolicy`).
+    their credit was counted in the learner that died. A service whose process lives
+    but whose liveliness token stays gone (``watch`` subscribes to the run's tokens; see
+    :class:`services.supervision.Liveliness`) is killed, and so started again too.
+    ``check_pool`` looks at the Ray actors every few seconds.
+    :class:`LaunchError` when a service crash-loops
+    (:class:`services.supervision.RestartPolicy`).
     """
     due: dict[str, float] = {}  # services waiting out their back-off: when they start
+    tokens = {service.token: service.name for service in services}
+    liveliness = liveliness or Liveliness()
+    lock = threading.Lock()
+
+    def on_token(role: str, ident: str, alive: bool) -> None:
+        if (name := tokens.get((role, ident))) is not None:
+            with lock:
+                liveliness.changed(name, alive, time.monotonic())
+
+    subscriber = watch(on_token) if watch is not None else None
+    try:
+        _supervise(
+            services,
+            run_dir,
+            done,
+            start,
+            listed,
+            restarts_total,
+            policy,
+            due,
+            liveliness,
+            lock,
+            check_pool,
+        )
+    finally:
+        if subscriber is not None:
+            subscriber.undeclare()
+
+
+def _supervise(
+    services: list[ServiceProcess],
+    run_dir: Path,
+    done: threading.Event,
+    start: Callable[[ServiceProcess], None],
+    listed: Callable[[], None],
+    restarts_total: Counter,
+    policy: RestartPolicy,
+    due: dict[str, float],
+    liveliness: Liveliness,
+    lock: threading.Lock,
+    check_pool: Callable[[], None] | None,
+) -> None:
+    next_pool_check = time.monotonic() + RAY_CHECK_EVERY
 
     def log_of(service: ServiceProcess) -> Path:
         return run_dir / "logs" / f"{service.name}.log"
 
     while not done.wait(0.25):
         now = time.monotonic()
+        if check_pool is not None and now >= next_pool_check:
+            check_pool()
+            next_pool_check = time.monotonic() + RAY_CHECK_EVERY
+        with lock:
+            unresponsive = set(liveliness.unresponsive(now))
         for service in services:
             if service.name in due:
                 if now >= due[service.name]:
                     del due[service.name]
+                    with lock:
+                        liveliness.started(service.name, now)
                     start(service)
                     service.restarts += 1
                     policy.restarted(service.name)
@@ -448,6 +575,19 @@ def supervise(
                 continue
             assert service.process is not None
             code = service.process.poll()
+            if code is None and service.name in unresponsive:
+                with lock:
+                    gone = liveliness.gone_for(service.name, now)
+                print(
+                    f"{service.name} (pid {service.process.pid}) lives but its liveliness token "
+                    f"is gone for {gone:.0f} s; killing it (see {log_of(service)})",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                service.process.kill()
+                code = service.process.wait()
+                with lock:
+                    liveliness.started(service.name, now)  # judged again once it is back
             if code is None:
                 continue
             if done.is_set() or (service.role == "learner" and code == 0 and _completed(run_dir)):

@@ -164,6 +164,7 @@ class RRTWorker:
             runtime.rejected,
             ack_timeout=ack_timeout,
             attempts=None,  # until acked or stopping: a demo is never dropped here
+            seal=runtime.options.seal,
         )
 
     def on_request(self, request: DemoRequest) -> None:
@@ -272,6 +273,7 @@ def run_rrt_worker(
             DemoRequest,
             worker.on_request,
             runtime.rejected,
+            seal=options.seal,
         )
         thread = threading.Thread(target=worker.serve, name=f"oracle-{worker_id}", daemon=True)
         thread.start()
