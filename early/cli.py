@@ -439,6 +439,15 @@ def train(
             help="Uniform random actions first.", parser=step_count(0), rich_help_panel=CORE
         ),
     ] = 0,
+    mean_episodes_every: Annotated[
+        int,
+        typer.Option(
+            help="SAC-based methods: every this many training episodes, one acts with the "
+            "policy's mean action, as the task protocol scores it (0: never).",
+            parser=whole(0),
+            rich_help_panel=SAC_PANEL,
+        ),
+    ] = 0,
     learner: Annotated[
         str,
         typer.Option(
@@ -684,7 +693,7 @@ def train(
     # The twin-Q SAC's own settings: DDPG-LfD and BC learn otherwise, sac-value has its own.
     sac_only = ("autotune_entropy", "alpha", "target_entropy", "reward_scale")
     sac_only += ("critic_layer_norm", "actor_layer_norm", "scale_inputs", "initial_std")
-    sac_only += ("mean_action_q",)
+    sac_only += ("mean_action_q", "mean_episodes_every")
     uses_sac = METHODS[method].agent in (SACAgent.build, GAILAgent.build)
     for name in (n for n in sac_only if _given(ctx, n)):
         if not uses_sac:
@@ -722,6 +731,7 @@ def train(
         history=history,
         distinct_queries=distinct_queries,
         random_steps=random_steps,
+        mean_episodes_every=mean_episodes_every,
         eval_protocol=eval_protocol,
         learner=learner,
         count_demo_steps=count_demo_steps,

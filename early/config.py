@@ -98,6 +98,11 @@ class TrainConfig:
     distinct_queries: bool = False  # a variant of the rule: see EarlyQuery(distinct=True)
     buffer_capacity: int = 1_000_000
     random_steps: int = 0  # uniform random actions before the policy takes over
+    # Every this many training episodes, one acts with the policy's mean action, as the
+    # task protocol evaluates it (0: never). Sampled actions leave the critics no data
+    # on where the mean action goes, so a point where the mean stands still can stay
+    # over-rated (docs/results.md).
+    mean_episodes_every: int = 0
     # Which test starts and policy score the run (early.evaluate.PROTOCOLS); every
     # protocol defined for the task is evaluated and logged, this one is the run's.
     eval_protocol: str = "task"
@@ -150,6 +155,10 @@ class TrainConfig:
             weight = getattr(self.sac, name)
             if not (math.isfinite(weight) and weight >= 0):
                 raise ValueError(f"{name} must be a finite weight >= 0, got {weight}")
+        if self.mean_episodes_every < 0:
+            raise ValueError(
+                f"mean_episodes_every must not be negative, got {self.mean_episodes_every}"
+            )
         if self.hindsight_goals < 0:
             raise ValueError(f"hindsight_goals must not be negative, got {self.hindsight_goals}")
         if self.hindsight_goals and self.sac.n_step > 1:
@@ -157,6 +166,12 @@ class TrainConfig:
         for setting in self.sac_settings_used():
             if self.learner == "sac-value":
                 raise ValueError(f"{setting} is a setting of the sac learner, not of sac-value")
+
+    def mean_episode(self, episode: int) -> bool:
+        """Whether training episode ``episode`` (from 0) acts with the policy's mean action:
+        the last of every ``mean_episodes_every``, inline and on every actor alike."""
+        every = self.mean_episodes_every
+        return every > 0 and episode % every == every - 1
 
     def sac_settings_used(self) -> list[str]:
         """The settings of the SAC learner alone that this config sets off their default."""

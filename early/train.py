@@ -192,6 +192,8 @@ def train(
             # one compiled call, which saves most of what that action cost drawn on its
             # own after the update (docs/performance.md).
             policy_action = learner.update_and_act(obs)
+            if config.mean_episode(learner.episodes):
+                policy_action = learner.agent.act(obs, deterministic=True)
             learner.maybe_evaluate()
             if schedule.due(learner.env_steps):
                 learner.save_checkpoint(loop_state())

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 
+from early.config import TrainConfig
 from early.demo_store import DemoStore
 from early.envs import load_task
 from early.methods import load_policy
@@ -272,6 +273,7 @@ def test_a_compiled_run_trains_and_records_its_setting(tmp_path: Path):
         (["--method", "ddpg-lfd", "--no-scale-inputs"], "--scale-inputs is a setting of SAC"),
         (["--learner", "sac-value", "--no-scale-inputs"], "--scale-inputs is a setting of"),
         (["--method", "bc", "--actor-layer-norm"], "--actor-layer-norm is a setting of SAC"),
+        (["--method", "ddpg-lfd", "--mean-episodes-every", "4"], "ddpg-lfd does not use it"),
         (["--mean-action-q", "-1"], "'--mean-action-q': must be at least 0, got -1"),
         (["--learner", "sac-value", "--mean-action-q", "1"], "--mean-action-q is a setting of"),
         (["--demo-bc", "-1"], "'--demo-bc': must be at least 0, got -1"),
@@ -405,3 +407,17 @@ def test_the_inline_only_settings_are_refused_for_the_services(tmp_path: Path):
         result = run_cli(["train", "--run-dir", str(tmp_path / "r"), *flag], tmp_path)
         assert result.returncode == 2 and "runs inline only" in result.stderr
         assert not (tmp_path / "r").exists()
+
+
+def test_every_third_training_episode_acts_with_the_mean_action(tmp_path: Path):
+    """With --mean-episodes-every 3, episodes 2, 5, 8, ... (from 0) act with the policy's
+    mean action, inline and on every actor alike (one rule), and a run with it trains."""
+    config = TrainConfig(mean_episodes_every=3)
+    assert [e for e in range(9) if config.mean_episode(e)] == [2, 5, 8]
+    assert not any(TrainConfig().mean_episode(e) for e in range(9))
+    args = ["train", "--inline", "--steps", "400", "--eval-every", "200", "--eval-episodes", "10"]
+    run_dir = str(tmp_path / "r")
+    result = run_cli([*args, "--mean-episodes-every", "3", "--run-dir", run_dir], tmp_path)
+    assert result.returncode == 0, result.stderr
+    run_config = json.loads((tmp_path / "r" / "config.json").read_text())["config"]
+    assert run_config["mean_episodes_every"] == 3

@@ -106,6 +106,12 @@ class PolicyCopy:
         """A stochastic action for one observation, as :meth:`early.sac.SAC.act` draws it."""
         return self.actor.draw(torch.as_tensor(obs, dtype=torch.float32)[None])[0].numpy()
 
+    @torch.no_grad()
+    def act_mean(self, obs: np.ndarray) -> np.ndarray:
+        """The policy's mean action for one observation (what the task protocol scores)."""
+        obs_t = torch.as_tensor(obs, dtype=torch.float32)[None]
+        return self.actor.deterministic(obs_t)[0].numpy()
+
     def load(self, weights: Weights, part: str) -> None:
         """``part`` (``actor`` or ``critic``) of ``weights`` into this copy; ``KeyError``/
         ``RuntimeError`` if it does not fit, with nothing changed."""
@@ -327,6 +333,8 @@ class RolloutWorker:
     def act(self, obs: np.ndarray) -> np.ndarray:
         if self.feed.learner_step < self.config.random_steps:
             return random_action(self.rng)
+        if self.config.mean_episode(self.episode):
+            return self.policy.act_mean(obs)
         return self.policy.act(obs)
 
     def finish_episode(self, rollout: Trajectory) -> None:
