@@ -30,6 +30,7 @@ from early.cli_input import (
     step_count,
     unsolvable_task_problem,
     whole,
+    zenoh_endpoint,
 )
 from early.evaluate import PROTOCOLS as PROTOCOL_NAMES
 from early.interrupts import sigterm_as_interrupt
@@ -548,6 +549,43 @@ def train(
             show_default=False,
         ),
     ] = None,
+    listen: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="Endpoints the run's hub listens on (repeat), e.g. tcp/0.0.0.0:7447 for "
+            "services on other machines (default: a free loopback port).",
+            parser=zenoh_endpoint,
+            rich_help_panel=DISTRIBUTED,
+            show_default=False,
+        ),
+    ] = None,
+    connect: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="A zenoh router (or another hub) to join, e.g. tls/10.0.0.1:7448 (repeat); "
+            "without --listen every service is a client of it.",
+            parser=zenoh_endpoint,
+            rich_help_panel=DISTRIBUTED,
+            show_default=False,
+        ),
+    ] = None,
+    zenoh_config: Annotated[
+        Path | None,
+        typer.Option(
+            help="A zenoh JSON5 config for the hub and every service (TLS, timeouts).",
+            exists=True,
+            dir_okay=False,
+            rich_help_panel=DISTRIBUTED,
+            show_default=False,
+        ),
+    ] = None,
+    metrics_host: Annotated[
+        str,
+        typer.Option(
+            help="Address of the services' /metrics pages (0.0.0.0 for a Prometheus elsewhere).",
+            rich_help_panel=DISTRIBUTED,
+        ),
+    ] = "127.0.0.1",
     window: Annotated[
         int | None,
         typer.Option(
@@ -594,6 +632,13 @@ def train(
             rich_help_panel=TEACHING,
         ),
     ] = 0,
+    teach_host: Annotated[
+        str,
+        typer.Option(
+            help="The teaching station's address (0.0.0.0 for people at other machines).",
+            rich_help_panel=TEACHING,
+        ),
+    ] = "127.0.0.1",
     human_timeout: Annotated[
         float,
         typer.Option(
@@ -699,6 +744,10 @@ def train(
         "--window": window is not None,
         "--publish-every": publish_every is not None,
         "--train-ahead": train_ahead is not None,
+        "--listen": bool(listen),
+        "--connect": bool(connect),
+        "--zenoh-config": zenoh_config is not None,
+        "--metrics-host": _given(ctx, "metrics_host"),
     }
     if resume is not None:
         if run_dir is not None and run_dir.resolve() != resume.resolve():
@@ -728,6 +777,10 @@ def train(
         "--window": "window",
         "--publish-every": "publish_every",
         "--train-ahead": "train_ahead",
+        "--listen": "listen",
+        "--connect": "connect",
+        "--zenoh-config": "zenoh_config",
+        "--metrics-host": "metrics_host",
     }
     for flag, name in service_flags.items():
         if not _given(ctx, name):
@@ -759,7 +812,7 @@ def train(
             f"which run {', '.join(DISTRIBUTED_METHODS)}"
         )
     if demonstrator == "rrt":
-        for name in ("teach_port", "human_timeout", "teach_rate"):
+        for name in ("teach_port", "teach_host", "human_timeout", "teach_rate"):
             if _given(ctx, name):
                 _fail(f"{flag_of(name)} is an option of --demonstrator human or mixed")
     learner_args: list[str] = []
@@ -791,9 +844,14 @@ def train(
         "ray_address": ray_address,
         "demonstrator": demonstrator,
         "teach_port": teach_port,
+        "teach_host": teach_host,
         "human_timeout": human_timeout,
         "teach_rate": teach_rate,
         "learner_args": learner_args,
+        "listen": list(listen or []),
+        "connect": list(connect or []),
+        "zenoh_config": None if zenoh_config is None else str(zenoh_config.resolve()),
+        "metrics_host": metrics_host,
     }
     # Counts not given take the services' own defaults (EmbeddedOptions).
     for name, count in (("actors", actors), ("oracle_workers", oracle_workers)):

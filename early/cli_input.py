@@ -148,6 +148,24 @@ def choice(options: Iterable[str]) -> Callable[[str], str]:
     return parse
 
 
+# zenoh's endpoints: PROTOCOL/HOST:PORT (IPv6 hosts in brackets), a Unix socket by path.
+ENDPOINT = re.compile(
+    r"^(?:(?:tcp|udp|tls|quic|ws|wss)/(?:\[[0-9A-Fa-f:.%\w]+\]|[\w.-]+):(\d{1,5})"
+    r"|unixsock-stream/.+)(?:[?#].*)?$"
+)
+
+
+def zenoh_endpoint(text: str) -> str:
+    """A parser of one zenoh endpoint, ``tcp/10.0.0.1:7447``."""
+    match = ENDPOINT.match(text)
+    port = match.group(1) if match else None
+    if match is None or (port is not None and not 0 < int(port) < 65536):
+        raise ValueError(
+            f"{text!r} is not an endpoint; write PROTOCOL/HOST:PORT, e.g. tcp/127.0.0.1:7447"
+        )
+    return text
+
+
 # --- flags for the config's field names ----------------------------------------------------
 
 # TrainConfig's (and SACConfig's) names for settings whose flag reads differently; the

@@ -60,8 +60,10 @@ M = TypeVar("M", bound=Message)
 class BusConfig:
     """How one process joins the bus; :meth:`to_zenoh` is the whole mapping to zenoh's config.
 
-    ``extra`` is inserted last, key path to JSON value, for what this class does
-    not name (TLS, access control, timeouts), e.g. ``{"connect/timeout_ms": 5000}``.
+    ``file`` is a zenoh JSON5 config read first, for what this class does not name
+    (TLS certificates, timeouts, the session's id): the settings here go over it,
+    except that the file's endpoints stand where this config names none. ``extra``
+    is inserted last, key path to JSON value, e.g. ``{"connect/timeout_ms": 5000}``.
     """
 
     mode: Literal["peer", "client"] = "peer"
@@ -70,11 +72,14 @@ class BusConfig:
     multicast_scouting: bool = False
     gossip: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
+    file: Path | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in ("peer", "client"):
             raise ValueError(f"mode must be 'peer' or 'client', not {self.mode!r}")
-        if self.mode == "client" and not (self.connect or self.multicast_scouting):
+        if self.mode == "client" and not (
+            self.connect or self.multicast_scouting or self.file_endpoints("connect")
+        ):
             raise ValueError("a client needs an endpoint to connect to")
         if self.mode == "client" and self.listen:
             raise ValueError("a client does not listen; use mode='peer'")
@@ -92,17 +97,36 @@ class BusConfig:
         """A client of the hub (or of a router) at ``endpoint``."""
         return cls(mode="client", connect=[endpoint])
 
+    def file_endpoints(self, which: Literal["listen", "connect"]) -> list[str]:
+        """The ``listen`` or ``connect`` endpoints ``file`` names itself (none without one)."""
+        if self.file is None:
+            return []
+        # Unset, zenoh answers with its per-mode defaults, a dict rather than a list.
+        endpoints = json.loads(read_zenoh_config(self.file).get_json(f"{which}/endpoints"))
+        return list(endpoints) if isinstance(endpoints, list) else []
+
     def to_zenoh(self) -> zenoh.Config:
-        config = zenoh.Config()
+        config = zenoh.Config() if self.file is None else read_zenoh_config(self.file)
         config.insert_json5("mode", json.dumps(self.mode))
         # Always set, even empty: a peer's default is to listen on tcp/[::]:0, every interface.
-        config.insert_json5("listen/endpoints", json.dumps(self.listen))
-        config.insert_json5("connect/endpoints", json.dumps(self.connect))
+        listen = [] if self.mode == "client" else self.listen or self.file_endpoints("listen")
+        config.insert_json5("listen/endpoints", json.dumps(listen))
+        config.insert_json5(
+            "connect/endpoints", json.dumps(self.connect or self.file_endpoints("connect"))
+        )
         config.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
         config.insert_json5("scouting/gossip/enabled", json.dumps(self.gossip))
         for key, value in self.extra.items():
             config.insert_json5(key, json.dumps(value))
         return config
+
+
+def read_zenoh_config(path: Path) -> zenoh.Config:
+    """The zenoh config in ``path``; ``ValueError`` naming the file when zenoh refuses it."""
+    try:
+        return zenoh.Config.from_file(str(path))
+    except zenoh.ZError as err:
+        raise ValueError(f"{path}: not a zenoh config: {err}") from None
 
 
 _zenoh_logging = threading.Lock()

@@ -20,7 +20,7 @@ import early.cli as early_cli
 from early.cli import app
 from services.actor.cli import actor_command
 from services.learner.cli import learner_command
-from services.options import check_endpoints
+from services.options import ListenOption, ZenohConfigOption, check_endpoints, service_options
 from services.oracle.cli import oracle_command
 from services.query_broker.cli import broker_command
 
@@ -53,9 +53,12 @@ def status_command(
         list[str] | None,
         typer.Option(
             help="A router or hub endpoint to look at a run from the bus alone.",
-            callback=lambda endpoints: check_endpoints(endpoints or []) or None,
+            callback=check_endpoints,
+            show_default=False,
         ),
     ] = None,
+    listen: ListenOption = None,
+    zenoh_config: ZenohConfigOption = None,
     run: Annotated[
         str | None, typer.Option(help="The run's name on the bus (with --connect).")
     ] = None,
@@ -73,19 +76,25 @@ def status_command(
         typer.echo(f"error: {message}", err=True)  # one line, unwrapped, for scripts too
         raise typer.Exit(2)
 
-    if (run_dir is None) == (not connect):
-        refuse("give a RUN_DIR, or --connect ENDPOINT with --run NAME")
-    if connect and not run:
+    on_bus = bool(connect or listen or zenoh_config)
+    if (run_dir is None) == (not on_bus):
+        refuse("give a RUN_DIR, or --connect ENDPOINT (or --zenoh-config FILE) with --run NAME")
+    if on_bus and not run:
         refuse("--connect needs --run NAME (the run's name on the bus)")
     if run_dir is not None and not run_dir.is_dir():
         refuse(f"RUN_DIR {run_dir} is not a directory")
     if every <= 0:
         refuse(f"--every must be positive, got {every}")
 
+    bus = None
+    if on_bus:
+        bus = service_options(str(run), connect, listen, zenoh_config, "", 0, 0).bus_config()
+
     def observe() -> Any:
-        if run_dir is not None:
+        if bus is None:
+            assert run_dir is not None
             return observe_run(run_dir)
-        return observe_remote(str(run), list(connect or []))
+        return observe_remote(str(run), bus)
 
     if as_json and not watch:
         print(observe().to_json())

@@ -65,12 +65,32 @@ class EmbeddedOptions:
     demonstrator: str = "rrt"  # rrt, human (a teaching station) or mixed (both)
     teach_port: int = 0  # the station's web port; 0 picks a free one
     teach_host: str = "127.0.0.1"
+    listen: list[str] = field(default_factory=list)  # the hub's endpoints; none: loopback
+    connect: list[str] = field(default_factory=list)  # a router the hub (or every service) joins
+    zenoh_config: str | None = None  # a zenoh JSON5 file for the hub and every service
+    metrics_host: str = "127.0.0.1"  # where every service serves /metrics
     teach_rate: float = 10.0  # env steps per second while a person drives
     human_timeout: float = 600.0  # seconds a person has per request (mixed: before the oracle)
     task_load_wait: float = 600.0  # seconds a finished run waits for an open session's form
     resume: bool = False  # go on with the run in the directory (the learner from its checkpoint)
     # When a service that exited is started again, and when a crash loop stops the run.
     policy: RestartPolicy = field(default_factory=RestartPolicy)
+
+    def bus(self) -> tuple[BusConfig, list[str]]:
+        """The launcher's own session, and the endpoints the services connect to.
+
+        With ``listen`` the launcher is the hub there (and joins ``connect``, if any);
+        with ``connect`` alone it and every service are clients of that router; with
+        neither it is a hub on a free loopback port.
+        """
+        file = None if self.zenoh_config is None else Path(self.zenoh_config)
+        if self.connect and not self.listen:
+            return BusConfig(mode="client", connect=list(self.connect), file=file), list(
+                self.connect
+            )
+        listen = list(self.listen) or [f"tcp/127.0.0.1:{free_port()}"]
+        hub = BusConfig(mode="peer", listen=listen, connect=list(self.connect), file=file)
+        return hub, [reachable_here(endpoint) for endpoint in listen]
 
     @property
     def people(self) -> bool:
@@ -82,6 +102,17 @@ class EmbeddedOptions:
 
 
 DEMONSTRATORS = ("rrt", "human", "mixed")
+_ANY_ADDRESS = re.compile(r"^(?P<proto>[a-z-]+)/(?:0\.0\.0\.0|\[::\]):(?P<rest>.*)$")
+
+
+def reachable_here(endpoint: str) -> str:
+    """``endpoint`` as a process on this machine connects to it: any address is loopback.
+
+    >>> reachable_here("tcp/0.0.0.0:7447")
+    'tcp/127.0.0.1:7447'
+    """
+    match = _ANY_ADDRESS.match(endpoint)
+    return f"{match['proto']}/127.0.0.1:{match['rest']}" if match else endpoint
 
 
 @dataclass
@@ -93,10 +124,11 @@ class ServiceProcess:
     process: subprocess.Popen | None = None
     log: IO[bytes] | None = None
     restarts: int = 0
+    metrics_host: str = "127.0.0.1"
 
     @property
     def metrics_url(self) -> str:
-        return f"http://127.0.0.1:{self.metrics_port}/metrics"
+        return f"http://{self.metrics_host}:{self.metrics_port}/metrics"
 
 
 def run_name_for(run_dir: Path) -> str:
@@ -109,19 +141,26 @@ def _module_command(module: str, *args: str) -> list[str]:
 
 
 def plan_services(
-    config_path: Path, run_dir: Path, run: str, endpoint: str, options: EmbeddedOptions
+    config_path: Path, run_dir: Path, run: str, endpoints: list[str], options: EmbeddedOptions
 ) -> list[ServiceProcess]:
     """The local processes of a run, in start order (learner first: actors wait for it).
 
     Under Ray only the learner and the broker are local processes.
     """
-    common = ["--run", run, "--config", str(config_path), "--connect", endpoint]
+    common = ["--run", run, "--config", str(config_path)]
+    for endpoint in endpoints:
+        common += ["--connect", endpoint]
+    if options.zenoh_config is not None:
+        common += ["--zenoh-config", options.zenoh_config]
+    common += ["--metrics-host", options.metrics_host]
     services: list[ServiceProcess] = []
 
     def add(name: str, role: str, module: str, *args: str) -> None:
-        port = free_port()
+        port = free_port(options.metrics_host)
         command = _module_command(module, *common, "--metrics-port", str(port), *args)
-        services.append(ServiceProcess(name, role, command, port))
+        services.append(
+            ServiceProcess(name, role, command, port, metrics_host=options.metrics_host)
+        )
 
     learner_args, broker_args = list(options.learner_args), []
     if options.resume:
@@ -160,14 +199,15 @@ def plan_services(
 
 
 def start_ray_services(
-    config: TrainConfig, run: str, endpoint: str, options: EmbeddedOptions
+    config: TrainConfig, run: str, endpoints: list[str], options: EmbeddedOptions
 ) -> RayPool:
     """Actors and RRT* workers as Ray actors that connect to this run's hub."""
     from services.ray_pool import RayPool
     from services.service import ServiceOptions
 
     pool = RayPool(options.ray_address)
-    service_options = ServiceOptions(run=run, connect=[endpoint])
+    zenoh_config = None if options.zenoh_config is None else Path(options.zenoh_config)
+    service_options = ServiceOptions(run=run, connect=list(endpoints), zenoh_config=zenoh_config)
     for i in range(options.oracle_workers if options.planners else 0):
         pool.start("demonstrator", f"rrt-{i}", service_options, config)
     for i in range(options.actors):
@@ -306,8 +346,9 @@ def run_embedded(
     config_path = run_dir / "train_config.json"
     config_path.write_text(json.dumps(config.to_dict(), indent=2) + "\n")
     run = run_name_for(run_dir)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    hub = open_session(BusConfig.hub(endpoint))
+    hub_config, endpoints = options.bus()
+    endpoint = ",".join(endpoints)
+    hub = open_session(hub_config)
     done = threading.Event()
 
     def on_status(status: LearnerStatus) -> None:
@@ -328,16 +369,25 @@ def run_embedded(
     subscriber = subscribe(
         hub, Keys(run).status, LearnerStatus, on_status, RejectCounter("launcher")
     )
-    services = plan_services(config_path, run_dir, run, endpoint, options)
+    services = plan_services(config_path, run_dir, run, endpoints, options)
     # The services stop by themselves if this process dies without stopping them.
     env = {**os.environ, "PYTHONUNBUFFERED": "1", LAUNCHER_PID_ENV: str(os.getpid())}
     if options.people:
         # To the station by its environment, never its command line (visible to every user).
         env.setdefault("EARLY_TEACHING_TOKEN", secrets.token_urlsafe(32))
-        from services.teaching.server import station_url
+        from services.teaching.server import masked, station_url
 
-        url = station_url(options.teach_host, options.teach_port, env["EARLY_TEACHING_TOKEN"])
-        print(f"teaching station: open {url}", file=sys.stderr, flush=True)
+        token = env["EARLY_TEACHING_TOKEN"]
+        url = station_url(options.teach_host, options.teach_port, token)
+        url_file = run_dir / "teaching_url"
+        url_file.touch(mode=0o600)
+        url_file.chmod(0o600)  # the token is a password: for the run's owner only
+        url_file.write_text(url + "\n")
+        if sys.stderr.isatty():
+            print(f"teaching station: open {url}", file=sys.stderr, flush=True)
+        else:  # a log file: the token stays out of it
+            shown = station_url(options.teach_host, options.teach_port, masked(token))
+            print(f"teaching station: {shown}; its URL is in {url_file}", file=sys.stderr)
     pool: RayPool | None = None
     registry = CollectorRegistry()
     restarts_total = Counter(
@@ -346,9 +396,9 @@ def run_embedded(
         ["role"],
         registry=registry,
     )
-    metrics_port = free_port()
-    http, _ = start_http_server(metrics_port, addr="127.0.0.1", registry=registry)
-    metrics_url = f"http://127.0.0.1:{metrics_port}/metrics"
+    metrics_port = free_port(options.metrics_host)
+    http, _ = start_http_server(metrics_port, addr=options.metrics_host, registry=registry)
+    metrics_url = f"http://{options.metrics_host}:{metrics_port}/metrics"
     ray_services: list[dict[str, Any]] | None = None
 
     def start(service: ServiceProcess) -> None:
@@ -373,7 +423,7 @@ def run_embedded(
         listed()
         if options.ray:
             # Ray takes a while to start its workers; the local services are listed already.
-            pool = start_ray_services(config, run, endpoint, options)
+            pool = start_ray_services(config, run, endpoints, options)
             ray_services = pool.describe()
             listed()
         supervise(services, run_dir, done, start, listed, restarts_total, options.policy)

@@ -3,16 +3,20 @@
 Each ``early <service>`` command declares its options with these types, so the
 same option reads and checks the same way everywhere::
 
-    def learner_command(run: RunOption, config: ConfigOption, connect: ConnectOption,
-                        metrics_port: MetricsPortOption = 0) -> None:
+    def learner_command(run: RunOption, config: ConfigOption, connect: ConnectOption = None,
+                        listen: ListenOption = None, zenoh_config: ZenohConfigOption = None,
+                        metrics_host: MetricsHostOption = "127.0.0.1",
+                        metrics_port: MetricsPortOption = 0,
+                        connect_timeout: ConnectTimeoutOption = CONNECT_TIMEOUT) -> None:
         check_names(run=run)
         train_config = read_train_config(config)
+        options = service_options(run, connect, listen, zenoh_config, metrics_host,
+                                  metrics_port, connect_timeout)
 """
 
 from __future__ import annotations
 
 import json
-import re
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -20,29 +24,30 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from early.cli_input import zenoh_endpoint
 from services.bus import check_chunk
 
 if TYPE_CHECKING:
     from early.config import TrainConfig
-
-# zenoh's endpoints: PROTOCOL/HOST:PORT (IPv6 hosts in brackets), a Unix socket by path.
-_ENDPOINT = re.compile(
-    r"^(?:(?:tcp|udp|tls|quic|ws|wss)/(?:\[[0-9A-Fa-f:.%\w]+\]|[\w.-]+):(\d{1,5})"
-    r"|unixsock-stream/.+)(?:[?#].*)?$"
-)
+    from services.service import ServiceOptions
 
 
-def check_endpoints(endpoints: list[str]) -> list[str]:
+def check_endpoints(endpoints: list[str] | None) -> list[str]:
     """``--connect``'s values, refused unless each reads as a zenoh endpoint."""
+    return _endpoints(endpoints, "--connect")
+
+
+def _check_listen(endpoints: list[str] | None) -> list[str]:
+    return _endpoints(endpoints, "--listen")
+
+
+def _endpoints(endpoints: list[str] | None, param_hint: str) -> list[str]:
+    endpoints = list(endpoints or [])
     for endpoint in endpoints:
-        match = _ENDPOINT.match(endpoint)
-        port = match.group(1) if match else None
-        if match is None or (port is not None and not 0 < int(port) < 65536):
-            raise typer.BadParameter(
-                f"{endpoint!r} is not an endpoint; write PROTOCOL/HOST:PORT, "
-                "e.g. tcp/127.0.0.1:7447",
-                param_hint="--connect",
-            )
+        try:
+            zenoh_endpoint(endpoint)
+        except ValueError as err:
+            raise typer.BadParameter(str(err), param_hint=param_hint) from None
     return endpoints
 
 
@@ -54,12 +59,37 @@ def _positive_seconds(value: float) -> float:
 
 RunOption = Annotated[str, typer.Option(help="Run name: every key of the run is early/<run>/...")]
 ConnectOption = Annotated[
-    list[str],
+    list[str] | None,
     typer.Option(
-        help="Endpoint of the hub or zenoh router, e.g. tcp/127.0.0.1:7447 (repeat).",
+        help="Endpoint of the hub or zenoh router, e.g. tcp/127.0.0.1:7447 (repeat); "
+        "default: the --zenoh-config file's.",
         callback=check_endpoints,
+        show_default=False,
     ),
 ]
+ListenOption = Annotated[
+    list[str] | None,
+    typer.Option(
+        help="Endpoint to listen on as well, e.g. tcp/0.0.0.0:7450 (repeat): others may "
+        "connect to this process.",
+        callback=_check_listen,
+        show_default=False,
+    ),
+]
+ZenohConfigOption = Annotated[
+    Path | None,
+    typer.Option(
+        help="A zenoh JSON5 config (TLS, timeouts, ...); the options here go over it.",
+        exists=True,
+        dir_okay=False,
+        show_default=False,
+    ),
+]
+MetricsHostOption = Annotated[
+    str,
+    typer.Option(help="Address of the /metrics page (0.0.0.0 for a Prometheus elsewhere)."),
+]
+METRICS_HOST = "127.0.0.1"
 ConnectTimeoutOption = Annotated[
     float,
     typer.Option(
@@ -79,6 +109,35 @@ def hub_errors() -> Iterator[None]:
         yield
     except HubUnreachable as err:
         raise typer.BadParameter(str(err), param_hint="--connect") from None
+
+
+def service_options(
+    run: str,
+    connect: list[str] | None,
+    listen: list[str] | None,
+    zenoh_config: Path | None,
+    metrics_host: str,
+    metrics_port: int,
+    connect_timeout: float,
+) -> ServiceOptions:
+    """:meth:`ServiceOptions.from_cli`, with what zenoh cannot use as a usage error."""
+    from services.service import ServiceOptions
+
+    options = ServiceOptions.from_cli(
+        run,
+        connect or [],
+        listen or [],
+        zenoh_config,
+        metrics_host,
+        metrics_port,
+        connect_timeout,
+    )
+    try:
+        options.bus_config()
+    except ValueError as err:
+        hint = "--zenoh-config" if zenoh_config and str(err).startswith(str(zenoh_config)) else None
+        raise typer.BadParameter(str(err), param_hint=hint or "--connect") from None
+    return options
 
 
 MetricsPortOption = Annotated[

@@ -26,6 +26,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType, TracebackType
+from typing import Any
 
 import zenoh
 from prometheus_client import CollectorRegistry, ProcessCollector, start_http_server
@@ -64,8 +65,9 @@ class ServiceOptions:
     """The options every ``early <service>`` command takes.
 
     ``connect`` lists the endpoints of the hub (embedded runs) or the site's zenoh
-    router (many machines); ``mode`` is ``client`` for both. ``metrics_port`` 0
-    picks a free port.
+    router (many machines); ``mode`` is ``client`` for both, ``peer`` for a service
+    that also listens. ``zenoh_config`` is a zenoh JSON5 file under these settings
+    (TLS, timeouts). ``metrics_port`` 0 picks a free port.
     """
 
     run: str
@@ -75,9 +77,44 @@ class ServiceOptions:
     metrics_port: int = 0
     metrics_host: str = "127.0.0.1"
     connect_timeout: float = 20.0  # seconds to keep trying to reach the hub or router
+    zenoh_config: Path | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_cli(
+        cls,
+        run: str,
+        connect: list[str],
+        listen: list[str],
+        zenoh_config: Path | None,
+        metrics_host: str,
+        metrics_port: int,
+        connect_timeout: float,
+    ) -> ServiceOptions:
+        """The options of an ``early <service>`` command, the same way for every service.
+
+        A service that listens is a peer (others may connect to it); one that only
+        connects is a client of the hub or router.
+        """
+        return cls(
+            run=run,
+            connect=list(connect),
+            listen=list(listen),
+            mode="peer" if listen else "client",
+            metrics_port=metrics_port,
+            metrics_host=metrics_host,
+            connect_timeout=connect_timeout,
+            zenoh_config=zenoh_config,
+        )
 
     def bus_config(self) -> BusConfig:
-        return BusConfig(mode=self.mode, listen=list(self.listen), connect=list(self.connect))
+        return BusConfig(
+            mode=self.mode,  # type: ignore[arg-type]
+            listen=list(self.listen),
+            connect=list(self.connect),
+            extra=dict(self.extra),
+            file=self.zenoh_config,
+        )
 
 
 class HubUnreachable(ConnectionError):
@@ -97,7 +134,7 @@ def open_session_retrying(config: BusConfig, timeout: float) -> zenoh.Session:
         try:
             return open_session(config)
         except zenoh.ZError as err:
-            where = ", ".join(config.connect) or "the bus"
+            where = ", ".join(config.connect or config.file_endpoints("connect")) or "the bus"
             if time.monotonic() > deadline:
                 raise HubUnreachable(
                     f"nothing answers at {where} (tried for {timeout:g} s): start the hub "

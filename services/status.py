@@ -115,11 +115,11 @@ def read_success(run_dir: Path) -> list[float]:
 
 
 def listen_to_bus(
-    run: str, connect: list[str], seconds: float
+    run: str, bus: BusConfig, seconds: float
 ) -> tuple[list[str], LearnerStatus | None]:
     """The liveliness tokens of ``run`` and its learner's last status within ``seconds``."""
     keys = Keys(run)
-    session = open_session(BusConfig(mode="client", connect=connect))
+    session = open_session(bus)
     last: list[LearnerStatus] = []
     got = threading.Event()
 
@@ -167,7 +167,9 @@ def observe_run(run_dir: Path, window: float = 1.0) -> RunStatus:
     started = time.monotonic()
     live = summary.get("status") is None
     tokens, learner = (
-        listen_to_bus(run, [listing["hub"]], window) if live and listing.get("hub") else ([], None)
+        listen_to_bus(run, BusConfig(mode="client", connect=listing["hub"].split(",")), window)
+        if live and listing.get("hub")
+        else ([], None)
     )
     time.sleep(max(0.0, window - (time.monotonic() - started)))
     elapsed = time.monotonic() - started
@@ -212,12 +214,12 @@ def observe_run(run_dir: Path, window: float = 1.0) -> RunStatus:
     )
 
 
-def observe_remote(run: str, connect: list[str], window: float = 1.0) -> RunStatus:
-    """The status of ``run`` from the bus alone (a router or hub at ``connect``)."""
-    tokens, learner = listen_to_bus(run, connect, window)
+def observe_remote(run: str, bus: BusConfig, window: float = 1.0) -> RunStatus:
+    """The status of ``run`` from the bus alone (a router or hub ``bus`` connects to)."""
+    tokens, learner = listen_to_bus(run, bus, window)
     return RunStatus(
         run=run,
-        hub=",".join(connect),
+        hub=",".join(bus.connect or bus.file_endpoints("connect") or bus.listen),
         state="running" if tokens else "not running",
         on_bus=tokens,
         learner=None if learner is None else _status_dict(learner),

@@ -56,6 +56,7 @@ from services.bus import (
 from services.launcher import EmbeddedOptions, plan_services
 from services.messages import DemoRequest, DemoReturn
 from services.query_broker.dispatcher import Dispatcher
+from services.teaching.server import masked
 from services.teaching.session import Phase, TeachingSession
 from support import scrape, wait_for
 
@@ -161,7 +162,7 @@ def test_the_launcher_starts_a_station_the_oracle_or_both(
     tmp_path: Path, demonstrator: str, stations: int, planners: int, fallback: bool
 ):
     options = EmbeddedOptions(demonstrator=demonstrator, oracle_workers=2, teach_port=8765)
-    plan = plan_services(tmp_path / "c.json", tmp_path, "r", "tcp/127.0.0.1:1", options)
+    plan = plan_services(tmp_path / "c.json", tmp_path, "r", ["tcp/127.0.0.1:1"], options)
     kinds = [s.command[s.command.index("--kind") + 1] for s in plan if "--kind" in s.command]
     assert kinds.count("human") == stations and kinds.count("rrt") == planners
     [broker] = [s for s in plan if s.name == "broker"]
@@ -230,7 +231,8 @@ def station(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Station]:
             code = proc.wait()
         hub.close()
     assert code == 0, log.read_text()[-3000:]
-    assert f"?token={TOKEN}" in log.read_text()  # the URL it printed, token and all
+    printed = log.read_text()
+    assert TOKEN not in printed and f"?token={masked(TOKEN)}" in printed  # a log: masked
 
 
 def test_a_wrong_or_missing_token_gets_403_and_nothing_else(station: Station):
@@ -445,7 +447,10 @@ def taught(tmp_path_factory: pytest.TempPathFactory, browser: Any) -> Iterator[T
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
-    assert f"?token={TOKEN}" in log.read_text()  # the launcher printed the URL
+    printed = log.read_text()
+    assert TOKEN not in printed and f"?token={masked(TOKEN)}" in printed  # a log: masked
+    assert f"?token={TOKEN}" in (run_dir / "teaching_url").read_text()  # the whole URL
+    assert (run_dir / "teaching_url").stat().st_mode & 0o077 == 0  # its owner's only
 
 
 def wait_request(page: Any, timeout: float = 150.0, other_than: str = "") -> dict[str, Any]:

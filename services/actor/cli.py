@@ -19,14 +19,19 @@ import typer
 
 from services.options import (
     CONNECT_TIMEOUT,
+    METRICS_HOST,
     ConfigOption,
     ConnectOption,
     ConnectTimeoutOption,
+    ListenOption,
+    MetricsHostOption,
     MetricsPortOption,
     RunOption,
+    ZenohConfigOption,
     check_names,
     hub_errors,
     read_train_config,
+    service_options,
 )
 
 
@@ -38,29 +43,29 @@ def default_seed(run_seed: int, actor_id: str) -> int:
 def actor_command(
     run: RunOption,
     config: ConfigOption,
-    connect: ConnectOption,
+    connect: ConnectOption = None,
+    listen: ListenOption = None,
+    zenoh_config: ZenohConfigOption = None,
     actor_id: Annotated[
         str | None, typer.Option(help="This actor's id in the run; default a<pid>.")
     ] = None,
     seed: Annotated[
         int | None, typer.Option(help="Seed of the env and the policy; default from run and id.")
     ] = None,
+    metrics_host: MetricsHostOption = METRICS_HOST,
     metrics_port: MetricsPortOption = 0,
     connect_timeout: ConnectTimeoutOption = CONNECT_TIMEOUT,
 ) -> None:
     """Roll out episodes for the run's learner, within its credit, until the run is done."""
     from services.actor.service import run_actor
-    from services.service import ServiceOptions, setup_logging
+    from services.service import setup_logging
 
     actor_id = actor_id or f"a{os.getpid()}"
     check_names(run=run, actor_id=actor_id)
     train_config = read_train_config(config)
     setup_logging()
-    options = ServiceOptions(
-        run=run,
-        connect=list(connect),
-        metrics_port=metrics_port,
-        connect_timeout=connect_timeout,
+    options = service_options(
+        run, connect, listen, zenoh_config, metrics_host, metrics_port, connect_timeout
     )
     if seed is None:
         seed = default_seed(train_config.seed, actor_id)

@@ -19,14 +19,19 @@ import typer
 from services.learner.flow import DEFAULT_PUBLISH_EVERY, DEFAULT_TRAIN_AHEAD, DEFAULT_WINDOW
 from services.options import (
     CONNECT_TIMEOUT,
+    METRICS_HOST,
     ConfigOption,
     ConnectOption,
     ConnectTimeoutOption,
+    ListenOption,
+    MetricsHostOption,
     MetricsPortOption,
     RunOption,
+    ZenohConfigOption,
     check_names,
     hub_errors,
     read_train_config,
+    service_options,
 )
 
 
@@ -36,7 +41,10 @@ def learner_command(
     run_dir: Annotated[
         Path, typer.Option(help="The run directory: config, metrics, demos, policy, summary.")
     ],
-    connect: ConnectOption,
+    connect: ConnectOption = None,
+    listen: ListenOption = None,
+    zenoh_config: ZenohConfigOption = None,
+    metrics_host: MetricsHostOption = METRICS_HOST,
     metrics_port: MetricsPortOption = 0,
     connect_timeout: ConnectTimeoutOption = CONNECT_TIMEOUT,
     utd: Annotated[float, typer.Option(help="SAC updates per env step received.")] = 1.0,
@@ -74,7 +82,7 @@ def learner_command(
 ) -> None:
     """Train SAC on the transitions and demos of one run; write its run directory."""
     from services.learner.service import check_learner_options, run_learner
-    from services.service import ServiceOptions, setup_logging
+    from services.service import setup_logging
 
     check_names(run=run)
     train_config = read_train_config(config)
@@ -83,11 +91,8 @@ def learner_command(
     except ValueError as err:
         raise typer.BadParameter(str(err)) from None
     setup_logging()
-    options = ServiceOptions(
-        run=run,
-        connect=list(connect),
-        metrics_port=metrics_port,
-        connect_timeout=connect_timeout,
+    options = service_options(
+        run, connect, listen, zenoh_config, metrics_host, metrics_port, connect_timeout
     )
     with hub_errors():
         run_learner(

@@ -23,13 +23,18 @@ import typer
 
 from services.options import (
     CONNECT_TIMEOUT,
+    METRICS_HOST,
     ConnectOption,
     ConnectTimeoutOption,
+    ListenOption,
+    MetricsHostOption,
     MetricsPortOption,
     RunOption,
+    ZenohConfigOption,
     check_names,
     hub_errors,
     read_train_config,
+    service_options,
 )
 
 KINDS = ("rrt", "human")
@@ -38,7 +43,9 @@ MODES = ("auto", "guided", "unguided")
 
 def oracle_command(
     run: RunOption,
-    connect: ConnectOption,
+    connect: ConnectOption = None,
+    listen: ListenOption = None,
+    zenoh_config: ZenohConfigOption = None,
     kind: Annotated[
         str, typer.Option(help="What answers requests: rrt (the RRT* planner) or human.")
     ] = "rrt",
@@ -50,6 +57,7 @@ def oracle_command(
         str | None,
         typer.Option(help="This worker's id on the bus; default <kind>-<pid>."),
     ] = None,
+    metrics_host: MetricsHostOption = METRICS_HOST,
     metrics_port: MetricsPortOption = 0,
     connect_timeout: ConnectTimeoutOption = CONNECT_TIMEOUT,
     min_seconds: Annotated[
@@ -80,6 +88,24 @@ def oracle_command(
         float,
         typer.Option(help="human: seconds the station stays available after its page closes."),
     ] = 5.0,
+    tls_cert: Annotated[
+        Path | None,
+        typer.Option(
+            help="human: a PEM certificate; with --tls-key the page is served over HTTPS.",
+            exists=True,
+            dir_okay=False,
+            show_default=False,
+        ),
+    ] = None,
+    tls_key: Annotated[
+        Path | None,
+        typer.Option(
+            help="human: the certificate's PEM private key.",
+            exists=True,
+            dir_okay=False,
+            show_default=False,
+        ),
+    ] = None,
 ) -> None:
     """Run a demonstrator: answer demo requests until SIGTERM."""
     if kind not in KINDS:  # checked first: no reason to load torch and OMPL to say no
@@ -108,16 +134,17 @@ def oracle_command(
             raise typer.BadParameter("must not be negative", param_hint="--grace")
         if not 0 <= port <= 65535:
             raise typer.BadParameter("not a port", param_hint="--port")
+        if (tls_cert is None) != (tls_key is None):
+            raise typer.BadParameter("give both or neither", param_hint="--tls-cert/--tls-key")
+    elif tls_cert is not None or tls_key is not None:
+        raise typer.BadParameter("an option of --kind human", param_hint="--tls-cert/--tls-key")
     train_config = read_train_config(config)
 
-    from services.service import ServiceOptions, setup_logging
+    from services.service import setup_logging
 
     setup_logging()
-    options = ServiceOptions(
-        run=run,
-        connect=list(connect),
-        metrics_port=metrics_port,
-        connect_timeout=connect_timeout,
+    options = service_options(
+        run, connect, listen, zenoh_config, metrics_host, metrics_port, connect_timeout
     )
     if kind == "human":
         from services.teaching.server import run_station
@@ -133,6 +160,7 @@ def oracle_command(
                 guided=guided,
                 rate=teach_rate,
                 grace=grace,
+                tls=None if tls_cert is None or tls_key is None else (tls_cert, tls_key),
             )
         return
 

@@ -18,14 +18,19 @@ import typer
 
 from services.options import (
     CONNECT_TIMEOUT,
+    METRICS_HOST,
     ConnectOption,
     ConnectTimeoutOption,
+    ListenOption,
+    MetricsHostOption,
     MetricsPortOption,
     OptionalConfigOption,
     RunOption,
+    ZenohConfigOption,
     check_names,
     hub_errors,
     read_train_config,
+    service_options,
 )
 
 if TYPE_CHECKING:
@@ -37,8 +42,11 @@ def broker_command(
     run_dir: Annotated[
         Path, typer.Option(help="The run directory: queries.csv and broker_state.json go here.")
     ],
-    connect: ConnectOption,
+    connect: ConnectOption = None,
+    listen: ListenOption = None,
+    zenoh_config: ZenohConfigOption = None,
     config: OptionalConfigOption = None,
+    metrics_host: MetricsHostOption = METRICS_HOST,
     metrics_port: MetricsPortOption = 0,
     connect_timeout: ConnectTimeoutOption = CONNECT_TIMEOUT,
     request_timeout: Annotated[
@@ -57,7 +65,7 @@ def broker_command(
 ) -> None:
     """Run the query broker: the EARLY rule, the demo budget, requests and their retries."""
     from services.query_broker.broker import run_broker
-    from services.service import ServiceOptions, setup_logging
+    from services.service import setup_logging
 
     check_names(run=run)
     if request_timeout <= 0:
@@ -68,11 +76,8 @@ def broker_command(
         raise typer.BadParameter("must be positive", param_hint="--fallback-after")
     train_config = read_train_config(config)
     setup_logging()
-    options = ServiceOptions(
-        run=run,
-        connect=list(connect),
-        metrics_port=metrics_port,
-        connect_timeout=connect_timeout,
+    options = service_options(
+        run, connect, listen, zenoh_config, metrics_host, metrics_port, connect_timeout
     )
     with hub_errors():
         run_broker(

@@ -7,16 +7,20 @@
     # prints: teaching station human-0: http://127.0.0.1:41234/?token=Qm9...
 
 The token comes from ``EARLY_TEACHING_TOKEN`` when set (the launcher sets it, so the
-token never shows in a process list or ``services.json``), else a fresh random one.
+token never shows in a process list or ``services.json``), else a fresh random one. The
+URL is printed in full only to a terminal; a log file gets it with the token masked.
+Given a certificate and its key (``tls=(cert, key)``) the station serves HTTPS.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import re
 import secrets
 import socket
 import sys
+from pathlib import Path
 
 import uvicorn
 
@@ -36,12 +40,34 @@ def station_token() -> str:
     return token or secrets.token_urlsafe(32)
 
 
-def station_url(host: str, port: int, token: str) -> str:
+def station_url(host: str, port: int, token: str, scheme: str = "http") -> str:
     """The address a person opens; a wildcard host is shown as this machine's name."""
     shown = socket.gethostname() if host in ("0.0.0.0", "::", "") else host
     if ":" in shown:  # an IPv6 literal
         shown = f"[{shown}]"
-    return f"http://{shown}:{port}/?token={token}"
+    return f"{scheme}://{shown}:{port}/?token={token}"
+
+
+def masked(token: str) -> str:
+    """``token`` as a log may show it: enough to tell two apart, too little to use.
+
+    >>> masked("Qm9vZGxlLWRvb2RsZQ")
+    'Qm9v...(18 chars)'
+    """
+    return f"{token[:4]}...({len(token)} chars)"
+
+
+class MaskTokens(logging.Filter):
+    """Masks every ``token=...`` in a record: uvicorn logs each websocket's URL."""
+
+    _TOKEN = re.compile(r"token=([^\s&\"'#]+)")
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        message = record.getMessage()
+        if "token=" in message:
+            record.msg = self._TOKEN.sub(lambda m: f"token={masked(m[1])}", message)
+            record.args = ()
+        return True
 
 
 def bind(host: str, port: int) -> socket.socket:
@@ -64,9 +90,15 @@ def run_station(
     guided: bool | None = None,
     rate: float = 10.0,
     grace: float = 5.0,
+    tls: tuple[Path, Path] | None = None,
 ) -> None:
-    """Serve the station's page and answer requests through it until SIGTERM or SIGINT."""
+    """Serve the station's page and answer requests through it until SIGTERM or SIGINT.
+
+    ``tls`` is a PEM certificate and its key: the page is then served over HTTPS.
+    """
     token = station_token()
+    for handler in logging.getLogger().handlers:
+        handler.addFilter(MaskTokens())
     sock = bind(host, port)
     with ServiceRuntime(options, role="teaching", ident=station_id) as runtime:
         station = TeachingStation(
@@ -80,12 +112,19 @@ def run_station(
                 ws="websockets-sansio",
                 lifespan="on",
                 timeout_graceful_shutdown=3,
+                ssl_certfile=None if tls is None else str(tls[0]),
+                ssl_keyfile=None if tls is None else str(tls[1]),
             )
         )
-        url = station_url(host, int(sock.getsockname()[1]), token)
+        scheme = "http" if tls is None else "https"
+        port = int(sock.getsockname()[1])
+        # A redirected stdout is a log file (logs/teach-0.log): the token stays out of it.
+        shown = token if sys.stdout.isatty() else masked(token)
+        url = station_url(host, port, shown, scheme)
         mode = "guided" if station.guided else "unguided: click a start, then drive"
         print(f"teaching station {station_id} ({mode}): {url}", flush=True)
-        sys.stdout.flush()
+        if not sys.stdout.isatty() and not os.environ.get(TOKEN_ENV, "").strip():
+            print(f"(the token is masked here; set {TOKEN_ENV} to choose it)", flush=True)
         log.info("teaching station %s serving on port %d", station_id, sock.getsockname()[1])
         try:
             server.run(sockets=[sock])
