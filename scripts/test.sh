@@ -3,10 +3,12 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 # Tests use real system programs from Debian's packages: a Prometheus server for
-# the metrics tests and chromium for the teaching station's browser tests.
+# the metrics tests, chromium for the teaching station's browser tests and openssl
+# for the test CA of the TLS tests (deploy/tls/make-test-certs.sh).
 missing=()
 command -v prometheus >/dev/null 2>&1 || missing+=(prometheus)
 command -v chromium >/dev/null 2>&1 || missing+=(chromium)
+command -v openssl >/dev/null 2>&1 || missing+=(openssl)
 if [ "${#missing[@]}" -gt 0 ]; then
   if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
     (apt-get update -qq && DEBIAN_FRONTEND=noninteractive \
