@@ -515,6 +515,15 @@ def train(
             rich_help_panel=SAC_PANEL,
         ),
     ] = None,
+    device: Annotated[
+        str,
+        typer.Option(
+            help="Where SAC's networks and updates run: cpu, cuda, or auto (cuda when torch "
+            "sees a GPU). The learner's only; actors roll out on the CPU.",
+            parser=choice(("auto", "cpu", "cuda")),
+            rich_help_panel=SAC_PANEL,
+        ),
+    ] = SAC_DEFAULTS.device,
     actors: Annotated[
         int | None,
         typer.Option(
@@ -689,7 +698,7 @@ def train(
 
     # The twin-Q SAC's own settings: DDPG-LfD and BC learn otherwise, sac-value has its own.
     sac_only = ("autotune_entropy", "alpha", "target_entropy", "reward_scale")
-    sac_only += ("critic_layer_norm", "initial_std")
+    sac_only += ("critic_layer_norm", "initial_std", "device")
     uses_sac = METHODS[method].agent in (SACAgent.build, GAILAgent.build)
     for name in (n for n in sac_only if _given(ctx, n)):
         if not uses_sac:
@@ -711,6 +720,7 @@ def train(
         "demo_bc": demo_bc,
         "n_step": n_step,
         "compile": compile_updates,
+        "device": device,
     }
     config = TrainConfig(
         task=task,
@@ -768,6 +778,12 @@ def train(
     except ValueError as error:
         fields = [f.name for f in dataclasses.fields(TrainConfig) if f.name not in CONFIG_SECTIONS]
         _fail(name_flags(str(error), [*fields, *sac_settings]))
+    from early.torch_setup import resolve_device
+
+    try:
+        resolve_device(config.sac.device)
+    except ValueError as error:
+        _fail(f"--device {config.sac.device}: {error}")
     distributed = not inline and DISTRIBUTED_RUNNER is not None
     service_flags = {
         "--actors": "actors",

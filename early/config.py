@@ -24,6 +24,7 @@ from early.evaluate import PROTOCOLS
 from early.query import THRESHOLD_RULES, ratio_problem
 from early.sac import SACConfig
 from early.sac_value import ValueSACConfig
+from early.torch_setup import DEVICES
 
 LEARNERS = ("sac", "sac-value")
 """SAC-based methods' learner: ``sac`` (twin Q with target critics, :class:`early.sac.SAC`)
@@ -146,6 +147,10 @@ class TrainConfig:
                 raise ValueError(
                     f"unknown {name} '{getattr(self, name)}'; choose one of {', '.join(allowed)}"
                 )
+        if self.sac.device not in DEVICES:
+            raise ValueError(
+                f"unknown device '{self.sac.device}'; choose one of {', '.join(DEVICES)}"
+            )
         if not (math.isfinite(self.sac.demo_bc) and self.sac.demo_bc >= 0):
             raise ValueError(f"demo_bc must be a finite weight >= 0, got {self.sac.demo_bc}")
         if self.hindsight_goals < 0:
@@ -163,6 +168,7 @@ class TrainConfig:
             "compile": self.sac.compile,
             "backup_entropy": not self.sac.backup_entropy,
             "demo_bc": self.sac.demo_bc != 0,
+            "device": self.sac.device != "cpu",
         }
         return [name for name, used in sac_settings.items() if used]
 

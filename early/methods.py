@@ -141,7 +141,9 @@ def load_agent_policy(
     """:func:`load_policy`, or with ``deterministic=False`` the policy's sampled actions
     (a deterministic policy stays deterministic: BC, DDPG-LfD)."""
     if "sac" in checkpoint:
-        sac = SAC(4, 2, NavEnv(task).observation_space.high, SACConfig(**checkpoint["sac_config"]))
+        # Scored on the CPU wherever it was trained: evaluation is single rows.
+        settings = SACConfig(**{**checkpoint["sac_config"], "device": "cpu"})
+        sac = SAC(4, 2, NavEnv(task).observation_space.high, settings)
         sac.load_state_dict(checkpoint["sac"])
         return lambda obs: sac.act(obs, deterministic=deterministic)
     if "sac_value" in checkpoint:

@@ -42,6 +42,7 @@ from early.sac_update import (
     sac_update,
     sac_update_and_draw,
 )
+from early.torch_setup import resolve_device
 from early.trajectory import Trajectory
 from early.uncertainty import td_errors
 
@@ -88,6 +89,9 @@ class SACConfig:
     # is drawn by eager's generator). It costs a compile of 10-80 s at the first update,
     # so it pays on long runs (docs/performance.md).
     compile: bool = False
+    # Where the networks live and the update runs: cpu, cuda, or auto (cuda when there
+    # is one). Roll-outs and checkpoints stay on the CPU either way.
+    device: str = "cpu"
 
 
 class Losses(NamedTuple):
@@ -206,16 +210,32 @@ def _init_adam_state(optimizer: torch.optim.Adam) -> None:
     """Create Adam's per-parameter state now, as its first ``step()`` would.
 
     The update steps it in place (:func:`early.sac_update.adam_step`), and
-    ``state_dict()`` has the usual layout.
+    ``state_dict()`` has the usual layout. Each step counter sits on its parameter's
+    device, as the fused kernel wants it (a loaded state brings them on the CPU).
     """
     for group in optimizer.param_groups:
         for p in group["params"]:
-            if not optimizer.state[p]:
+            state = optimizer.state[p]
+            if not state:
                 optimizer.state[p] = {
-                    "step": torch.tensor(0.0),
+                    "step": torch.tensor(0.0, device=p.device),
                     "exp_avg": torch.zeros_like(p, memory_format=torch.preserve_format),
                     "exp_avg_sq": torch.zeros_like(p, memory_format=torch.preserve_format),
                 }
+            elif state["step"].device != p.device:
+                state["step"] = state["step"].to(p.device)
+
+
+def on_cpu(state: Any) -> Any:
+    """``state`` (tensors in dicts and lists) with every tensor on the CPU, so that a
+    checkpoint of a run on a GPU loads anywhere."""
+    if isinstance(state, torch.Tensor):
+        return state.cpu()
+    if isinstance(state, dict):
+        return {key: on_cpu(value) for key, value in state.items()}
+    if isinstance(state, list | tuple):
+        return type(state)(on_cpu(value) for value in state)
+    return state
 
 
 def _compiled(update: Callable) -> Callable:
@@ -233,28 +253,39 @@ def _compiled(update: Callable) -> Callable:
 def policy_actions(actor: nn.Module, obs: np.ndarray, deterministic: bool) -> np.ndarray:
     """A policy's actions (its ``deterministic`` or ``draw``) for one observation or a batch,
     as float32 numpy: how every SAC-style learner acts."""
-    obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32))
+    device = next(actor.parameters()).device
+    obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=device)
     single = obs_t.ndim == 1
     if single:
         obs_t = obs_t[None]
     action = actor.deterministic(obs_t) if deterministic else actor.draw(obs_t)
-    action = action.numpy()
+    action = action.cpu().numpy()
     return action[0] if single else action
 
 
 class SAC:
-    """The SAC agent: actor, twin critics, their target and the temperature."""
+    """The SAC agent: actor, twin critics, their target and the temperature.
+
+    Everything lives on ``config.device`` (:func:`early.torch_setup.resolve_device`);
+    batches and observations come from the CPU and actions go back to it.
+    """
 
     def __init__(self, obs_dim: int, action_dim: int, obs_high: np.ndarray, config: SACConfig):
         self.config = config
+        self.device = resolve_device(config.device)
+        # Built on the CPU and then moved: the same initial weights on every device.
         self.actor, self.critic = build_networks(obs_dim, action_dim, obs_high, config)
         _, self.critic_target = build_networks(obs_dim, action_dim, obs_high, config)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
+        for network in (self.actor, self.critic, self.critic_target):
+            network.to(self.device)
         self.target_entropy = (
             -float(action_dim) if config.target_entropy is None else config.target_entropy
         )
-        self.log_alpha = torch.tensor(math.log(config.alpha), requires_grad=config.autotune_entropy)
+        self.log_alpha = torch.tensor(
+            math.log(config.alpha), requires_grad=config.autotune_entropy, device=self.device
+        )
         lr = config.learning_rate
         # The optimisers hold Adam's settings and state (and so the checkpoints'); the
         # update steps them itself (early/sac_update.py, adam_step).
@@ -309,6 +340,8 @@ class SAC:
         also counts the update's Adam steps (eagerly the update's Adam counts them)."""
         states = self._adam_states
         corrections = states.advance(self._settings) if self.config.compile else None
+        if self.device.type != "cpu":
+            batch = Batch(*(None if t is None else t.to(self.device) for t in batch))
         return UpdateInputs(
             self._settings,
             self._actor_params,
@@ -346,11 +379,11 @@ class SAC:
         one call does both (:func:`early.sac_update.sac_update_and_draw`), which saves
         most of what the action costs right after an update (docs/performance.md).
         """
-        obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32))
+        obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
         if obs_t.ndim != 1:
             raise ValueError(f"update_and_act acts at one observation, got shape {obs_t.shape}")
         values, action = self._update_and_draw(self._begin_update(batch), obs_t)
-        return self._count(values), action.numpy()
+        return self._count(values), action.cpu().numpy()
 
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
         """Actions for a batch (or one) of observations, as float32 numpy."""
@@ -372,17 +405,20 @@ class SAC:
         return {"sac": self.state_dict(), "sac_config": dataclasses.asdict(self.config)}
 
     def state_dict(self) -> dict:
-        """Everything needed to resume or to evaluate (networks, optimisers, temperature)."""
-        return {
-            "actor": self.actor.state_dict(),
-            "critic": self.critic.state_dict(),
-            "critic_target": self.critic_target.state_dict(),
-            "actor_optimizer": self.actor_optimizer.state_dict(),
-            "critic_optimizer": self.critic_optimizer.state_dict(),
-            "alpha_optimizer": self.alpha_optimizer.state_dict(),
-            "log_alpha": self.log_alpha.detach().clone(),
-            "updates": self.updates,
-        }
+        """Everything needed to resume or to evaluate (networks, optimisers, temperature),
+        on the CPU whatever the device."""
+        return on_cpu(
+            {
+                "actor": self.actor.state_dict(),
+                "critic": self.critic.state_dict(),
+                "critic_target": self.critic_target.state_dict(),
+                "actor_optimizer": self.actor_optimizer.state_dict(),
+                "critic_optimizer": self.critic_optimizer.state_dict(),
+                "alpha_optimizer": self.alpha_optimizer.state_dict(),
+                "log_alpha": self.log_alpha.detach().clone(),
+                "updates": self.updates,
+            }
+        )
 
     def load_state_dict(self, state: dict) -> None:
         self.actor.load_state_dict(state["actor"])

@@ -457,7 +457,7 @@ class AdamStates(NamedTuple):
             t = state.steps[0].item()
             t = max(t, 1.0)  # a fixed temperature's counter stays at 0; its row goes unused
             rows.append([adam.lr / (1 - adam.beta1**t), math.sqrt(1 - adam.beta2**t)])
-        return torch.tensor(rows, dtype=torch.float32)
+        return torch.tensor(rows, dtype=torch.float32, device=self.critic.steps[0].device)
 
 
 def sac_update(

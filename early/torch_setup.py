@@ -1,4 +1,4 @@
-"""Torch threading for a small CPU machine, set once per process."""
+"""Torch threading for a small CPU machine, set once per process, and the device of SAC."""
 
 from __future__ import annotations
 
@@ -6,6 +6,26 @@ import contextlib
 import os
 
 import torch
+
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def resolve_device(name: str) -> torch.device:
+    """The torch device for ``--device``: ``auto`` is cuda when there is one, else cpu.
+
+    >>> resolve_device("cpu")
+    device(type='cpu')
+
+    ``ValueError`` for ``cuda`` where torch sees no CUDA device, and for other names.
+    """
+    if name not in DEVICES:
+        raise ValueError(f"unknown device {name!r}; choose one of {', '.join(DEVICES)}")
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("torch sees no CUDA device here; use cpu or auto")
+    return torch.device(name)
+
 
 _configured = False
 THREADS_ENV = "EARLY_TORCH_THREADS"  # torch threads for every process of the project

@@ -41,9 +41,10 @@ def td_errors(
     ``reward_scale`` is the learner's: the critic predicts scaled returns, so the
     rewards are scaled the same way here.
     """
-    obs = torch.as_tensor(trajectory.observations, dtype=torch.float32)
-    actions = torch.as_tensor(trajectory.actions, dtype=torch.float32)
-    rewards = reward_scale * torch.as_tensor(trajectory.rewards, dtype=torch.float32)
+    device = trajectory_device(critic)
+    obs = torch.as_tensor(trajectory.observations, dtype=torch.float32, device=device)
+    actions = torch.as_tensor(trajectory.actions, dtype=torch.float32, device=device)
+    rewards = reward_scale * torch.as_tensor(trajectory.rewards, dtype=torch.float32, device=device)
     final_action = actor.draw(obs[-1:])
     # a_{t+1} for t = 0..T-1: the next action taken, then the policy's at the final state.
     next_actions = torch.cat([actions[1:], final_action])
@@ -51,7 +52,14 @@ def td_errors(
     q_next = critic.min_q(obs[1:], next_actions)
     not_done = torch.ones_like(rewards)
     not_done[-1] = 0.0 if trajectory.terminated else 1.0
-    return (rewards + gamma * not_done * q_next - q_now).numpy()
+    return (rewards + gamma * not_done * q_next - q_now).cpu().numpy()
+
+
+def trajectory_device(critic: Critic) -> torch.device:
+    """Where ``critic`` computes: its parameters' device, the CPU for one without any."""
+    parameters = getattr(critic, "parameters", None)
+    first = next(iter(parameters()), None) if callable(parameters) else None
+    return torch.device("cpu") if first is None else first.device
 
 
 def trajectory_uncertainty(

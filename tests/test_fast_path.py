@@ -179,6 +179,8 @@ def run_both(config: SACConfig, reference_config: SACConfig | None = None, batch
         if max(config.demo_bc, reference.config.demo_bc) > 0:
             demo = (torch.arange(batch_size) >= batch_size - replay.demo_rows(batch_size)).float()
             batch, ref_batch = batch._replace(demo=demo), ref_batch._replace(demo=demo.clone())
+        # The reference computes where the fast path does (SAC moves its batches itself).
+        ref_batch = Batch(*(None if t is None else t.to(fast.device) for t in ref_batch))
         torch.manual_seed(100 + step)
         fast_losses.append(tuple(fast.update(batch)))
         torch.manual_seed(100 + step)
@@ -238,6 +240,26 @@ def test_fast_update_matches_plain_reference(config: SACConfig):
     # The updates moved the parameters: equality is not of two untouched networks.
     initial = SAC(4, 2, np.full(4, 20.0), config)
     assert not torch.allclose(fast_params[0], initial.actor.body[0].weight)
+
+
+NO_CUDA = "no CUDA device here (torch.cuda.is_available() is False): runs where there is one"
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason=NO_CUDA)
+@pytest.mark.parametrize(
+    "config",
+    [
+        SACConfig(device="cuda"),
+        SACConfig(device="cuda", demo_bc=0.4, critic_layer_norm=False),
+        SACConfig(device="cuda", compile=True),
+    ],
+    ids=["cuda", "cuda-demo-bc-no-layer-norm", "cuda-compiled"],
+)
+def test_fast_update_on_cuda_matches_plain_reference(config: SACConfig):
+    """The update on the GPU: every tensor it steps lives there, and it is still SAC."""
+    fast_losses, ref_losses, fast_params, ref_params = run_both(config)
+    assert all(p.device.type == "cuda" for p in fast_params)
+    assert_same(fast_losses, ref_losses, fast_params, ref_params)
 
 
 @pytest.mark.parametrize(

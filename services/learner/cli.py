@@ -11,6 +11,7 @@ run directory's ``config.json`` (which holds it under ``"config"``).
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Annotated
 
@@ -72,6 +73,14 @@ def learner_command(
             "NASA-TLX forms."
         ),
     ] = 0.0,
+    device: Annotated[
+        str | None,
+        typer.Option(
+            help="Where SAC's networks and updates run: cpu, cuda or auto (cuda when there "
+            "is one); default: the config's (sac.device).",
+            show_default=False,
+        ),
+    ] = None,
     resume: Annotated[
         bool,
         typer.Option(
@@ -86,6 +95,16 @@ def learner_command(
 
     check_names(run=run)
     train_config = read_train_config(config)
+    from early.torch_setup import resolve_device
+
+    if device is not None:
+        train_config = dataclasses.replace(
+            train_config, sac=dataclasses.replace(train_config.sac, device=device)
+        )
+    try:
+        resolve_device(train_config.sac.device)
+    except ValueError as err:
+        raise typer.BadParameter(str(err), param_hint="--device") from None
     try:
         check_learner_options(utd, publish_every, window, train_ahead)
     except ValueError as err:
