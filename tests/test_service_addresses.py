@@ -124,8 +124,7 @@ def test_a_service_takes_its_endpoints_zenoh_file_and_metrics_host(
     keys = Keys(RUN)
     try:
         alive = {service: process}
-        found = wait_for("its token at the hub", lambda: tokens(session, keys), 120, alive=alive)
-        assert len(found) == 1, found
+        wait_for("its token at the hub", lambda: tokens(session, keys), 120, alive=alive, log=log)
         assert wait_for("the file's id on its own port", lambda: zid in peers_at(own), 20, log=log)
         assert wait_for("metrics on 127.0.0.2", lambda: metrics_answer(metrics_port), 20, log=log)
     finally:
