@@ -561,6 +561,7 @@ def train(
     listen: Annotated[
         list[str] | None,
         typer.Option(
+            metavar="ENDPOINT",
             help="Endpoints the run's hub listens on (repeat), e.g. tcp/0.0.0.0:7447 for "
             "services on other machines (default: a free loopback port).",
             parser=zenoh_endpoint,
@@ -571,6 +572,7 @@ def train(
     connect: Annotated[
         list[str] | None,
         typer.Option(
+            metavar="ENDPOINT",
             help="A zenoh router (or another hub) to join, e.g. tls/10.0.0.1:7448 (repeat); "
             "without --listen every service is a client of it.",
             parser=zenoh_endpoint,

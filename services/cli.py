@@ -52,6 +52,7 @@ def status_command(
     connect: Annotated[
         list[str] | None,
         typer.Option(
+            metavar="ENDPOINT",
             help="A router or hub endpoint to look at a run from the bus alone.",
             callback=check_endpoints,
             show_default=False,

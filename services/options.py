@@ -61,6 +61,7 @@ RunOption = Annotated[str, typer.Option(help="Run name: every key of the run is 
 ConnectOption = Annotated[
     list[str] | None,
     typer.Option(
+        metavar="ENDPOINT",
         help="Endpoint of the hub or zenoh router, e.g. tcp/127.0.0.1:7447 (repeat); "
         "default: the --zenoh-config file's.",
         callback=check_endpoints,
@@ -70,6 +71,7 @@ ConnectOption = Annotated[
 ListenOption = Annotated[
     list[str] | None,
     typer.Option(
+        metavar="ENDPOINT",
         help="Endpoint to listen on as well, e.g. tcp/0.0.0.0:7450 (repeat): others may "
         "connect to this process.",
         callback=_check_listen,

@@ -188,9 +188,52 @@ def test_train_s_hub_listens_where_told_and_joins_the_router_its_file_names(
         port = int(listing["services"][0]["metrics_url"].rsplit(":", 1)[1].split("/")[0])
         assert metrics_answer(port)
     finally:
-        process.send_signal(signal.SIGINT)
-        try:
-            process.wait(timeout=60)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
+        interrupt(process)
+
+
+def interrupt(process: subprocess.Popen[bytes]) -> None:
+    """Ctrl-C, as a person stops ``early train``: it stops every service it started."""
+    process.send_signal(signal.SIGINT)
+    try:
+        process.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+
+
+def test_train_with_connect_alone_makes_every_service_a_client_of_that_router(
+    tmp_path: Path, hub: tuple[str, zenoh.Session]
+):
+    """No hub of its own: the learner's token reaches the test's router directly, and
+    the teaching station serves on --teach-host."""
+    endpoint, session = hub
+    run_dir, teach_port, token = tmp_path / "run", free_port(METRICS_HOST), "addr-test-token"
+    command = [sys.executable, "-m", "services", "train", "--task", "nav-1", "--steps", "20000"]
+    command += ["--eval-every", "10000", "--actors", "1", "--run-dir", str(run_dir)]
+    command += ["--connect", endpoint, "--demonstrator", "human"]
+    command += ["--teach-host", METRICS_HOST, "--teach-port", str(teach_port)]
+    log = tmp_path / "train.log"
+    env = child_env(tmp_path) | {"EARLY_TEACHING_TOKEN": token}
+    with log.open("wb") as out:
+        process = subprocess.Popen(command, cwd=ROOT, stdout=out, stderr=out, env=env)
+    keys = Keys(run_dir.name)
+    try:
+        alive = {"train": process}
+
+        def learner_seen() -> bool:
+            return any("/alive/learner/" in key for key in tokens(session, keys))
+
+        wait_for("the learner at the router", learner_seen, 180, alive=alive, log=log)
+        assert json.loads((run_dir / "services.json").read_text())["hub"] == endpoint
+
+        def page() -> bool:
+            url = f"http://{METRICS_HOST}:{teach_port}/?token={token}"
+            try:
+                with urllib.request.urlopen(url, timeout=2) as answer:
+                    return answer.status == 200
+            except OSError:
+                return False
+
+        assert wait_for("the station on --teach-host", page, 120, alive=alive, log=log)
+    finally:
+        interrupt(process)
