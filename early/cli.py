@@ -32,6 +32,7 @@ from early.cli_input import (
     step_count,
     unsolvable_task_problem,
     whole,
+    zenoh_endpoint,
 )
 from early.evaluate import PROTOCOLS as PROTOCOL_NAMES
 from early.interrupts import sigterm_as_interrupt
@@ -562,6 +563,15 @@ def train(
             rich_help_panel=SAC_PANEL,
         ),
     ] = None,
+    device: Annotated[
+        str,
+        typer.Option(
+            help="Where SAC's networks and updates run: cpu, cuda, or auto (cuda when torch "
+            "sees a GPU). The learner's only; actors roll out on the CPU.",
+            parser=choice(("auto", "cpu", "cuda")),
+            rich_help_panel=SAC_PANEL,
+        ),
+    ] = SAC_DEFAULTS.device,
     actors: Annotated[
         int | None,
         typer.Option(
@@ -596,6 +606,45 @@ def train(
             show_default=False,
         ),
     ] = None,
+    listen: Annotated[
+        list[str] | None,
+        typer.Option(
+            metavar="ENDPOINT",
+            help="Endpoints the run's hub listens on (repeat), e.g. tcp/0.0.0.0:7447 for "
+            "services on other machines (default: a free loopback port).",
+            parser=zenoh_endpoint,
+            rich_help_panel=DISTRIBUTED,
+            show_default=False,
+        ),
+    ] = None,
+    connect: Annotated[
+        list[str] | None,
+        typer.Option(
+            metavar="ENDPOINT",
+            help="A zenoh router (or another hub) to join, e.g. tls/10.0.0.1:7448 (repeat); "
+            "without --listen every service is a client of it.",
+            parser=zenoh_endpoint,
+            rich_help_panel=DISTRIBUTED,
+            show_default=False,
+        ),
+    ] = None,
+    zenoh_config: Annotated[
+        Path | None,
+        typer.Option(
+            help="A zenoh JSON5 config for the hub and every service (TLS, timeouts).",
+            exists=True,
+            dir_okay=False,
+            rich_help_panel=DISTRIBUTED,
+            show_default=False,
+        ),
+    ] = None,
+    metrics_host: Annotated[
+        str,
+        typer.Option(
+            help="Address of the services' /metrics pages (0.0.0.0 for a Prometheus elsewhere).",
+            rich_help_panel=DISTRIBUTED,
+        ),
+    ] = "127.0.0.1",
     window: Annotated[
         int | None,
         typer.Option(
@@ -642,6 +691,13 @@ def train(
             rich_help_panel=TEACHING,
         ),
     ] = 0,
+    teach_host: Annotated[
+        str,
+        typer.Option(
+            help="The teaching station's address (0.0.0.0 for people at other machines).",
+            rich_help_panel=TEACHING,
+        ),
+    ] = "127.0.0.1",
     human_timeout: Annotated[
         float,
         typer.Option(
@@ -693,7 +749,7 @@ def train(
     # The twin-Q SAC's own settings: DDPG-LfD and BC learn otherwise, sac-value has its own.
     sac_only = ("autotune_entropy", "alpha", "target_entropy", "reward_scale")
     sac_only += ("critic_layer_norm", "actor_layer_norm", "scale_inputs", "initial_std")
-    sac_only += ("mean_action_q", "mean_episodes_every")
+    sac_only += ("mean_action_q", "mean_episodes_every", "device")
     uses_sac = METHODS[method].agent in (SACAgent.build, GAILAgent.build)
     for name in (n for n in sac_only if _given(ctx, n)):
         if not uses_sac:
@@ -718,6 +774,7 @@ def train(
         "demo_bc": demo_bc,
         "n_step": n_step,
         "compile": compile_updates,
+        "device": device,
     }
     config = TrainConfig(
         task=task,
@@ -752,6 +809,10 @@ def train(
         "--window": window is not None,
         "--publish-every": publish_every is not None,
         "--train-ahead": train_ahead is not None,
+        "--listen": bool(listen),
+        "--connect": bool(connect),
+        "--zenoh-config": zenoh_config is not None,
+        "--metrics-host": _given(ctx, "metrics_host"),
     }
     if resume is not None:
         if run_dir is not None and run_dir.resolve() != resume.resolve():
@@ -772,6 +833,12 @@ def train(
     except ValueError as error:
         fields = [f.name for f in dataclasses.fields(TrainConfig) if f.name not in CONFIG_SECTIONS]
         _fail(name_flags(str(error), [*fields, *sac_settings]))
+    from early.torch_setup import resolve_device
+
+    try:
+        resolve_device(config.sac.device)
+    except ValueError as error:
+        _fail(f"--device {config.sac.device}: {error}")
     distributed = not inline and DISTRIBUTED_RUNNER is not None
     service_flags = {
         "--actors": "actors",
@@ -781,6 +848,10 @@ def train(
         "--window": "window",
         "--publish-every": "publish_every",
         "--train-ahead": "train_ahead",
+        "--listen": "listen",
+        "--connect": "connect",
+        "--zenoh-config": "zenoh_config",
+        "--metrics-host": "metrics_host",
     }
     for flag, name in service_flags.items():
         if not _given(ctx, name):
@@ -812,7 +883,7 @@ def train(
             f"which run {', '.join(DISTRIBUTED_METHODS)}"
         )
     if demonstrator == "rrt":
-        for name in ("teach_port", "human_timeout", "teach_rate"):
+        for name in ("teach_port", "teach_host", "human_timeout", "teach_rate"):
             if _given(ctx, name):
                 _fail(f"{flag_of(name)} is an option of --demonstrator human or mixed")
     learner_args: list[str] = []
@@ -846,9 +917,14 @@ def train(
         "ray_address": ray_address,
         "demonstrator": demonstrator,
         "teach_port": teach_port,
+        "teach_host": teach_host,
         "human_timeout": human_timeout,
         "teach_rate": teach_rate,
         "learner_args": learner_args,
+        "listen": list(listen or []),
+        "connect": list(connect or []),
+        "zenoh_config": None if zenoh_config is None else str(zenoh_config.resolve()),
+        "metrics_host": metrics_host,
     }
     # Counts not given take the services' own defaults (EmbeddedOptions).
     for name, count in (("actors", actors), ("oracle_workers", oracle_workers)):

@@ -24,6 +24,7 @@ from early.evaluate import PROTOCOLS
 from early.query import THRESHOLD_RULES, ratio_problem
 from early.sac import SACConfig
 from early.sac_value import ValueSACConfig
+from early.torch_setup import DEVICES
 
 LEARNERS = ("sac", "sac-value")
 """SAC-based methods' learner: ``sac`` (twin Q with target critics, :class:`early.sac.SAC`)
@@ -151,6 +152,10 @@ class TrainConfig:
                 raise ValueError(
                     f"unknown {name} '{getattr(self, name)}'; choose one of {', '.join(allowed)}"
                 )
+        if self.sac.device not in DEVICES:
+            raise ValueError(
+                f"unknown device '{self.sac.device}'; choose one of {', '.join(DEVICES)}"
+            )
         for name in ("demo_bc", "mean_action_q"):
             weight = getattr(self.sac, name)
             if not (math.isfinite(weight) and weight >= 0):
@@ -183,6 +188,7 @@ class TrainConfig:
             "scale_inputs": not self.sac.scale_inputs,
             "actor_layer_norm": self.sac.actor_layer_norm,
             "mean_action_q": self.sac.mean_action_q != 0,
+            "device": self.sac.device != "cpu",
         }
         return [name for name, used in sac_settings.items() if used]
 
