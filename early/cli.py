@@ -34,6 +34,7 @@ from early.cli_input import (
     whole,
     zenoh_endpoint,
 )
+from early.config import SAC_RANDOM_STEPS, default_random_steps
 from early.evaluate import PROTOCOLS as PROTOCOL_NAMES
 from early.interrupts import sigterm_as_interrupt
 from early.learner import Progress as LearnerProgress
@@ -435,11 +436,14 @@ def train(
         ),
     ] = False,
     random_steps: Annotated[
-        int,
+        int | None,
         typer.Option(
-            help="Uniform random actions first.", parser=step_count(0), rich_help_panel=CORE
+            help="Uniform random actions first; default: a twentieth of --steps, at most "
+            f"{SAC_RANDOM_STEPS}, for methods on the sac learner, 0 for the others.",
+            parser=step_count(0),
+            rich_help_panel=CORE,
         ),
-    ] = 0,
+    ] = None,
     mean_episodes_every: Annotated[
         int,
         typer.Option(
@@ -751,6 +755,8 @@ def train(
     sac_only += ("critic_layer_norm", "actor_layer_norm", "scale_inputs", "initial_std")
     sac_only += ("mean_action_q", "mean_episodes_every", "device")
     uses_sac = METHODS[method].agent in (SACAgent.build, GAILAgent.build)
+    if random_steps is None:
+        random_steps = default_random_steps(steps) if uses_sac and learner == "sac" else 0
     for name in (n for n in sac_only if _given(ctx, n)):
         if not uses_sac:
             _fail(f"{flag_of(name)} is a setting of SAC; {method} does not use it")

@@ -27,6 +27,19 @@ from early.sac_value import ValueSACConfig
 from early.torch_setup import DEVICES
 
 LEARNERS = ("sac", "sac-value")
+# `early train`'s uniform random actions before a run on the sac learner acts: its
+# critics then have seen every direction, standing still included, wherever the
+# first episodes went. Without them nav-1's policy held in 3 of 5 seeds, with them in
+# 5 of 5 (docs/results.md).
+SAC_RANDOM_STEPS = 5000
+
+
+def default_random_steps(steps: int) -> int:
+    """The random actions a run of ``steps`` on the sac learner starts with by default: a
+    twentieth of the run, at most :data:`SAC_RANDOM_STEPS` (what a 1e5-step run had)."""
+    return min(SAC_RANDOM_STEPS, steps // 20)
+
+
 """SAC-based methods' learner: ``sac`` (twin Q with target critics, :class:`early.sac.SAC`)
 or ``sac-value`` (the paper's code: a state-value network, :class:`early.sac_value.ValueSAC`)."""
 

@@ -53,9 +53,11 @@ class SACConfig:
 
     Network sizes, learning rate, discount, batch and target rate are the reference
     code's; rewards are learned on their raw +-1000 scale with a tuned temperature,
-    and the critics' hidden layers are layer-normalised. Without layer norm the
-    critics over-estimated actions they had not seen and the policy collapsed again
-    and again on nav-1 (docs/results.md, "Choosing the SAC settings").
+    the networks see raw map coordinates, as the reference's do, and the critics'
+    hidden layers are layer-normalised. Without layer norm the critics over-estimated
+    actions they had not seen and the policy collapsed again and again on nav-1;
+    with coordinates scaled to [0, 1] it converged at a median of 20 000 steps
+    against 7 000 raw (docs/results.md).
     """
 
     hidden: int = 256
@@ -72,7 +74,7 @@ class SACConfig:
     # Divide observations by the map size before the networks (inputs in [0, 1]). Off,
     # the networks see raw map coordinates (0-20), as the paper's code feeds them: the
     # first layers then start out 20 times steeper along the map.
-    scale_inputs: bool = True
+    scale_inputs: bool = False
     # Layer norm in the policy's hidden layers too. Where the default policy fell back
     # after converging, most of its second layer's units were inactive on the whole map
     # and its mean had a fixed point below the gap; normalised layers keep units alive.

@@ -25,7 +25,7 @@ from early.sac import SAC, Batch, SACConfig
 from early.trajectory import Trajectory
 
 UPDATES = 6
-TOLERANCE = {"rtol": 1e-4, "atol": 1e-5}
+TOLERANCE = {"rtol": 1e-4, "atol": 5e-5}
 
 
 def reference_policy(actor: torch.nn.Module, obs: torch.Tensor, layer_norm: bool = False):

@@ -421,3 +421,18 @@ def test_every_third_training_episode_acts_with_the_mean_action(tmp_path: Path):
     assert result.returncode == 0, result.stderr
     run_config = json.loads((tmp_path / "r" / "config.json").read_text())["config"]
     assert run_config["mean_episodes_every"] == 3
+
+
+@pytest.mark.parametrize(
+    ("method_args", "random_steps"),
+    [([], 30), (["--method", "ddpg-lfd"], 0), (["--learner", "sac-value"], 0)],
+    ids=["sac-learner", "ddpg-lfd", "sac-value"],
+)
+def test_random_steps_default_to_a_twentieth_of_the_run_on_the_sac_learner_only(
+    tmp_path: Path, method_args: list[str], random_steps: int
+):
+    args = ["train", "--inline", "--steps", "600", "--eval-every", "300", "--eval-episodes", "10"]
+    result = run_cli([*args, *method_args, "--run-dir", str(tmp_path / "r")], tmp_path)
+    assert result.returncode == 0, result.stderr
+    config = json.loads((tmp_path / "r" / "config.json").read_text())["config"]
+    assert config["random_steps"] == random_steps
