@@ -88,7 +88,7 @@ def test_a_ray_actor_explores_exactly_as_the_local_actor_of_the_same_seed(tmp_pa
 
     endpoint = bus.loopback_endpoint()
     # What each launch path hands to the actor.
-    plan = plan_services(config_path, tmp_path, "local", endpoint, options)
+    plan = plan_services(config_path, tmp_path, "local", [endpoint], options)
     [local] = [s for s in plan if s.role == "actor"]
     [hosted] = [s for s in plan_ray_services(config, options) if s.role == "actor"]
     assert hosted.ident == local.command[local.command.index("--actor-id") + 1] == actor_id(0)
