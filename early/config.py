@@ -193,17 +193,10 @@ class TrainConfig:
 
     def sac_settings_used(self) -> list[str]:
         """The settings of the SAC learner alone that this config sets off their default."""
-        sac_settings = {
-            "n_step": self.sac.n_step > 1,
-            "compile": self.sac.compile,
-            "backup_entropy": not self.sac.backup_entropy,
-            "demo_bc": self.sac.demo_bc != 0,
-            "scale_inputs": not self.sac.scale_inputs,
-            "actor_layer_norm": self.sac.actor_layer_norm,
-            "mean_action_q": self.sac.mean_action_q != 0,
-            "device": self.sac.device != "cpu",
-        }
-        return [name for name, used in sac_settings.items() if used]
+        names = ("n_step", "compile", "backup_entropy", "demo_bc", "scale_inputs")
+        names += ("actor_layer_norm", "mean_action_q", "device")
+        defaults = SACConfig()
+        return [n for n in names if getattr(self.sac, n) != getattr(defaults, n)]
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
