@@ -289,7 +289,9 @@ def test_fast_update_on_cuda_matches_plain_reference(config: SACConfig):
         SACConfig(tau=0.02),
         SACConfig(learning_rate=3.3e-4),
         SACConfig(backup_entropy=False),
-        SACConfig(demo_bc=0.4),
+        # On raw coordinates these six updates do not tell the Q-filtered demo term
+        # apart from none; on scaled ones they do.
+        SACConfig(demo_bc=0.4, scale_inputs=True),
         SACConfig(actor_layer_norm=True),
         SACConfig(mean_action_q=0.5),
     ],
@@ -305,8 +307,9 @@ def test_fast_update_on_cuda_matches_plain_reference(config: SACConfig):
 )
 def test_comparison_catches_a_different_update(changed: SACConfig):
     """The check is sharp enough to fail: a reference off in one setting is told apart."""
+    base = SACConfig(scale_inputs=changed.scale_inputs)
     with pytest.raises(AssertionError):
-        assert_same(*run_both(SACConfig(), reference_config=changed))
+        assert_same(*run_both(base, reference_config=changed))
 
 
 @configs("default", "fixed-temperature", "compiled", "compiled-no-layer-norm-fixed-temperature")
