@@ -78,7 +78,9 @@ def test_twin_q_equals_two_separate_mlps(layer_norm: bool):
 
 def test_actions_are_squashed_and_log_prob_matches_torch_distributions():
     torch.manual_seed(0)
-    sac = SAC(4, 2, np.full(4, 20.0), SACConfig())
+    # On scaled inputs the untrained policy's actions stay off tanh's +-1, where
+    # torch's TanhTransform needs the clamp below and would differ.
+    sac = SAC(4, 2, np.full(4, 20.0), SACConfig(scale_inputs=True))
     obs = torch.rand(64, 4) * 20
     torch.manual_seed(1)
     action, log_prob = sac.actor.sample(obs)

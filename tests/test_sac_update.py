@@ -27,7 +27,10 @@ TOLERANCE = {"rtol": 1e-4, "atol": 1e-6}
 
 def agent(layer_norm: bool) -> SAC:
     torch.manual_seed(0)
-    sac = SAC(4, 2, np.full(4, 20.0), SACConfig(critic_layer_norm=layer_norm))
+    # Scaled inputs keep float32 rounding within the comparisons' 1e-6: on raw map
+    # coordinates the activations are 20 times larger (the maths is the same).
+    config = SACConfig(critic_layer_norm=layer_norm, scale_inputs=True)
+    sac = SAC(4, 2, np.full(4, 20.0), config)
     with torch.no_grad():  # away from the initial weights, so no gradient is trivially small
         for p in [*sac.actor.parameters(), *sac.critic.parameters()]:
             p.add_(0.05 * torch.randn_like(p))
