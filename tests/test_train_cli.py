@@ -238,7 +238,9 @@ def test_a_run_that_also_lifts_its_mean_action_trains_and_records_its_setting(tm
 
 def test_a_run_with_demo_cloning_trains_and_records_its_setting(tmp_path: Path):
     args = ["train", "--inline", "--steps", "600", "--eval-every", "300", "--eval-episodes", "10"]
-    result = run_cli([*args, "--demo-bc", "0.4", "--run-dir", str(tmp_path / "r")], tmp_path)
+    # A short history fills within these 600 steps, so demos come and the term has rows.
+    demo_bc = ["--demo-bc", "0.4", "--history", "3"]
+    result = run_cli([*args, *demo_bc, "--run-dir", str(tmp_path / "r")], tmp_path)
     assert result.returncode == 0, result.stderr
     config = json.loads((tmp_path / "r" / "config.json").read_text())["config"]
     assert config["sac"]["demo_bc"] == 0.4
