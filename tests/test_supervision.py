@@ -208,7 +208,8 @@ def test_a_stopped_service_whose_token_is_gone_is_killed_and_started_again(tmp_p
     """SIGSTOP: the process lives, but its session misses its lease and its token goes."""
     run_dir = tmp_path / "run"
     log = tmp_path / "train.log"
-    with training(run_dir, log, "--steps", "1250", "--actors", "1") as process:
+    # Long enough that the run outlives the 15 s a token may be gone, at 90 steps/s.
+    with training(run_dir, log, "--steps", "5000", "--actors", "1") as process:
         alive = wait_for_first_evaluation(run_dir, log, process)
         stopped = pid_of(run_dir, "broker")
         os.kill(stopped, signal.SIGSTOP)
