@@ -572,100 +572,74 @@ def supervise(
             with lock:
                 liveliness.changed(name, alive, time.monotonic())
 
-    subscriber = watch(on_token) if watch is not None else None
-    try:
-        _supervise(
-            services,
-            run_dir,
-            done,
-            start,
-            listed,
-            restarts_total,
-            policy,
-            due,
-            liveliness,
-            lock,
-            check_pool,
-        )
-    finally:
-        if subscriber is not None:
-            subscriber.undeclare()
-
-
-def _supervise(
-    services: list[ServiceProcess],
-    run_dir: Path,
-    done: threading.Event,
-    start: Callable[[ServiceProcess], None],
-    listed: Callable[[], None],
-    restarts_total: Counter,
-    policy: RestartPolicy,
-    due: dict[str, float],
-    liveliness: Liveliness,
-    lock: threading.Lock,
-    check_pool: Callable[[], None] | None,
-) -> None:
-    next_pool_check = time.monotonic() + RAY_CHECK_EVERY
-
     def log_of(service: ServiceProcess) -> Path:
         return run_dir / "logs" / f"{service.name}.log"
 
-    while not done.wait(0.25):
-        now = time.monotonic()
-        if check_pool is not None and now >= next_pool_check:
-            check_pool()
-            next_pool_check = time.monotonic() + RAY_CHECK_EVERY
-        with lock:
-            unresponsive = set(liveliness.unresponsive(now))
-        for service in services:
-            if service.name in due:
-                if now >= due[service.name]:
-                    del due[service.name]
+    next_pool_check = time.monotonic() + RAY_CHECK_EVERY
+    subscriber = watch(on_token) if watch is not None else None
+    try:
+        while not done.wait(0.25):
+            now = time.monotonic()
+            if check_pool is not None and now >= next_pool_check:
+                check_pool()
+                next_pool_check = time.monotonic() + RAY_CHECK_EVERY
+            with lock:
+                unresponsive = set(liveliness.unresponsive(now))
+            for service in services:
+                if service.name in due:
+                    if now >= due[service.name]:
+                        del due[service.name]
+                        with lock:
+                            liveliness.started(service.name, now)
+                        start(service)
+                        service.restarts += 1
+                        policy.restarted(service.name)
+                        restarts_total.labels(role=service.role).inc()
+                        listed()
+                    continue
+                assert service.process is not None
+                code = service.process.poll()
+                if code is None and service.name in unresponsive:
                     with lock:
-                        liveliness.started(service.name, now)
-                    start(service)
-                    service.restarts += 1
-                    policy.restarted(service.name)
-                    restarts_total.labels(role=service.role).inc()
-                    listed()
-                continue
-            assert service.process is not None
-            code = service.process.poll()
-            if code is None and service.name in unresponsive:
-                with lock:
-                    gone = liveliness.gone_for(service.name, now)
+                        gone = liveliness.gone_for(service.name, now)
+                    print(
+                        f"{service.name} (pid {service.process.pid}) lives but its liveliness "
+                        f"token is gone for {gone:.0f} s; killing it (see {log_of(service)})",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+                    service.process.kill()
+                    code = service.process.wait()
+                    with lock:
+                        liveliness.started(service.name, now)  # judged again once it is back
+                if code is None:
+                    continue
+                if done.is_set() or (
+                    service.role == "learner" and code == 0 and _completed(run_dir)
+                ):
+                    return  # services leave by themselves once the run is done
+                try:
+                    delay = policy.exited(service.name, now)
+                except CrashLoop as error:
+                    raise LaunchError(f"{error}; the run stops; see {log_of(service)}") from None
                 print(
-                    f"{service.name} (pid {service.process.pid}) lives but its liveliness token "
-                    f"is gone for {gone:.0f} s; killing it (see {log_of(service)})",
+                    f"{service.name} exited with code {code}; starting it again in {delay:.0f} s "
+                    f"(see {log_of(service)})",
                     file=sys.stderr,
                     flush=True,
                 )
-                service.process.kill()
-                code = service.process.wait()
-                with lock:
-                    liveliness.started(service.name, now)  # judged again once it is back
-            if code is None:
-                continue
-            if done.is_set() or (service.role == "learner" and code == 0 and _completed(run_dir)):
-                return  # services leave by themselves once the run is done
-            try:
-                delay = policy.exited(service.name, now)
-            except CrashLoop as error:
-                raise LaunchError(f"{error}; the run stops; see {log_of(service)}") from None
-            print(
-                f"{service.name} exited with code {code}; starting it again in {delay:.0f} s "
-                f"(see {log_of(service)})",
-                file=sys.stderr,
-                flush=True,
-            )
-            due[service.name] = now + delay
-            if service.role == "learner":
-                if "--resume" not in service.command:
-                    service.command.append("--resume")
-                actors = [s for s in services if s.role == "actor" and s.name not in due]
-                stop_all(actors, timeout=10.0)
-                for actor in actors:
-                    due[actor.name] = now + delay
+                due[service.name] = now + delay
+                if service.role == "learner":
+                    if "--resume" not in service.command:
+                        service.command.append("--resume")
+                    actors = [s for s in services if s.role == "actor" and s.name not in due]
+                    stop_all(actors, timeout=10.0)
+                    for actor in actors:
+                        due[actor.name] = now + delay
+
+    finally:
+        if subscriber is not None:
+            subscriber.undeclare()
 
 
 def _completed(run_dir: Path) -> bool:
