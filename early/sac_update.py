@@ -200,8 +200,7 @@ class ActorPass(NamedTuple):
 
     def split(self, rows: int) -> tuple[ActorPass, ActorPass]:
         """The pass over the first ``rows`` observations, and over the rest."""
-        tensors = [t for t in self[:-1]]
-        norms = self.norms
+        tensors, norms = self[:-1], self.norms
         head = None if norms is None else ActorNorms(*(t[:rows] for t in norms))
         tail = None if norms is None else ActorNorms(*(t[rows:] for t in norms))
         return (
