@@ -28,7 +28,6 @@ import numpy as np
 import torch
 
 CHECKPOINT_FILE = "checkpoint.pt"
-DEFAULT_CHECKPOINT_EVERY = 5000  # env steps; what it costs is in docs/performance.md
 FORMAT = 1  # bumped when the checkpoint's layout changes
 
 

@@ -9,7 +9,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.console import Console
@@ -20,7 +20,6 @@ from typer._click import exceptions as click_errors
 from typer._click.core import Parameter, ParameterSource
 
 from early import __version__
-from early.checkpoint import DEFAULT_CHECKPOINT_EVERY, CheckpointError
 from early.cli_input import (
     ConfigFileError,
     UsageErrorsOnOneLine,
@@ -34,12 +33,18 @@ from early.cli_input import (
     whole,
     zenoh_endpoint,
 )
-from early.config import SAC_RANDOM_STEPS, default_random_steps
-from early.evaluate import PROTOCOLS as PROTOCOL_NAMES
+from early.config import (
+    DEFAULT_CHECKPOINT_EVERY,
+    SAC_RANDOM_STEPS,
+    SACConfig,
+    default_random_steps,
+)
+from early.config import PROTOCOLS as PROTOCOL_NAMES
 from early.interrupts import sigterm_as_interrupt
-from early.learner import Progress as LearnerProgress
 from early.run_dir import LAUNCH_FILE
-from early.sac import SACConfig
+
+if TYPE_CHECKING:
+    from early.learner import Progress as LearnerProgress
 
 app = typer.Typer(
     cls=UsageErrorsOnOneLine,
@@ -945,6 +950,7 @@ def train(
         (Path(run_dir) / LAUNCH_FILE).write_text(json.dumps(launch, indent=2) + "\n")
     # A SIGTERM (kill, a batch scheduler) stops the run as Ctrl-C does: services stopped,
     # an "interrupted" summary written.
+    from early.checkpoint import CheckpointError
     from early.provenance import command_for_children
 
     with (

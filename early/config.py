@@ -1,9 +1,8 @@
 """A run's settings: :class:`TrainConfig`, with a section per part it configures.
 
-SAC's, the state-value SAC's and the oracle's settings are defined next to the code
-they set (:class:`early.sac.SACConfig`, :class:`early.sac_value.ValueSACConfig`,
-:class:`early.demonstrator.OracleConfig`); the baselines' are defined here, so that
-their agents can be built from a ``TrainConfig`` that itself needs none of their code.
+Every learner's and baseline's settings are defined here (the oracle's next to it,
+in :class:`early.demonstrator.OracleConfig`), so that a ``TrainConfig`` and the CLI
+that fills it need none of the learners' code, nor torch.
 :meth:`TrainConfig.validate` checks each setting on its own;
 :func:`early.methods.validate` checks them against the method too::
 
@@ -18,14 +17,13 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from early.checkpoint import DEFAULT_CHECKPOINT_EVERY
 from early.demonstrator import OracleConfig
-from early.evaluate import PROTOCOLS
 from early.query import THRESHOLD_RULES, ratio_problem
-from early.sac import SACConfig
-from early.sac_value import ValueSACConfig
-from early.torch_setup import DEVICES
 
+DEFAULT_CHECKPOINT_EVERY = 5000  # env steps; what it costs is in docs/performance.md
+PROTOCOLS = ("task", "reference")
+"""The evaluation protocols: which test starts, and whether the policy samples."""
+DEVICES = ("auto", "cpu", "cuda")
 LEARNERS = ("sac", "sac-value")
 # `early train`'s uniform random actions before a run on the sac learner acts: its
 # critics then have seen every direction, standing still included, wherever the
@@ -42,6 +40,88 @@ def default_random_steps(steps: int) -> int:
 
 """SAC-based methods' learner: ``sac`` (twin Q with target critics, :class:`early.sac.SAC`)
 or ``sac-value`` (the paper's code: a state-value network, :class:`early.sac_value.ValueSAC`)."""
+
+
+@dataclass
+class SACConfig:
+    """SAC hyper-parameters.
+
+    Network sizes, learning rate, discount, batch and target rate are the reference
+    code's; rewards are learned on their raw +-1000 scale with a tuned temperature,
+    the networks see raw map coordinates, as the reference's do, and the critics'
+    hidden layers are layer-normalised. Without layer norm the critics over-estimated
+    actions they had not seen and the policy collapsed again and again on nav-1;
+    with coordinates scaled to [0, 1] it converged at a median of 20 000 steps
+    against 7 000 raw (docs/results.md).
+    """
+
+    hidden: int = 256
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    tau: float = 0.01  # soft target update rate
+    batch_size: int = 128
+    reward_scale: float = 1.0  # rewards are multiplied by this before learning (Haarnoja 2018)
+    autotune_entropy: bool = True  # learn the temperature alpha towards target_entropy
+    alpha: float = 0.2  # the fixed temperature, or the starting one when autotuned
+    target_entropy: float | None = None  # None: -action_dim
+    initial_std: float | None = None  # the untrained policy's std; None: exp(-1.5) = 0.22
+    critic_layer_norm: bool = True  # layer norm in the critics' hidden layers
+    # Divide observations by the map size before the networks (inputs in [0, 1]). Off,
+    # the networks see raw map coordinates (0-20), as the paper's code feeds them: the
+    # first layers then start out 20 times steeper along the map.
+    scale_inputs: bool = False
+    # Layer norm in the policy's hidden layers too. Where the default policy fell back
+    # after converging, most of its second layer's units were inactive on the whole map
+    # and its mean had a fixed point below the gap; normalised layers keep units alive.
+    actor_layer_norm: bool = False
+    # Weight of a second policy term, -mean_action_q * min Q(s, tanh(mean)): evaluation
+    # acts with the mean, and where the sampled actions' good directions part (left or
+    # right round a wall) their mean can be an action the critics rate poorly. 0: off.
+    mean_action_q: float = 0.0
+    # Keep the entropy bonus in the critics' target (soft Q, as in Haarnoja 2018). Without
+    # it the critics value rewards alone and the entropy only shapes the actor's loss:
+    # with a negative target entropy the bonus is a cost of about alpha * |H| per step,
+    # which over an episode rivals the collision penalty and so weakens it.
+    backup_entropy: bool = True
+    # Q-filtered behaviour cloning on demo rows (Nair et al. 2018): the actor's loss adds
+    # demo_bc * mean|Q| * |a~ - a_demo|^2 where the critics rate the demo's action above
+    # the policy's. The mean|Q| factor keeps the term's weight against the Q term the
+    # same on the raw +-1000 rewards as on scaled ones (as TD3+BC normalises). 0: off.
+    demo_bc: float = 0.0
+    # Bootstrap after n steps' rewards (early/n_step.py); 1 is textbook SAC. The replay
+    # builds the n-step rows, so the update is the same either way. An n-step return of
+    # off-policy steps is not corrected for the policy having changed, and the entropy
+    # bonus of the steps in between is left out.
+    n_step: int = 1
+    # Compile the whole update with torch.compile (inductor's C++ backend): the work
+    # between the matmuls fused into a few loops, the same numbers as eager (the noise
+    # is drawn by eager's generator). It costs a compile of 10-80 s at the first update,
+    # so it pays on long runs (docs/performance.md).
+    compile: bool = False
+    # Where the networks live and the update runs: cpu, cuda, or auto (cuda when there
+    # is one). Roll-outs and checkpoints stay on the CPU either way.
+    device: str = "cpu"
+
+
+@dataclass
+class ValueSACConfig:
+    """The reference code's settings, which are this learner's defaults.
+
+    ``alpha`` weighs the log-probability averaged over the action's dimensions: the
+    reference subtracts the per-dimension log-probabilities from a per-sample value,
+    and the mean squared error and mean over the broadcast (B, 2) result weigh each
+    dimension by a half (0.5 on the summed log-probability in 2-D).
+    """
+
+    hidden: int = 256
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    tau: float = 0.01  # V's target trails V at this rate
+    batch_size: int = 128
+    alpha: float = 1.0
+    last_layer_init: float = 3e-3  # the last layers start uniform in [-this, this]
+    log_std_min: float = -20.0
+    log_std_max: float = 2.0
 
 
 @dataclass

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from early.config import PROTOCOLS
 from early.demonstrator import OracleError
 from early.envs import BatchedNavEnv, Task
 from early.run_dir import write_json_atomic
@@ -39,9 +40,6 @@ CONVERGENCE_HOLD = 2  # evaluations after the first that must stay within tolera
 
 Policy = Callable[[np.ndarray], np.ndarray]
 
-
-PROTOCOLS = ("task", "reference")
-"""The evaluation protocols: which test starts, and whether the policy samples."""
 
 REFERENCE_SEEDS = 10  # the reference test set: seeds 0-9, episodes / 10 starts each
 _REFERENCE_X = (0.01, 19.9)  # its start and goal x range (narrower than the map's)

@@ -107,6 +107,7 @@ TASK_LOAD_FIELDS = (
 # What a run writes into its directory (a ``.tmp``, ``-wal`` or ``-journal`` sibling of
 # one counts too). Anything else, such as the ``train.log`` that ``early experiment``
 # captures a run's output in, belongs to whoever put it there and is left alone.
+BROKER_STATE_FILE = "broker_state.json"  # the query broker's history, budget and pending queries
 LAUNCH_FILE = "launch.json"  # how `early train` ran it (inline or services, and their options)
 RUN_ENTRIES = (
     "config.json",

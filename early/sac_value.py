@@ -21,7 +21,6 @@ then V's target.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -29,31 +28,11 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from early.config import ValueSACConfig
 from early.sac import Batch, Losses, policy_actions
 from early.trajectory import Trajectory
 
 _LOG_PROB_EPS = 1e-6  # the reference's guard in log(1 - tanh(u)^2 + eps)
-
-
-@dataclass
-class ValueSACConfig:
-    """The reference code's settings, which are this learner's defaults.
-
-    ``alpha`` weighs the log-probability averaged over the action's dimensions: the
-    reference subtracts the per-dimension log-probabilities from a per-sample value,
-    and the mean squared error and mean over the broadcast (B, 2) result weigh each
-    dimension by a half (0.5 on the summed log-probability in 2-D).
-    """
-
-    hidden: int = 256
-    learning_rate: float = 3e-4
-    gamma: float = 0.99
-    tau: float = 0.01  # V's target trails V at this rate
-    batch_size: int = 128
-    alpha: float = 1.0
-    last_layer_init: float = 3e-3  # the last layers start uniform in [-this, this]
-    log_std_min: float = -20.0
-    log_std_max: float = 2.0
 
 
 def _mlp(inputs: int, hidden: int, outputs: int, last_init: float) -> nn.Sequential:

@@ -7,7 +7,7 @@ import os
 
 import torch
 
-DEVICES = ("auto", "cpu", "cuda")
+from early.config import DEVICES
 
 
 def resolve_device(name: str) -> torch.device:

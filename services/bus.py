@@ -38,6 +38,7 @@ import hmac
 import json
 import logging
 import random
+import re
 import socket
 import threading
 import time
@@ -206,6 +207,11 @@ def check_chunk(what: str, value: str) -> str:
     if _FORBIDDEN & set(value) or value.startswith("@") or value != value.strip():
         raise ValueError(f"{what} {value!r} may not contain / * $ ? # or start with @ or a space")
     return value
+
+
+def run_name_for(run_dir: Path) -> str:
+    """A zenoh-safe run name from the run directory's name."""
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", run_dir.resolve().name) or "run"
 
 
 class Keys:

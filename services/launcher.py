@@ -49,6 +49,7 @@ from services.bus import (
     Seal,
     free_port,
     open_session,
+    run_name_for,
     subscribe,
     watch_alive,
 )
@@ -144,11 +145,6 @@ class ServiceProcess:
     @property
     def metrics_url(self) -> str:
         return f"http://{self.metrics_host}:{self.metrics_port}/metrics"
-
-
-def run_name_for(run_dir: Path) -> str:
-    """A zenoh-safe run name from the run directory's name."""
-    return re.sub(r"[^A-Za-z0-9_.-]", "_", run_dir.resolve().name) or "run"
 
 
 def _module_command(module: str, *args: str) -> list[str]:

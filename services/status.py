@@ -27,11 +27,10 @@ from typing import Any
 
 from prometheus_client.parser import text_string_to_metric_families
 
-from services.bus import BusConfig, Keys, RejectCounter, open_session, subscribe
-from services.launcher import run_name_for
+from early.run_dir import BROKER_STATE_FILE
+from services.bus import BusConfig, Keys, RejectCounter, open_session, run_name_for, subscribe
 from services.learner.demonstrators import absence_note
 from services.messages import LearnerStatus
-from services.query_broker.broker import STATE_FILE
 
 SPARK = "▁▂▃▄▅▆▇█"
 
@@ -131,7 +130,7 @@ def read_success(run_dir: Path) -> list[float]:
 def read_held(run_dir: Path) -> list[Held]:
     """The pending queries of the broker's snapshot (``broker_state.json``), their ages
     brought forward from when it was written to now."""
-    path = run_dir / STATE_FILE
+    path = run_dir / BROKER_STATE_FILE
     try:
         state = json.loads(path.read_text())
     except (OSError, ValueError):  # not written yet, or a run from before holdings

@@ -35,6 +35,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("early", "services")
 
@@ -184,15 +186,30 @@ NOT_FOR_ACTORS = (
 )
 
 
-def test_an_actor_loads_only_what_it_needs() -> None:
-    code = "import json, sys, services.actor.service; print(json.dumps(sorted(sys.modules)))"
+# What the command line and `early status` must not load before a command needs it: torch
+# alone takes seconds of CPU to import, which every `early --help` would pay.
+NOT_FOR_THE_COMMAND_LINE = ("torch", "ompl", "ray", "matplotlib", "early.sac", "early.learner")
+
+
+def _unneeded_imports(module: str, unneeded: tuple[str, ...]) -> list[str]:
+    code = f"import json, sys, {module}; print(json.dumps(sorted(sys.modules)))"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     result = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT, check=True
     )
     loaded = json.loads(result.stdout)
-    unneeded = [m for m in loaded if any(m == p or m.startswith(f"{p}.") for p in NOT_FOR_ACTORS)]
+    return [m for m in loaded if any(m == p or m.startswith(f"{p}.") for p in unneeded)]
+
+
+def test_an_actor_loads_only_what_it_needs() -> None:
+    unneeded = _unneeded_imports("services.actor.service", NOT_FOR_ACTORS)
     assert not unneeded, f"importing services.actor.service loads {unneeded}"
+
+
+@pytest.mark.parametrize("module", ["services.cli", "services.status"])
+def test_the_command_line_starts_without_torch(module: str) -> None:
+    unneeded = _unneeded_imports(module, NOT_FOR_THE_COMMAND_LINE)
+    assert not unneeded, f"importing {module} loads {unneeded}"
 
 
 def _graph_of(tmp_path: Path, files: dict[str, str]) -> list[list[str]]:

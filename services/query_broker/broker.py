@@ -43,6 +43,7 @@ from early.envs.dynamics import invalid_start_reason
 from early.events import EventLog
 from early.methods import UPFRONT_METHODS, make_query_rule, upfront_demo_starts, validate
 from early.query import EarlyQuery, query_id
+from early.run_dir import BROKER_STATE_FILE as STATE_FILE
 from early.run_dir import QueryRow, RunDirectory
 from services.bus import DEMONSTRATOR, Publisher, publisher, subscribe, watch_alive
 from services.messages import (
@@ -59,7 +60,6 @@ from services.service import ServiceOptions, ServiceRuntime
 
 log = logging.getLogger(__name__)
 
-STATE_FILE = "broker_state.json"
 STATUS_EVERY = 1.0  # seconds between BrokerStatus messages
 LATENCY_BUCKETS = (0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120, 300, 600, 1800)
 
