@@ -55,6 +55,7 @@ from typing import Any, ClassVar, TypeVar
 import msgpack
 import numpy as np
 
+from early.envs import ACTION_DIM, OBS_DIM
 from early.trajectory import Trajectory
 
 SCHEMA_VERSION = 1
@@ -115,7 +116,7 @@ class ArraySpec:
 
 
 def array(*shape: int | str | None, dtype: str = FLOAT32) -> Any:
-    """Declare a numpy array field of a message: ``obs: np.ndarray = array("N", 4)``."""
+    """Declare a numpy array field of a message: ``obs: np.ndarray = array("N", OBS_DIM)``."""
     return field(metadata={"array": ArraySpec(tuple(shape), dtype)})
 
 
@@ -204,10 +205,10 @@ class TransitionBatch(Message):
     actor_id: str
     seq: int
     policy_version: int = integer(-1)  # -1: no weights yet (the actor's own)
-    obs: np.ndarray = array("N", 4)
-    actions: np.ndarray = array("N", 2)
+    obs: np.ndarray = array("N", OBS_DIM)
+    actions: np.ndarray = array("N", ACTION_DIM)
     rewards: np.ndarray = array("N")
-    next_obs: np.ndarray = array("N", 4)
+    next_obs: np.ndarray = array("N", OBS_DIM)
     terminated: np.ndarray = array("N")  # 1.0 where the episode ended (no bootstrap)
     # The actor's total env steps after this batch, lost batches included: what credit
     # counts in (0: unknown, the learner then counts what it received).
@@ -233,7 +234,7 @@ class EpisodeSummary(Message):
     actor_id: str
     episode: int
     policy_version: int = integer(-1)
-    phi: np.ndarray = array(4)
+    phi: np.ndarray = array(OBS_DIM)
     uncertainty: float
     episode_return: float
     length: int = integer(1, MAX_EPISODE_STEPS)
@@ -263,7 +264,7 @@ class DemoRequest(Message):
     """The broker asks one demonstrator for an episode from ``feature``; retries keep the id."""
 
     query_id: str
-    feature: np.ndarray = array(4)
+    feature: np.ndarray = array(OBS_DIM)
     attempt: int
     issued_at: float
     deadline: float  # wall-clock seconds; an answer after it may be ignored
@@ -281,8 +282,8 @@ class Demo(Message):
 
     query_id: str
     worker_id: str
-    observations: np.ndarray = array("T+1", 4)
-    actions: np.ndarray = array("T", 2)
+    observations: np.ndarray = array("T+1", OBS_DIM)
+    actions: np.ndarray = array("T", ACTION_DIM)
     rewards: np.ndarray = array("T")
     terminated: bool
     truncated: bool
@@ -394,7 +395,7 @@ class BrokerStatus(Message):
     draw it (where the agent is unsure); nobody depends on receiving every copy.
     """
 
-    history: np.ndarray = array("H", 4)
+    history: np.ndarray = array("H", OBS_DIM)
     uncertainties: np.ndarray = array("H")
     threshold: float
     answered: int

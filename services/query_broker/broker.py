@@ -38,7 +38,7 @@ import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from early.config import TrainConfig
-from early.envs import load_task
+from early.envs import OBS_DIM, load_task
 from early.envs.dynamics import invalid_start_reason
 from early.events import EventLog
 from early.methods import UPFRONT_METHODS, make_query_rule, upfront_demo_starts, validate
@@ -361,7 +361,7 @@ class Broker:
         try:
             self._status_out.send(
                 BrokerStatus(
-                    history=np.asarray(rule.get("features", []), np.float32).reshape(-1, 4),
+                    history=np.asarray(rule.get("features", []), np.float32).reshape(-1, OBS_DIM),
                     uncertainties=np.asarray(rule.get("uncertainties", []), np.float32),
                     threshold=-1.0 if threshold is None else float(threshold),
                     answered=len(d.answered),

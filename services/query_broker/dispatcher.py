@@ -44,6 +44,8 @@ from typing import Any, Literal
 
 import numpy as np
 
+from early.envs import OBS_DIM
+
 SendReason = Literal["new", "timeout", "worker_lost", "restart", "returned"]
 HUMAN_PREFIX = "human"  # the worker ids of teaching stations: human-0, human-<pid>, ...
 
@@ -406,7 +408,7 @@ class Dispatcher:
         for a in snapshot.get("answered", []):
             self.answered[a["query_id"]] = Answered(
                 a["query_id"],
-                np.zeros(4, np.float32),
+                np.zeros(OBS_DIM, np.float32),
                 {},
                 int(a.get("attempts", 0)),
                 float(a.get("latency_seconds", 0.0)),
