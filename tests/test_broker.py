@@ -45,6 +45,7 @@ from services.messages import Demo, DemoAck, DemoRequest, EpisodeSummary
 from services.query_broker import BudgetExceeded, Dispatcher, Send
 from services.query_broker.broker import Broker
 from services.query_broker.dispatcher import Holding
+from services.query_broker.events import EpisodeArrived
 from services.service import ServiceOptions, ServiceRuntime
 from support import metric, sample, scrape, wait_for
 
@@ -260,9 +261,9 @@ def test_a_restarted_broker_keeps_its_ids_budget_and_history(tmp_path: Path):
 
     first = broker()
     for i in range(6):
-        first.handle("episode", summary(i, starts[i], 1.0 + i))
+        first.handle(EpisodeArrived(summary(i, starts[i], 1.0 + i)))
     off_map = np.array([30.0, 4.0, 10.0, 16.0], np.float32)
-    first.handle("episode", summary(6, off_map, 100.0))  # no demonstrator could answer it
+    first.handle(EpisodeArrived(summary(6, off_map, 100.0)))  # no demonstrator could answer it
     assert first.runtime.rejected.count("episode", "bad_feature") == 1
     assert sorted(first.dispatcher.pending) == ["q0001", "q0002"]  # queued: nobody is up
 
@@ -270,8 +271,8 @@ def test_a_restarted_broker_keeps_its_ids_budget_and_history(tmp_path: Path):
     assert second.restored and second.rule is not None and first.rule is not None
     assert second.rule.used == 2 and list(second.dispatcher.queue) == ["q0001", "q0002"]
     assert list(second.rule.uncertainties) == list(first.rule.uncertainties) == [3, 4, 5, 6]
-    second.handle("episode", summary(7, starts[7], 50.0))
-    second.handle("episode", summary(8, starts[8], 60.0))  # the budget is spent
+    second.handle(EpisodeArrived(summary(7, starts[7], 50.0)))
+    second.handle(EpisodeArrived(summary(8, starts[8], 60.0)))  # the budget is spent
     assert sorted(second.dispatcher.pending) == ["q0001", "q0002", "q0003"]
     np.testing.assert_array_equal(second.dispatcher.pending["q0003"].feature, starts[7])
     assert second.dispatcher.remaining == 0 and second.rule.used == 3
@@ -289,7 +290,7 @@ def test_demo_then_train_asks_for_the_whole_budget_at_start_and_sac_for_nothing(
     runtime.stopping.set()  # serve() issues the up-front queries, then returns at once
     broker.serve()
     for i in range(10):
-        broker.handle("episode", summary(i, FEATURE, 1.0 + i))
+        broker.handle(EpisodeArrived(summary(i, FEATURE, 1.0 + i)))
     pending = broker.dispatcher.pending
     if method == "sac":
         assert not pending and broker.dispatcher.remaining == 0

@@ -2,8 +2,8 @@
 
 It owns the run's one :class:`~early.query.EarlyQuery` (the shifting history, in the
 arrival order of episode summaries) and a :class:`Dispatcher` (the queries in flight).
-Zenoh threads only put events on a queue; one loop applies them in order, so the rule and
-the table need no locks::
+Zenoh threads only put events (:mod:`services.query_broker.events`) on a queue; one loop
+applies them in order, so the rule and the table need no locks::
 
     run_broker(ServiceOptions(run="run-42", connect=["tcp/127.0.0.1:7447"]),
                TrainConfig(task="nav-1", method="early", demo_budget=60),
@@ -32,7 +32,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, assert_never
 
 import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
@@ -56,6 +56,15 @@ from services.messages import (
     LearnerStatus,
 )
 from services.query_broker.dispatcher import Answered, Dispatcher, Send
+from services.query_broker.events import (
+    AckArrived,
+    BrokerEvent,
+    DemonstratorLiveness,
+    DemoSeen,
+    EpisodeArrived,
+    LearnerProgress,
+    RequestReturned,
+)
 from services.service import ServiceOptions, ServiceRuntime
 
 log = logging.getLogger(__name__)
@@ -153,7 +162,7 @@ class Broker:
         # The rule's view of each episode, beside the learner's curves in TensorBoard.
         self.tensorboard = EventLog(self.run.path) if self.rule is not None else None
         self.metrics = BrokerMetrics(runtime.registry)
-        self.events: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
+        self.events: queue.SimpleQueue[BrokerEvent] = queue.SimpleQueue()
         self.episodes = 0
         self.learner_step: int | None = None
         self._requests: dict[str, Publisher] = {}
@@ -171,17 +180,17 @@ class Broker:
         session, keys, rejected = self.runtime.session, self.runtime.keys, self.runtime.rejected
         assert session is not None
 
-        def enqueue(kind: str) -> Callable[[Any], None]:
-            return lambda msg: self.events.put((kind, msg))
+        def enqueue(event: Callable[[Any], BrokerEvent]) -> Callable[[Any], None]:
+            return lambda msg: self.events.put(event(msg))
 
         self._subscriptions = [
-            subscribe(session, keys.episodes, EpisodeSummary, enqueue("episode"), rejected),
-            subscribe(session, keys.demo_answer, Demo, enqueue("demo"), rejected),
+            subscribe(session, keys.episodes, EpisodeSummary, enqueue(EpisodeArrived), rejected),
+            subscribe(session, keys.demo_answer, Demo, enqueue(DemoSeen), rejected),
             subscribe(
                 session,
                 keys.demo_ack,
                 DemoAck,
-                enqueue("ack"),
+                enqueue(AckArrived),
                 rejected,
                 seal=self.runtime.options.seal,
             ),
@@ -189,15 +198,15 @@ class Broker:
                 session,
                 keys.status,
                 LearnerStatus,
-                enqueue("status"),
+                enqueue(LearnerProgress),
                 rejected,
                 seal=self.runtime.options.seal,
             ),
-            subscribe(session, keys.demo_return, DemoReturn, enqueue("return"), rejected),
+            subscribe(session, keys.demo_return, DemoReturn, enqueue(RequestReturned), rejected),
             watch_alive(
                 session,
                 keys,
-                lambda _role, ident, alive: self.events.put(("alive", (ident, alive))),
+                lambda _role, ident, alive: self.events.put(DemonstratorLiveness(ident, alive)),
                 role=DEMONSTRATOR,
             ),
         ]
@@ -211,15 +220,14 @@ class Broker:
         self._save(force=True)  # the file appears once we listen: a sign of readiness
         while not self.runtime.stopping.is_set():
             try:
-                kind, payload = self.events.get(timeout=tick)
+                event = self.events.get(timeout=tick)
             except queue.Empty:
                 pass
             else:
                 try:
-                    self.handle(kind, payload)
+                    self.handle(event)
                 except Exception:  # counted and logged like a bad message; the broker goes on
-                    kind_label = getattr(payload, "KIND", kind)
-                    self.runtime.rejected.reject(kind_label, "handler_error", exc_info=True)
+                    self.runtime.rejected.reject(event.LABEL, "handler_error", exc_info=True)
             now = self.clock()
             self._publish(self.dispatcher.on_tick(now))
             for record in self.dispatcher.pop_records(now):
@@ -244,39 +252,40 @@ class Broker:
 
     # ----------------------------------------------------------------- events
 
-    def handle(self, kind: str, payload: Any) -> None:
+    def handle(self, event: BrokerEvent) -> None:
         now = self.clock()
-        if kind == "episode":
-            self._on_episode(payload)
-        elif kind == "ack":
-            self._on_ack(payload, now)
-        elif kind == "demo":
-            self.dispatcher.on_demo(
-                payload.query_id, payload.worker_id, len(payload.actions), payload.meta
-            )
-        elif kind == "alive":
-            worker_id, alive = payload
-            if alive:
-                log.info("demonstrator %s is up", worker_id)
-                sends = self.dispatcher.on_worker_up(worker_id, now)
-            else:
-                log.warning(
-                    "demonstrator %s is gone (it held %s)",
-                    worker_id,
-                    self.dispatcher.busy_with(worker_id) or "nothing",
-                )
-                sends = self.dispatcher.on_worker_down(worker_id, now)
-                gone = self._requests.pop(worker_id, None)
-                if gone is not None:  # worker ids may be per process: do not collect them
-                    gone.close()
-            self._save(force=True)
-            self._publish(sends)
-        elif kind == "status":
-            self.learner_step = payload.env_step
-        elif kind == "return":
-            self._on_return(payload, now)
+        match event:
+            case EpisodeArrived(summary):
+                self._on_episode(summary)
+            case AckArrived(ack):
+                self._on_ack(ack, now)
+            case DemoSeen(demo):
+                self.dispatcher.on_demo(demo.query_id, demo.worker_id, len(demo.actions), demo.meta)
+            case DemonstratorLiveness(worker_id, alive):
+                self._on_liveness(worker_id, alive, now)
+            case LearnerProgress(status):
+                self.learner_step = status.env_step
+            case RequestReturned(returned):
+                self._on_return(returned, now)
+            case _:
+                assert_never(event)
+
+    def _on_liveness(self, worker_id: str, alive: bool, now: float) -> None:
+        if alive:
+            log.info("demonstrator %s is up", worker_id)
+            sends = self.dispatcher.on_worker_up(worker_id, now)
         else:
-            raise ValueError(f"unknown event {kind!r}")
+            log.warning(
+                "demonstrator %s is gone (it held %s)",
+                worker_id,
+                self.dispatcher.busy_with(worker_id) or "nothing",
+            )
+            sends = self.dispatcher.on_worker_down(worker_id, now)
+            gone = self._requests.pop(worker_id, None)
+            if gone is not None:  # worker ids may be per process: do not collect them
+                gone.close()
+        self._save(force=True)
+        self._publish(sends)
 
     def _on_episode(self, msg: EpisodeSummary) -> None:
         self.episodes += 1
