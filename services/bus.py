@@ -51,6 +51,7 @@ import zenoh
 from prometheus_client import REGISTRY, CollectorRegistry, Counter
 
 from services.messages import REASONS, BadMessage, DemoAck, Message, decode, encode
+from services.roles import DEMONSTRATOR, DEMONSTRATOR_KINDS, DemonstratorKind
 
 log = logging.getLogger(__name__)
 
@@ -283,17 +284,39 @@ class Keys:
     def alive(self, role: str, ident: str) -> str:
         return f"{self.root}/alive/{check_chunk('role', role)}/{check_chunk('id', ident)}"
 
+    def demonstrator(self, kind: DemonstratorKind, ident: str) -> str:
+        """The ``DEMONSTRATOR`` token of ``ident``, which names its kind (a chunk before the id)."""
+        if kind not in DEMONSTRATOR_KINDS:
+            raise ValueError(
+                f"{kind!r} is not a demonstrator kind: {', '.join(DEMONSTRATOR_KINDS)}"
+            )
+        return f"{self.root}/alive/{DEMONSTRATOR}/{kind}/{check_chunk('id', ident)}"
+
     def alive_any(self, role: str | None = None) -> str:
         """The liveliness tokens of every ``role`` process, or of every process."""
         if role is None:
             return f"{self.root}/alive/**"
-        return f"{self.root}/alive/{check_chunk('role', role)}/*"
+        return f"{self.root}/alive/{check_chunk('role', role)}/**"
 
     def parse_alive(self, key: str) -> tuple[str, str] | None:
         """``(role, id)`` of a liveliness key of this run, ``None`` for any other key."""
         prefix = f"{self.root}/alive/"
         parts = str(key).removeprefix(prefix).split("/") if str(key).startswith(prefix) else []
-        return (parts[0], parts[1]) if len(parts) == 2 else None
+        if len(parts) == 2 and parts[0] != DEMONSTRATOR:
+            return parts[0], parts[1]
+        demonstrator = self.parse_demonstrator(key)
+        return None if demonstrator is None else (DEMONSTRATOR, demonstrator[1])
+
+    def parse_demonstrator(self, key: str) -> tuple[DemonstratorKind, str] | None:
+        """``(kind, id)`` of a ``DEMONSTRATOR`` token of this run, ``None`` for any other key."""
+        prefix = f"{self.root}/alive/{DEMONSTRATOR}/"
+        parts = str(key).removeprefix(prefix).split("/") if str(key).startswith(prefix) else []
+        if len(parts) != 2:
+            return None
+        for kind in DEMONSTRATOR_KINDS:  # the kind as its Literal, not as any string
+            if parts[0] == kind:
+                return kind, parts[1]
+        return None
 
 
 # --------------------------------------------------------------------------- rejections
@@ -550,13 +573,6 @@ def publisher(
 # --------------------------------------------------------------------------- liveliness
 
 
-# The liveliness roles more than one service relies on: every demonstrator (RRT*
-# worker or teaching station) declares DEMONSTRATOR and the broker routes to them;
-# an open teaching session declares TEACHER, which a finished learner waits for.
-DEMONSTRATOR = "demonstrator"
-TEACHER = "teacher"
-
-
 def declare_alive(
     session: zenoh.Session, keys: Keys, role: str, ident: str
 ) -> zenoh.LivelinessToken:
@@ -567,6 +583,13 @@ def declare_alive(
     return session.liveliness().declare_token(keys.alive(role, ident))
 
 
+def declare_demonstrator(
+    session: zenoh.Session, keys: Keys, kind: DemonstratorKind, ident: str
+) -> zenoh.LivelinessToken:
+    """A demonstrator's token: it takes requests while the token lives (keep a reference)."""
+    return session.liveliness().declare_token(keys.demonstrator(kind, ident))
+
+
 def watch_alive(
     session: zenoh.Session,
     keys: Keys,
@@ -574,9 +597,24 @@ def watch_alive(
     role: str | None = None,
 ) -> zenoh.Subscriber:
     """Call ``on_change(role, id, alive)`` for every token of the run, present ones included."""
+    return _watch(session, keys.alive_any(role), keys.parse_alive, on_change)
 
+
+def watch_demonstrators(
+    session: zenoh.Session, keys: Keys, on_change: Callable[[DemonstratorKind, str, bool], None]
+) -> zenoh.Subscriber:
+    """Call ``on_change(kind, id, alive)`` for every demonstrator's token, present ones included."""
+    return _watch(session, keys.alive_any(DEMONSTRATOR), keys.parse_demonstrator, on_change)
+
+
+def _watch(
+    session: zenoh.Session,
+    key_expr: str,
+    parse: Callable[[str], tuple[Any, str] | None],
+    on_change: Callable[[Any, str, bool], None],
+) -> zenoh.Subscriber:
     def on_sample(sample: zenoh.Sample) -> None:
-        parsed = keys.parse_alive(str(sample.key_expr))
+        parsed = parse(str(sample.key_expr))
         if parsed is None:
             return
         try:
@@ -584,7 +622,7 @@ def watch_alive(
         except Exception:
             log.exception("liveliness handler failed on %s", sample.key_expr)
 
-    return session.liveliness().declare_subscriber(keys.alive_any(role), on_sample, history=True)
+    return session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
 
 
 # --------------------------------------------------------------------------- acked sends

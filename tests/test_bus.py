@@ -33,6 +33,7 @@ from services.bus import (
     ReliableSender,
     Seal,
     declare_alive,
+    declare_demonstrator,
     ephemeral_ports,
     free_port,
     loopback_endpoint,
@@ -40,6 +41,7 @@ from services.bus import (
     publisher,
     subscribe,
     watch_alive,
+    watch_demonstrators,
 )
 from services.messages import (
     MAX_COUNT,
@@ -58,6 +60,7 @@ from services.messages import (
     decode,
     encode,
 )
+from services.roles import DEMONSTRATOR, PERSON, PLANNER
 from support import Inbox
 
 WAIT = 5.0  # seconds: the bound on any one wait; loopback needs milliseconds
@@ -613,6 +616,20 @@ def test_a_token_is_seen_while_its_session_lives_and_its_loss_when_it_closes(
     del token
 
 
+def test_a_demonstrator_is_watched_with_its_kind(pair: tuple[zenoh.Session, zenoh.Session]):
+    station, broker = pair
+    token = declare_demonstrator(station, keys, PERSON, "alice")
+    kinds, roles = Inbox(), Inbox()
+    watch_demonstrators(broker, keys, lambda kind, ident, alive: kinds((kind, ident, alive)))
+    watch_alive(broker, keys, lambda role, ident, alive: roles((role, ident)), DEMONSTRATOR)
+    assert kinds.wait(1, WAIT) and roles.wait(1, WAIT)
+    assert kinds.items == [("person", "alice", True)]
+    assert roles.items == [("demonstrator", "alice")]
+    token.undeclare()
+    assert kinds.wait(2, WAIT)
+    assert kinds.items[1] == ("person", "alice", False)
+
+
 # --------------------------------------------------------------------------- config, keys
 
 
@@ -629,6 +646,21 @@ def test_keys_of_a_run_and_the_names_they_refuse():
             Keys(name)
     with pytest.raises(ValueError):
         k.credit("actor/0")
+
+
+def test_a_demonstrator_token_names_its_kind_and_parses_back_to_it():
+    k = Keys("run-42")
+    person = k.demonstrator(PERSON, "alice")
+    assert person == "early/run-42/alive/demonstrator/person/alice"
+    assert k.parse_demonstrator(person) == ("person", "alice")
+    assert k.parse_demonstrator(k.demonstrator(PLANNER, "rrt-0")) == ("planner", "rrt-0")
+    assert k.parse_alive(person) == ("demonstrator", "alice")  # every watcher sees it
+    # A demonstrator that does not say its kind is no demonstrator, nor a kind no one knows.
+    assert k.parse_alive("early/run-42/alive/demonstrator/human-0") is None
+    assert k.parse_demonstrator("early/run-42/alive/demonstrator/robot/r2") is None
+    assert k.parse_demonstrator(k.alive("actor", "3")) is None
+    with pytest.raises(ValueError):
+        k.demonstrator("robot", "r2")  # type: ignore[arg-type]
 
 
 def test_bus_config_refuses_what_cannot_work():

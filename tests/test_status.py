@@ -12,15 +12,15 @@ from pathlib import Path
 from prometheus_client import CollectorRegistry
 
 from services.bus import (
-    DEMONSTRATOR,
     BusConfig,
     Keys,
     RejectCounter,
-    declare_alive,
+    declare_demonstrator,
     open_session,
     subscribe,
 )
 from services.messages import DemoRequest
+from services.roles import PLANNER
 from support import Inbox, child_env, wait_for
 
 EARLY = [sys.executable, "-m", "services"]
@@ -117,7 +117,7 @@ def see_who_holds_each_query(run_dir: Path, hub: str, run: str, env: dict[str, s
         subscription = subscribe(
             session, keys.demo_request(worker), DemoRequest, on_request, rejected
         )
-        token = declare_alive(session, keys, DEMONSTRATOR, worker)
+        token = declare_demonstrator(session, keys, PLANNER, worker)
         assert requests.wait(1, timeout=600), (
             "the broker never sent the played demonstrator a query"
         )

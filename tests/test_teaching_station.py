@@ -56,6 +56,7 @@ from services.bus import (
 from services.launcher import EmbeddedOptions, plan_services
 from services.messages import DemoRequest, DemoReturn
 from services.query_broker.dispatcher import Dispatcher
+from services.roles import PERSON, PLANNER
 from services.teaching.server import masked
 from services.teaching.session import Phase, TeachingSession
 from support import scrape, wait_for
@@ -131,27 +132,27 @@ def test_unguided_mode_starts_where_the_person_clicks_and_refuses_a_wall():
 
 def test_a_returned_request_is_resent_at_once_and_a_stale_return_changes_nothing():
     d = Dispatcher(budget=3, request_timeout=30.0, human_timeout=600.0)
-    d.on_worker_up("human-0", 0.0)
+    d.on_worker_up("station-0", 0.0, PERSON)
     [first] = d.on_query("q0001", FEATURE, 1.0)
     assert first.timeout == 600.0  # people get the long timeout
     assert d.on_return("q0001", "rrt-0", 2.0) == []  # not the holder: stale
-    [again] = d.on_return("q0001", "human-0", 3.0)
+    [again] = d.on_return("q0001", "station-0", 3.0)
     assert (again.query_id, again.attempt, again.reason) == ("q0001", 2, "returned")
     assert d.on_ack("q0001", True, 4.0).outcome == "answered"
-    assert d.on_return("q0001", "human-0", 5.0) == []  # answered: nothing to resend
+    assert d.on_return("q0001", "station-0", 5.0) == []  # answered: nothing to resend
     assert len(d.answered) == 1 and not d.pending
 
 
 def test_a_mixed_run_waits_for_a_person_then_falls_back_to_the_oracle():
     d = Dispatcher(budget=3, request_timeout=30.0, human_timeout=60.0, fallback_after=60.0)
-    d.on_worker_up("rrt-0", 0.0)
+    d.on_worker_up("rrt-0", 0.0, PLANNER)
     assert d.on_query("q0001", FEATURE, 0.0) == []  # nobody at the station yet
     assert d.on_tick(59.0) == []
     [send] = d.on_tick(60.0)
     assert send.worker_id == "rrt-0"
-    d.on_worker_up("human-0", 61.0)
+    d.on_worker_up("alice", 61.0, PERSON)  # a person, whatever the id says
     [send] = d.on_query("q0002", FEATURE, 62.0)
-    assert send.worker_id == "human-0"
+    assert send.worker_id == "alice"
 
 
 @pytest.mark.parametrize(

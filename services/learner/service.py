@@ -56,7 +56,7 @@ from early.learner import Learner
 from early.methods import METHODS, UPFRONT_METHODS
 from early.run_dir import RunDirectory
 from services.actor.episodes import batch_trajectory
-from services.bus import DEMONSTRATOR, TEACHER, check_chunk, publisher, subscribe, watch_alive
+from services.bus import check_chunk, publisher, subscribe, watch_alive
 from services.learner.demonstrators import NO_DEMONSTRATOR_AFTER, DemonstratorWatch
 from services.learner.events import (
     ActorLiveness,
@@ -84,6 +84,7 @@ from services.messages import (
     TransitionBatch,
 )
 from services.query_broker.broker import STATE_FILE as BROKER_STATE_FILE
+from services.roles import DEMONSTRATOR, TEACHER
 from services.service import ServiceOptions, ServiceRuntime
 
 log = logging.getLogger(__name__)

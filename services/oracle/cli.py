@@ -117,11 +117,6 @@ def oracle_command(
     if min_seconds < 0:
         raise typer.BadParameter("must not be negative", param_hint="--min-seconds")
     if kind == "human":
-        if not ident.startswith("human"):
-            raise typer.BadParameter(
-                "a teaching station's id starts with 'human' (the broker routes by it)",
-                param_hint="--worker-id",
-            )
         if mode not in MODES:
             raise typer.BadParameter(f"choose {', '.join(MODES)}", param_hint="--mode")
         if steps_per_second is not None:

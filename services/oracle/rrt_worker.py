@@ -32,8 +32,9 @@ from prometheus_client import CollectorRegistry, Counter, Histogram
 from early.config import TrainConfig
 from early.envs import load_task
 from early.oracle import OracleError, RRTStarOracle
-from services.bus import DEMONSTRATOR, DeliveryFailed, ReliableSender, declare_alive, subscribe
+from services.bus import DeliveryFailed, ReliableSender, declare_demonstrator, subscribe
 from services.messages import Demo, DemoRequest
+from services.roles import PLANNER
 from services.service import ServiceOptions, ServiceRuntime
 
 log = logging.getLogger(__name__)
@@ -277,7 +278,7 @@ def run_rrt_worker(
         )
         thread = threading.Thread(target=worker.serve, name=f"oracle-{worker_id}", daemon=True)
         thread.start()
-        token = declare_alive(runtime.session, runtime.keys, DEMONSTRATOR, worker_id)
+        token = declare_demonstrator(runtime.session, runtime.keys, PLANNER, worker_id)
         log.info("%s serving requests on %s", worker_id, runtime.keys.demo_request(worker_id))
         while not runtime.stopping.wait(0.2):  # a timed wait lets the signal handler run
             pass

@@ -11,11 +11,11 @@ applies them in order, so the rule and the table need no locks::
 
 Bus: summaries on ``keys.episodes``; requests out on ``keys.demo_request(worker)``; the
 demos themselves on ``keys.demo_answer`` (only to learn their length and maker for
-``queries.csv``) and the learner's acks on ``keys.demo_ack``; demonstrators from their
-``alive/demonstrator/<id>`` tokens; the learner's env step from ``keys.status``; requests
-given back unanswered on ``keys.demo_return`` (re-sent at once). It publishes the rule's
-history and the budget as a :class:`BrokerStatus` on ``keys.broker_status`` about once a
-second, for teaching stations to draw.
+``queries.csv``) and the learner's acks on ``keys.demo_ack``; demonstrators, planners or
+people, from their ``alive/demonstrator/<kind>/<id>`` tokens; the learner's env step from
+``keys.status``; requests given back unanswered on ``keys.demo_return`` (re-sent at once).
+It publishes the rule's history and the budget as a :class:`BrokerStatus` on
+``keys.broker_status`` about once a second, for teaching stations to draw.
 
 Files, in the run directory: ``queries.csv`` (a row per answered query) and
 ``broker_state.json`` (the rule's history, pending and answered ids). The snapshot is
@@ -45,7 +45,7 @@ from early.methods import UPFRONT_METHODS, make_query_rule, upfront_demo_starts,
 from early.query import EarlyQuery, query_id
 from early.run_dir import BROKER_STATE_FILE as STATE_FILE
 from early.run_dir import QueryRow, RunDirectory
-from services.bus import DEMONSTRATOR, Publisher, publisher, subscribe, watch_alive
+from services.bus import Publisher, publisher, subscribe, watch_demonstrators
 from services.messages import (
     BrokerStatus,
     Demo,
@@ -65,6 +65,7 @@ from services.query_broker.events import (
     LearnerProgress,
     RequestReturned,
 )
+from services.roles import DemonstratorKind
 from services.service import ServiceOptions, ServiceRuntime
 
 log = logging.getLogger(__name__)
@@ -203,11 +204,12 @@ class Broker:
                 seal=self.runtime.options.seal,
             ),
             subscribe(session, keys.demo_return, DemoReturn, enqueue(RequestReturned), rejected),
-            watch_alive(
+            watch_demonstrators(
                 session,
                 keys,
-                lambda _role, ident, alive: self.events.put(DemonstratorLiveness(ident, alive)),
-                role=DEMONSTRATOR,
+                lambda kind, ident, alive: self.events.put(
+                    DemonstratorLiveness(ident, kind, alive)
+                ),
             ),
         ]
         self._status_out = publisher(session, keys.broker_status, reliable=True)
@@ -261,8 +263,8 @@ class Broker:
                 self._on_ack(ack, now)
             case DemoSeen(demo):
                 self.dispatcher.on_demo(demo.query_id, demo.worker_id, len(demo.actions), demo.meta)
-            case DemonstratorLiveness(worker_id, alive):
-                self._on_liveness(worker_id, alive, now)
+            case DemonstratorLiveness(worker_id, kind, alive):
+                self._on_liveness(worker_id, kind, alive, now)
             case LearnerProgress(status):
                 self.learner_step = status.env_step
             case RequestReturned(returned):
@@ -270,10 +272,10 @@ class Broker:
             case _:
                 assert_never(event)
 
-    def _on_liveness(self, worker_id: str, alive: bool, now: float) -> None:
+    def _on_liveness(self, worker_id: str, kind: DemonstratorKind, alive: bool, now: float) -> None:
         if alive:
-            log.info("demonstrator %s is up", worker_id)
-            sends = self.dispatcher.on_worker_up(worker_id, now)
+            log.info("demonstrator %s (%s) is up", worker_id, kind)
+            sends = self.dispatcher.on_worker_up(worker_id, now, kind)
         else:
             log.warning(
                 "demonstrator %s is gone (it held %s)",

@@ -54,7 +54,7 @@ def broker_command(
     ] = 30.0,
     human_timeout: Annotated[
         float,
-        typer.Option(help="Seconds a person (a human-* teaching station) has per request."),
+        typer.Option(help="Seconds a person (a teaching station) has per request."),
     ] = 600.0,
     fallback_after: Annotated[
         float | None,

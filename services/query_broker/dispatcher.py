@@ -29,11 +29,13 @@ The policy:
 - A demonstrator may give a request back (:meth:`on_return`, a person closed the teaching
   page): it is re-sent at once, same id, ``attempt + 1``; a return from anyone but the
   worker holding the query changes nothing.
-- People are slow: requests to human teaching stations (worker ids ``human-*``) time out
-  after ``human_timeout``. With ``fallback_after`` set (a mixed run) people come first and
-  any other demonstrator may take a query only once it has been pending that long::
+- People are slow: requests to teaching stations (demonstrators whose token says
+  ``PERSON``, :mod:`services.roles`) time out after ``human_timeout``. With
+  ``fallback_after`` set (a mixed run) people come first and a planner may take a query
+  only once it has been pending that long::
 
     d = Dispatcher(budget=5, request_timeout=30.0, human_timeout=600.0, fallback_after=120.0)
+    d.on_worker_up("alice", now=0.0, kind=PERSON)
 """
 
 from __future__ import annotations
@@ -45,15 +47,9 @@ from typing import Any, Literal
 import numpy as np
 
 from early.envs import OBS_DIM
+from services.roles import PERSON, PLANNER, DemonstratorKind
 
 SendReason = Literal["new", "timeout", "worker_lost", "restart", "returned"]
-HUMAN_PREFIX = "human"  # the worker ids of teaching stations: human-0, human-<pid>, ...
-
-
-def is_human(worker_id: str) -> bool:
-    """Whether ``worker_id`` names a teaching station (a person) rather than a planner."""
-    return worker_id.startswith(HUMAN_PREFIX)
-
 
 AckOutcome = Literal["answered", "duplicate", "unknown", "refused"]
 
@@ -141,6 +137,7 @@ class AckResult:
 
 @dataclass
 class _Worker:
+    kind: DemonstratorKind
     busy: str | None = None  # the query id it holds
     idle_since: float = 0.0
 
@@ -225,10 +222,13 @@ class Dispatcher:
         self.queue.append(query_id)
         return self._assign(now)
 
-    def on_worker_up(self, worker_id: str, now: float) -> list[Send]:
-        """A demonstrator's token appeared: it is free (a repeated token changes nothing)."""
+    def on_worker_up(
+        self, worker_id: str, now: float, kind: DemonstratorKind = PLANNER
+    ) -> list[Send]:
+        """A demonstrator's token, of ``kind``, appeared: it is free (a repeated token
+        changes nothing)."""
         if worker_id not in self.workers:
-            self.workers[worker_id] = _Worker(idle_since=now)
+            self.workers[worker_id] = _Worker(kind, idle_since=now)
         return self._assign(now)
 
     def on_worker_down(self, worker_id: str, now: float) -> list[Send]:
@@ -313,6 +313,9 @@ class Dispatcher:
 
     # ----------------------------------------------------------------- the policy
 
+    def _is_person(self, worker_id: str) -> bool:
+        return self.workers[worker_id].kind == PERSON
+
     def _requeue(self, entry: Pending, reason: SendReason) -> None:
         entry.worker, entry.deadline, entry.sent, entry.next_reason = None, None, None, reason
         self.queue.appendleft(entry.query_id)  # a resend is older than anything queued
@@ -323,7 +326,7 @@ class Dispatcher:
             worker.busy, worker.idle_since = None, now
 
     def _eligible(self, entry: Pending, worker_id: str, now: float) -> bool:
-        if self.fallback_after is None or is_human(worker_id):
+        if self.fallback_after is None or self._is_person(worker_id):
             return True
         return now - entry.issued >= self.fallback_after
 
@@ -343,7 +346,7 @@ class Dispatcher:
             worker_id = min(
                 free,
                 key=lambda w: (
-                    self.fallback_after is not None and not is_human(w),
+                    self.fallback_after is not None and not self._is_person(w),
                     w in entry.tried,
                     self.workers[w].idle_since,
                     w,
@@ -354,7 +357,7 @@ class Dispatcher:
 
     def _send(self, entry: Pending, worker_id: str, now: float) -> Send:
         entry.attempts += 1
-        timeout = self.human_timeout if is_human(worker_id) else self.request_timeout
+        timeout = self.human_timeout if self._is_person(worker_id) else self.request_timeout
         entry.worker, entry.deadline, entry.sent = worker_id, now + timeout, now
         if worker_id not in entry.tried:
             entry.tried.append(worker_id)

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 from services.messages import Demo, DemoAck, DemoReturn, EpisodeSummary, LearnerStatus
+from services.roles import DemonstratorKind
 
 
 @dataclass(frozen=True)
@@ -61,10 +62,11 @@ class RequestReturned:
 
 @dataclass(frozen=True)
 class DemonstratorLiveness:
-    """A demonstrator's liveliness token appeared (``alive``) or went."""
+    """A demonstrator's liveliness token, which names its kind, appeared (``alive``) or went."""
 
     LABEL: ClassVar[str] = "alive"
     worker_id: str
+    kind: DemonstratorKind
     alive: bool
 
 

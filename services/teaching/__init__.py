@@ -1,7 +1,7 @@
 """The human teaching station: a person in a browser answers the broker's demo requests.
 
-A station is one more demonstrator of a run (liveliness role ``demonstrator``, worker id
-``human-*``), shown only while someone has its page open::
+A station is one more demonstrator of a run (liveliness role ``demonstrator``, of kind
+``person``), shown only while someone has its page open::
 
     early oracle --kind human --run run-42 --config runs/run-42/config.json \\
         --connect tcp/127.0.0.1:7447 --port 0

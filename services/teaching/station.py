@@ -43,11 +43,10 @@ from early.config import TrainConfig
 from early.envs import load_task
 from early.methods import UPFRONT_METHODS
 from services.bus import (
-    DEMONSTRATOR,
-    TEACHER,
     DeliveryFailed,
     ReliableSender,
     declare_alive,
+    declare_demonstrator,
     publisher,
     subscribe,
 )
@@ -61,6 +60,7 @@ from services.messages import (
     LearnerStatus,
     TaskLoad,
 )
+from services.roles import PERSON, TEACHER
 from services.service import ServiceRuntime
 from services.teaching.protocol import BadClientMessage, parse_client_message
 from services.teaching.session import Phase, TeachingSession
@@ -351,8 +351,8 @@ class TeachingStation:
     def _set_demonstrator(self, up: bool) -> None:
         if up and self._demonstrator is None:
             assert self.runtime.session is not None
-            self._demonstrator = declare_alive(
-                self.runtime.session, self.runtime.keys, DEMONSTRATOR, self.station_id
+            self._demonstrator = declare_demonstrator(
+                self.runtime.session, self.runtime.keys, PERSON, self.station_id
             )
             log.info("%s: a person is here; taking requests", self.station_id)
         elif not up and self._demonstrator is not None:
