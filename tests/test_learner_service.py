@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import os
-import queue
 import signal
 import subprocess
 import sys
@@ -49,15 +48,22 @@ from services.bus import (
     publisher,
     subscribe,
 )
+from services.learner.arrivals import Arrivals
+from services.learner.events import EpisodeTrained
 from services.learner.flow import FlowControl
-from services.learner.service import IDLE_WAIT, LearnerService
+from services.learner.forms import TaskLoadForms
+from services.learner.intake import Intake
+from services.learner.metrics import LearnerMetrics
+from services.learner.service import IDLE_WAIT
 from services.learner.weights import tensor_parts
 from services.messages import (
+    TLX_SCALES,
     Credit,
     Demo,
     DemoAck,
     DemoRequest,
     LearnerStatus,
+    TaskLoad,
     TransitionBatch,
     Weights,
     encode,
@@ -145,16 +151,13 @@ def test_a_demo_longer_than_the_tasks_episodes_is_refused_before_it_is_stored():
         store_demo=lambda query_id, *args, **kwargs: stored.append(query_id) or True,
         has_demo=lambda query_id: query_id in stored,
     )
-    # The service's state that _on_demo touches, without a bus or a run.
-    service = SimpleNamespace(
-        learner=learner,
-        runtime=SimpleNamespace(rejected=rejected),
-        acks_out=SimpleNamespace(send=acks.append),
-        metrics=SimpleNamespace(store_seconds=SimpleNamespace(observe=lambda seconds: None)),
-        events=queue.SimpleQueue(),
+    # The intake alone, without a bus or a run.
+    intake = Intake(
+        learner,  # type: ignore[arg-type]
+        LearnerMetrics(CollectorRegistry()),
+        acks=SimpleNamespace(send=acks.append),  # type: ignore[arg-type]
+        rejected=rejected,
         issued={"q-long", "q-full"},
-        _demo_lock=threading.Lock(),
-        _closed=False,
     )
 
     def demo(query_id: str, steps: int) -> Demo:
@@ -168,11 +171,73 @@ def test_a_demo_longer_than_the_tasks_episodes_is_refused_before_it_is_stored():
             truncated=True,
         )
 
-    LearnerService._on_demo(service, demo("q-long", task.max_steps + 1))  # type: ignore[arg-type]
-    LearnerService._on_demo(service, demo("q-full", task.max_steps))  # type: ignore[arg-type]
+    intake.on_demo(demo("q-long", task.max_steps + 1))
+    intake.on_demo(demo("q-full", task.max_steps))
     assert stored == ["q-full"]
     assert [(a.query_id, a.stored) for a in acks] == [("q-long", False), ("q-full", True)]
     assert rejected.count("demo", "too_long") == 1
+
+
+def one_batch(actor_id: str, seq: int, steps: int, episode_end: bool) -> TransitionBatch:
+    return TransitionBatch(
+        actor_id=actor_id,
+        seq=seq,
+        obs=np.ones((steps, 4), np.float32),
+        actions=np.zeros((steps, 2), np.float32),
+        rewards=np.full(steps, -1.0, np.float32),
+        next_obs=np.ones((steps, 4), np.float32),
+        terminated=np.zeros(steps, np.float32),
+        env_steps=16 * (seq + 1),
+        episode_end=episode_end,
+    )
+
+
+def test_arrivals_credit_a_trained_batch_and_name_the_critics_of_an_ended_episode():
+    sent: dict[str, list[Credit]] = {}
+    closed: list[str] = []
+
+    def open_credit(actor_id: str) -> Any:
+        return SimpleNamespace(
+            send=sent.setdefault(actor_id, []).append, close=lambda: closed.append(actor_id)
+        )
+
+    metrics = LearnerMetrics(CollectorRegistry())
+    arrivals = Arrivals(FlowControl(total_steps=1000, window=16), metrics, open_credit)
+    assert arrivals.join("a") and not arrivals.join("a")
+    arrivals.send_credit(env_step=0, now=0.0)
+    assert [c.grant for c in sent["a"]] == [16]
+    arrivals.arrived(one_batch("a", seq=0, steps=16, episode_end=False))
+    arrivals.arrived(one_batch("a", seq=0, steps=16, episode_end=False))  # a resent copy
+    assert arrivals.backlog_steps() == 16 and not arrivals.idle
+    assert arrivals.next().seq == 0 and arrivals.finish() is None  # the episode goes on
+    arrivals.arrived(one_batch("a", seq=1, steps=16, episode_end=True))
+    arrivals.next()
+    assert arrivals.finish() == EpisodeTrained("a") and arrivals.idle
+    arrivals.score_with("a", critics=7)
+    arrivals.send_credit(env_step=32, now=0.1)  # not a re-send: only what changed goes
+    last = sent["a"][-1]
+    assert (last.grant, last.consumed, last.critics, len(sent["a"])) == (48, 32, 7, 2)
+    arrivals.leave("a")
+    assert closed == ["a"] and arrivals.flow.duplicates == 1
+
+
+def test_a_form_is_written_once_and_every_copy_acked():
+    rows: list[dict[str, Any]] = []
+    acks: list[DemoAck] = []
+    learner = SimpleNamespace(add_task_load=rows.append)
+    forms = TaskLoadForms(learner, SimpleNamespace(send=acks.append))  # type: ignore[arg-type]
+    forms.on_teacher("teacher", "station-0", alive=True)
+    assert forms.open_sessions() == ["station-0"]
+    scales = dict.fromkeys(TLX_SCALES, 3)
+    form = TaskLoad(
+        query_id="tlx-1", station_id="station-0", session_seconds=60.0, demos=2, **scales
+    )
+    forms.on_task_load(form)
+    forms.on_task_load(form)  # a resent copy
+    assert [row["station_id"] for row in rows] == ["station-0"] and rows[0]["mental"] == 3
+    assert [a.query_id for a in acks] == ["tlx-1", "tlx-1"]
+    assert forms.open_sessions() == []  # its form came: nothing to wait for
+    forms.wait(seconds=30.0, stopping=threading.Event(), tick=lambda: None)  # returns at once
 
 
 # --------------------------------------------------------------------------- the service

@@ -1,11 +1,16 @@
-"""What zenoh's callbacks hand the learner's main loop: one small type per kind of event.
+"""What the learner service's parts hand one another: one small type per kind of event.
 
-The callbacks run on zenoh's threads and only queue these; the main loop alone
-touches the replay buffer and SAC, and tells the events apart by their type::
+zenoh's callbacks (:class:`~services.learner.intake.Intake`) run on zenoh's threads and
+only queue the first four; the main loop alone touches the replay buffer and SAC, and
+tells the events apart by their type::
 
     events.put(BatchArrived(batch))            # on an actor's TransitionBatch
     match events.get():
         case BatchArrived(batch): ...
+
+:class:`EpisodeTrained` goes from the main loop's flow control
+(:class:`~services.learner.arrivals.Arrivals`) to the service, which then sends the
+episode's actor the critics to score it with.
 """
 
 from __future__ import annotations
@@ -47,3 +52,10 @@ class DemoStored:
 
 
 LearnerEvent = BatchArrived | EpisodeReported | ActorLiveness | DemoStored
+
+
+@dataclass(frozen=True)
+class EpisodeTrained:
+    """The batch just trained on ended an episode of ``actor_id``'s."""
+
+    actor_id: str
