@@ -182,6 +182,7 @@ def one_batch(actor_id: str, seq: int, steps: int, episode_end: bool) -> Transit
     return TransitionBatch(
         actor_id=actor_id,
         seq=seq,
+        policy_version=0,
         obs=np.ones((steps, 4), np.float32),
         actions=np.zeros((steps, 2), np.float32),
         rewards=np.full(steps, -1.0, np.float32),

@@ -7,9 +7,9 @@ of, like a demo. A completed run waits for the forms of sessions still open, so 
 can rate the session once training is over::
 
     forms = TaskLoadForms(learner, acks=task_load_acks)
-    forms.subscribe(session, keys)                     # forms and teacher tokens
+    forms.subscribe(session, keys, rejected)           # forms and teacher tokens
     ...                                                # training; zenoh calls on_task_load
-    forms.wait(seconds=120.0, stopping=runtime.stopping, tick=publish_status_if_due)
+    forms.wait(seconds=120.0, stopping=runtime.stopping, tick=progress.publish_if_due)
     forms.close()
 """
 
