@@ -635,9 +635,11 @@ def train(
     zenoh_config: Annotated[
         Path | None,
         typer.Option(
-            help="A zenoh JSON5 config for the hub and every service (TLS, timeouts).",
+            help="A zenoh JSON5 config for the hub and every service (TLS, timeouts), or a "
+            "directory of one per role (learner.json5, broker.json5, actor.json5, "
+            "demonstrator.json5, station.json5; observer.json5 for the hub), as "
+            "deploy/zenoh-client-tls/ holds.",
             exists=True,
-            dir_okay=False,
             rich_help_panel=DISTRIBUTED,
             show_default=False,
         ),
@@ -892,6 +894,15 @@ def train(
         for name in ("teach_port", "teach_host", "human_timeout", "teach_rate"):
             if _given(ctx, name):
                 _fail(f"{flag_of(name)} is an option of --demonstrator human or mixed")
+    if zenoh_config is not None and zenoh_config.is_dir():
+        needed = {"observer", "learner", "broker", "actor"}
+        needed |= {"station"} if demonstrator != "rrt" else set()
+        needed |= {"demonstrator"} if demonstrator != "human" else set()
+        missing = sorted(
+            f"{role}.json5" for role in needed if not (zenoh_config / f"{role}.json5").is_file()
+        )
+        if missing:
+            _fail(f"--zenoh-config {zenoh_config}: the directory lacks {', '.join(missing)}")
     learner_args: list[str] = []
     for flag, value in (
         ("--window", window),

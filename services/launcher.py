@@ -90,21 +90,43 @@ class EmbeddedOptions:
     # When a service that exited is started again, and when a crash loop stops the run.
     policy: RestartPolicy = field(default_factory=RestartPolicy)
 
-    def bus(self) -> tuple[BusConfig, list[str]]:
+    def bus(self, node_ip: str | None = None) -> HubPlan:
         """The launcher's own session, and the endpoints the services connect to.
 
         With ``listen`` the launcher is the hub there (and joins ``connect``, if any);
         with ``connect`` alone it and every service are clients of that router; with
-        neither it is a hub on a free loopback port.
+        neither it is a hub on a free loopback port, or on a free port of ``node_ip``,
+        this machine's address in an existing Ray cluster (``ray_address``), whose
+        workers on other nodes must reach it.
         """
-        file = None if self.zenoh_config is None else Path(self.zenoh_config)
+        file = self.zenoh_file("observer")
         if self.connect and not self.listen:
-            return BusConfig(mode="client", connect=list(self.connect), file=file), list(
-                self.connect
-            )
-        listen = list(self.listen) or [f"tcp/127.0.0.1:{free_port()}"]
+            hub = BusConfig(mode="client", connect=list(self.connect), file=file)
+            return HubPlan(hub, list(self.connect), list(self.connect))
+        host = node_ip or "127.0.0.1"
+        listen = list(self.listen) or [f"tcp/{host}:{free_port(host)}"]
         hub = BusConfig(mode="peer", listen=listen, connect=list(self.connect), file=file)
-        return hub, [reachable_here(endpoint) for endpoint in listen]
+        local = [reachable_here(endpoint) for endpoint in listen]
+        hosted = local if node_ip is None else [reachable_at(e, node_ip) for e in listen]
+        return HubPlan(hub, local, hosted)
+
+    def zenoh_file(self, role: str) -> Path | None:
+        """The zenoh file of a service of ``role`` (``observer``: the launcher's session).
+
+        ``zenoh_config`` is one file for all, or a directory of ``<role>.json5`` files,
+        so that each service proves its own role under the router's access control.
+        """
+        if self.zenoh_config is None:
+            return None
+        path = Path(self.zenoh_config)
+        return path / f"{role}.json5" if path.is_dir() else path
+
+    def hosted_metrics_host(self) -> str:
+        """Where a Ray-hosted service serves /metrics: ``metrics_host``, but on an existing
+        cluster its node's address ("") in place of loopback, which no other host reaches."""
+        if self.ray_address is not None and self.metrics_host.startswith("127."):
+            return ""
+        return self.metrics_host
 
     @property
     def people(self) -> bool:
@@ -119,14 +141,34 @@ DEMONSTRATORS = ("rrt", "human", "mixed")
 _ANY_ADDRESS = re.compile(r"^(?P<proto>[a-z-]+)/(?:0\.0\.0\.0|\[::\]):(?P<rest>.*)$")
 
 
+@dataclass(frozen=True)
+class HubPlan:
+    """Where a run's bus is: the launcher's session and what each kind of service dials."""
+
+    launcher: BusConfig
+    local: list[str]  # the endpoints of the services this launcher starts
+    hosted: list[str]  # the endpoints of the Ray workers, on this node or others
+
+
 def reachable_here(endpoint: str) -> str:
     """``endpoint`` as a process on this machine connects to it: any address is loopback.
 
     >>> reachable_here("tcp/0.0.0.0:7447")
     'tcp/127.0.0.1:7447'
     """
+    return reachable_at(endpoint, "127.0.0.1")
+
+
+def reachable_at(endpoint: str, host: str) -> str:
+    """``endpoint`` as another machine connects to it, ``host`` being this one's address.
+
+    >>> reachable_at("tls/0.0.0.0:7448", "198.18.0.1")
+    'tls/198.18.0.1:7448'
+    >>> reachable_at("tcp/198.18.0.1:7447", "10.0.0.1")
+    'tcp/198.18.0.1:7447'
+    """
     match = _ANY_ADDRESS.match(endpoint)
-    return f"{match['proto']}/127.0.0.1:{match['rest']}" if match else endpoint
+    return f"{match['proto']}/{host}:{match['rest']}" if match else endpoint
 
 
 @dataclass
@@ -165,13 +207,16 @@ def plan_services(
     common = ["--run", run, "--config", str(config_path)]
     for endpoint in endpoints:
         common += ["--connect", endpoint]
-    if options.zenoh_config is not None:
-        common += ["--zenoh-config", options.zenoh_config]
     common += ["--metrics-host", options.metrics_host]
     services: list[ServiceProcess] = []
 
-    def add(name: str, role: str, module: str, *args: str, token: tuple[str, str]) -> None:
+    def add(
+        name: str, role: str, module: str, *args: str, token: tuple[str, str], zenoh_role: str = ""
+    ) -> None:
         port = free_port(options.metrics_host)
+        zenoh_file = options.zenoh_file(zenoh_role or role)
+        if zenoh_file is not None:
+            args = ("--zenoh-config", str(zenoh_file), *args)
         command = _module_command(module, *common, "--metrics-port", str(port), *args)
         services.append(
             ServiceProcess(name, role, command, port, token, metrics_host=options.metrics_host)
@@ -213,6 +258,7 @@ def plan_services(
             *("--host", options.teach_host, "--port", str(options.teach_port)),
             *("--teach-rate", str(options.teach_rate)),
             token=("teaching", "human-0"),
+            zenoh_role="station",
         )
     if options.ray:
         return services
@@ -256,24 +302,26 @@ def plan_ray_services(config: TrainConfig, options: EmbeddedOptions) -> list[Hos
 
 
 def start_ray_services(
+    pool: RayPool,
     config: TrainConfig,
     run: str,
     endpoints: list[str],
     options: EmbeddedOptions,
     run_key: str,
-) -> RayPool:
-    """Actors and RRT* workers as Ray actors that connect to this run's hub."""
-    from services.ray_pool import RayPool
+) -> None:
+    """Actors and RRT* workers as Ray actors that connect to ``endpoints``, the run's bus
+    as Ray's workers reach it (:attr:`HubPlan.hosted`)."""
     from services.service import ServiceOptions
 
-    pool = RayPool(options.ray_address)
-    zenoh_config = None if options.zenoh_config is None else Path(options.zenoh_config)
-    service_options = ServiceOptions(
-        run=run, connect=list(endpoints), zenoh_config=zenoh_config, run_key=run_key
-    )
     for hosted in plan_ray_services(config, options):
+        service_options = ServiceOptions(
+            run=run,
+            connect=list(endpoints),
+            zenoh_config=options.zenoh_file(hosted.role),
+            metrics_host=options.hosted_metrics_host(),
+            run_key=run_key,
+        )
         pool.start(hosted.role, hosted.ident, service_options, config, **hosted.extra)
-    return pool
 
 
 def write_services_json(
@@ -407,9 +455,21 @@ def run_embedded(
     config_path = run_dir / "train_config.json"
     config_path.write_text(json.dumps(config.to_dict(), indent=2) + "\n")
     run = run_name_for(run_dir)
-    hub_config, endpoints = options.bus()
+    pool: RayPool | None = None
+    if options.ray:
+        from services.ray_pool import RayPool
+
+        # Joined first: on an existing cluster the hub listens where its nodes reach it.
+        pool = RayPool(options.ray_address)
+    plan = options.bus(pool.node_ip if pool is not None and options.ray_address else None)
+    endpoints = plan.local
     endpoint = ",".join(endpoints)
-    hub = open_session(hub_config)
+    try:
+        hub = open_session(plan.launcher)
+    except BaseException:
+        if pool is not None:
+            pool.shutdown()
+        raise
     done = threading.Event()
     # Only the services started here hold it: a status they did not seal is not the learner's.
     run_key = secrets.token_urlsafe(32)
@@ -460,7 +520,6 @@ def run_embedded(
         else:  # a log file: the token stays out of it
             shown = station_url(options.teach_host, options.teach_port, masked(token))
             print(f"teaching station: {shown}; its URL is in {url_file}", file=sys.stderr)
-    pool: RayPool | None = None
     registry = CollectorRegistry()
     restarts_total = Counter(
         "early_service_restarts",
@@ -493,9 +552,9 @@ def run_embedded(
         for service in services:
             start(service)
         listed()
-        if options.ray:
+        if pool is not None:
             # Ray takes a while to start its workers; the local services are listed already.
-            pool = start_ray_services(config, run, endpoints, options, run_key)
+            start_ray_services(pool, config, run, plan.hosted, options, run_key)
             ray_services = pool.describe()
             listed()
 

@@ -51,9 +51,16 @@ def service_target(
     raise ValueError(f"Ray hosts actors and demonstrators, not {role!r}")
 
 
+ANY_ADDRESS = ("0.0.0.0", "::")
+
+
 @ray.remote(max_restarts=-1, max_task_retries=-1, num_cpus=0.5, max_concurrency=4)
 class ServiceHost:
-    """One service process under Ray: an actor (role ``actor``) or an RRT* worker."""
+    """One service process under Ray: an actor (role ``actor``) or an RRT* worker.
+
+    Its /metrics page is on ``options["metrics_host"]``, or on its node's address when
+    that is empty.
+    """
 
     def __init__(
         self,
@@ -65,10 +72,12 @@ class ServiceHost:
     ):
         setup_logging()
         os.environ.setdefault(THREADS_ENV, "1")
-        self.host = ray.util.get_node_ip_address()
-        self.port = free_port("0.0.0.0")
+        # Empty: this node's address in the cluster, where a Prometheus that reaches it looks.
+        bind = options["metrics_host"] or ray.util.get_node_ip_address()
+        self.host = ray.util.get_node_ip_address() if bind in ANY_ADDRESS else bind
+        self.port = free_port(bind)
         service_options = ServiceOptions(
-            **{**options, "metrics_port": self.port, "metrics_host": "0.0.0.0"}
+            **{**options, "metrics_port": self.port, "metrics_host": bind}
         )
         target = service_target(role, ident, service_options, TrainConfig.from_dict(config), extra)
         self.thread = threading.Thread(target=target, daemon=True)
@@ -85,7 +94,8 @@ class ServiceHost:
 
 
 class RayPool:
-    """The Ray actors of one run."""
+    """The Ray actors of one run, on a local Ray (``address=None``) or the cluster at
+    ``address``; :attr:`node_ip` is this machine's address on the cluster's network."""
 
     def __init__(self, address: str | None = None):
         if not ray.is_initialized():
@@ -101,6 +111,10 @@ class RayPool:
         self.roles: dict[str, str] = {}  # each Ray actor's role, by its id
         self._described: dict[str, dict[str, Any]] = {}  # the last look at each actor
         self.restarts: dict[str, int] = {}
+
+    @property
+    def node_ip(self) -> str:
+        return ray.util.get_node_ip_address()
 
     def start(
         self, role: str, ident: str, options: ServiceOptions, config: TrainConfig, **extra: Any

@@ -28,6 +28,7 @@ import zenoh
 
 from early.config import TrainConfig
 from services.bus import BusConfig, Keys, free_port, loopback_endpoint, open_session
+from services.launcher import EmbeddedOptions
 from support import child_env, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -237,3 +238,63 @@ def test_train_with_connect_alone_makes_every_service_a_client_of_that_router(
         assert wait_for("the station on --teach-host", page, 120, alive=alive, log=log)
     finally:
         interrupt(process)
+
+
+def test_the_bus_plan_hands_ray_workers_an_address_their_nodes_reach(tmp_path: Path):
+    """On an existing cluster the Ray workers dial this node's address, never loopback;
+    local services keep loopback, and a router given alone serves everyone."""
+    cluster = EmbeddedOptions(ray=True, ray_address="198.18.0.1:6379")
+    plan = cluster.bus(METRICS_HOST)  # this node's address, other than 127.0.0.1, to bind
+    [endpoint] = plan.launcher.listen
+    assert endpoint.startswith(f"tcp/{METRICS_HOST}:") and plan.local == plan.hosted == [endpoint]
+    listening = EmbeddedOptions(ray=True, ray_address="x:6379", listen=["tls/0.0.0.0:7448"])
+    plan = listening.bus("198.18.0.1")
+    assert plan.local == ["tls/127.0.0.1:7448"] and plan.hosted == ["tls/198.18.0.1:7448"]
+    router = EmbeddedOptions(ray=True, ray_address="x:6379", connect=["tls/198.18.0.9:7448"])
+    plan = router.bus("198.18.0.1")
+    assert plan.launcher.mode == "client" and plan.local == plan.hosted == router.connect
+    plan = EmbeddedOptions(ray=True).bus()  # a local Ray: everything on loopback
+    assert plan.hosted == plan.local and plan.local[0].startswith("tcp/127.0.0.1:")
+    per_role = EmbeddedOptions(zenoh_config=str(tmp_path))
+    assert per_role.zenoh_file("actor") == tmp_path / "actor.json5"
+    assert per_role.bus().launcher.file == tmp_path / "observer.json5"
+    assert cluster.hosted_metrics_host() == ""  # each node's own address, not loopback
+    assert EmbeddedOptions(ray=True).hosted_metrics_host() == "127.0.0.1"
+
+
+def test_train_on_a_ray_cluster_puts_its_hub_where_the_ray_workers_reach_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+):
+    """``early train --ray-address`` joins a running Ray (started here, on this machine):
+    the hub listens on the node's address in the cluster, and the Ray-hosted actor and
+    RRT* worker reach it there and serve their metrics at that address."""
+    import ray
+
+    for name, value in child_env(tmp_path).items():
+        monkeypatch.setenv(name, value)  # the cluster's workers inherit this environment
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    try:
+        node_ip = ray.util.get_node_ip_address()
+        address = ray.get_runtime_context().gcs_address
+        run_dir = tmp_path / "run"
+        command = [sys.executable, "-m", "services", "train", "--task", "nav-1", "--steps", "400"]
+        command += ["--eval-every", "200", "--eval-episodes", "5", "--actors", "1"]
+        command += ["--run-dir", str(run_dir), "--ray-address", address]
+        log = tmp_path / "train.log"
+        with log.open("wb") as out:
+            process = subprocess.Popen(command, cwd=ROOT, stdout=out, stderr=out)
+        try:
+            process.wait(timeout=600)
+        finally:
+            interrupt(process)
+        assert process.returncode == 0, log.read_text()[-3000:]
+    finally:
+        ray.shutdown()
+    listing = json.loads((run_dir / "services.json").read_text())
+    assert listing["hub"].startswith(f"tcp/{node_ip}:")
+    hosted = [entry for entry in listing["services"] if entry.get("ray")]
+    assert sorted(entry["role"] for entry in hosted) == ["actor", "demonstrator"]
+    for entry in hosted:
+        assert entry["metrics_url"].startswith(f"http://{node_ip}:")
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "completed" and summary["env_steps"] >= 400
