@@ -122,11 +122,11 @@ class EmbeddedOptions:
         return path / f"{role}.json5" if path.is_dir() else path
 
     def hosted_metrics_host(self) -> str:
-        """Where a Ray-hosted service serves /metrics: ``metrics_host``, but on an existing
-        cluster its node's address ("") in place of loopback, which no other host reaches."""
-        if self.ray_address is not None and self.metrics_host.startswith("127."):
-            return ""
-        return self.metrics_host
+        """Where a Ray-hosted service serves /metrics: ``metrics_host`` on a local Ray; on an
+        existing cluster any address if that is one, else its own node's address ("")."""
+        if self.ray_address is None or self.metrics_host in ("0.0.0.0", "::"):
+            return self.metrics_host
+        return ""
 
     @property
     def people(self) -> bool:

@@ -259,6 +259,12 @@ def test_the_bus_plan_hands_ray_workers_an_address_their_nodes_reach(tmp_path: P
     assert per_role.zenoh_file("actor") == tmp_path / "actor.json5"
     assert per_role.bus().launcher.file == tmp_path / "observer.json5"
     assert cluster.hosted_metrics_host() == ""  # each node's own address, not loopback
+    assert (
+        EmbeddedOptions(ray_address="x:6379", metrics_host="10.0.0.1").hosted_metrics_host() == ""
+    )
+    assert EmbeddedOptions(ray_address="x:6379", metrics_host="0.0.0.0").hosted_metrics_host() == (
+        "0.0.0.0"
+    )
     assert EmbeddedOptions(ray=True).hosted_metrics_host() == "127.0.0.1"
 
 
