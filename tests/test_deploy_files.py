@@ -7,6 +7,7 @@ deploy/prometheus.yml and its rules are checked with promtool in test_monitoring
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -64,3 +65,39 @@ def test_a_file_s_settings_stand_under_the_command_s(tmp_path: Path):
     given = BusConfig(mode="client", connect=["tcp/127.0.0.1:1"], file=path).to_zenoh()
     assert given.get_json("connect/endpoints") == '["tcp/127.0.0.1:1"]'
     assert given.get_json("listen/endpoints") == "[]"  # a client never listens
+
+
+VENV_RAY = "~/early/.venv/bin/ray"
+
+
+def test_the_ray_cluster_file_validates_and_starts_ray_as_ray_s_local_defaults_do():
+    """Ray's own checks pass, and its start commands are Ray's local-cluster defaults with
+    Ray called from the venv (``ray`` alone is not on PATH over ssh)."""
+    import ray
+    import yaml
+    from ray.autoscaler._private.util import prepare_config, validate_config
+
+    cluster = yaml.safe_load((DEPLOY / "ray-cluster.yaml").read_text())
+    validate_config(prepare_config(dict(cluster)))
+    defaults = Path(ray.__file__).parent / "autoscaler" / "local" / "defaults.yaml"
+    expected = yaml.safe_load(defaults.read_text())
+    for key in ("head_start_ray_commands", "worker_start_ray_commands"):
+        commands = cluster[key]
+        assert [c.replace(VENV_RAY, "ray") for c in commands] == expected[key]
+        assert all(c.count(VENV_RAY) == c.count("ray ") for c in commands)
+
+
+def test_every_early_command_the_ray_cluster_file_names_takes_the_options_it_gives():
+    import typer
+
+    from services.cli import app
+
+    text = (DEPLOY / "ray-cluster.yaml").read_text().replace("\\\n#", "")
+    named = re.findall(r"\.venv/bin/early (\w+)((?: +--[\w-]+(?: +[^-\s]\S*)?)*)", text)
+    assert {name for name, _ in named} == {"train", "experiment"}
+    root = typer.main.get_command(app)
+    for name, args in named:
+        command = root.get_command(None, name)  # type: ignore[attr-defined]
+        assert command is not None, name
+        known = {opt for param in command.params for opt in param.opts}
+        assert set(re.findall(r"--[\w-]+", args)) <= known, name
