@@ -9,7 +9,9 @@ learner's status for the progress bar and stops everything at the end::
     summary = run_embedded(config, Path("runs/nav-1-early-0"), EmbeddedOptions(actors=2))
 
 Each service's output goes to ``<run dir>/logs/<name>.log``; ``services.json``
-lists each service's role, pid and metrics URL.
+lists each service's role, pid and metrics URL. On an existing Ray cluster
+(``ray_address``) the hub listens on this node's address in the cluster instead, and
+the Ray-hosted actors and RRT* workers dial it there (:meth:`EmbeddedOptions.bus`).
 
 ``demonstrator="human"`` starts a teaching station (``teach-0``, worker id ``human-0``)
 instead of the RRT* workers and prints its URL; ``"mixed"`` starts both, people first,

@@ -308,6 +308,21 @@ def test_bad_input_gets_a_clear_error(args: list[str], message: str, tmp_path: P
     assert not run_dir.exists()
 
 
+def test_a_zenoh_config_directory_must_hold_a_file_for_every_role_the_run_starts(
+    tmp_path: Path,
+):
+    files = tmp_path / "zenoh"
+    files.mkdir()
+    (files / "learner.json5").write_text("{}")
+    run_dir = tmp_path / "r"
+    args = ["train", "--run-dir", str(run_dir), "--zenoh-config", str(files)]
+    result = run_cli(args, tmp_path)
+    assert result.returncode == 2
+    lacks = "lacks actor.json5, broker.json5, demonstrator.json5, observer.json5"
+    assert lacks in " ".join(result.stderr.split())
+    assert not run_dir.exists()
+
+
 @pytest.mark.parametrize("threads", ["two", "-1"])
 def test_a_bad_thread_count_in_the_environment_gets_a_clear_error(threads: str, tmp_path: Path):
     run_dir = tmp_path / "r"
