@@ -313,6 +313,8 @@ def two_hosts(out: Path, steps: int, grid_steps: int) -> dict[str, Any]:
             str(steps),
         ]
         train += ["--actors", "2", "--oracle-workers", "1", "--run-dir", str(run_dir)]
+        # A short history fills within the first episodes, so a run this short asks for demos.
+        train += ["--history", "3"]
         train += ["--ray-address", RAY_HEAD, "--connect", ROUTER, "--zenoh-config", str(clients)]
         train += ["--metrics-host", HOST_A]
         started = time.monotonic()
