@@ -39,6 +39,12 @@ BENCHMARKS = [
         r"^zenoh/inline: transitions \d+\.\d\dx, weights latency \d+\.\dx$",
     ),
     (
+        "threads.py",
+        ["--rounds", "1", "--updates", "5"],
+        r"^default \(2 threads, sleeping\) against the best setting: as it is \d\.\d\d, "
+        r"beside a busy process \d\.\d\d$",
+    ),
+    (
         "train_wall.py",
         [
             "--steps",
