@@ -103,7 +103,7 @@ def main() -> None:
                 for setting in SETTINGS:
                     rate = updates_per_second(setting, args.updates)
                     results.setdefault((condition, setting), []).append(rate)
-                    print(f"round {round_ + 1}, {condition}, {setting}: {rate:.0f} updates/s")
+                    print(f"round {round_ + 1}, {condition}, {setting}: {rate:.1f} updates/s")
             finally:
                 for process in others:
                     process.kill()
@@ -112,7 +112,7 @@ def main() -> None:
     for condition in ("as it is", "beside a busy process"):
         medians = {s: statistics.median(results[(condition, s)]) for s in SETTINGS}
         best = max(medians, key=medians.__getitem__)
-        line = ", ".join(f"{s} {m:.0f}/s" for s, m in medians.items())
+        line = ", ".join(f"{s} {m:.1f}/s" for s, m in medians.items())
         print(f"{condition}: {line}; best: {best}")
         ratios.append(f"{condition} {medians[DEFAULT] / medians[best]:.2f}")
     print(f"default ({DEFAULT}) against the best setting: {', '.join(ratios)}")
