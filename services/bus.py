@@ -160,6 +160,7 @@ def ephemeral_ports() -> tuple[int, int]:
     return low, high
 
 
+ANY_ADDRESS = ("0.0.0.0", "::")  # the hosts a socket binds to listen on every interface
 _handed_out: set[int] = set()  # ports this process picked, never picked twice
 _FIRST_PICKED_PORT = 20000
 

@@ -45,6 +45,7 @@ from early.run_dir import write_json_atomic
 from early.torch_setup import THREADS_ENV
 from services.actor.episodes import actor_id, actor_seed
 from services.bus import (
+    ANY_ADDRESS,
     BusConfig,
     Keys,
     RejectCounter,
@@ -127,7 +128,7 @@ class EmbeddedOptions:
     def hosted_metrics_host(self) -> str:
         """Where a Ray-hosted service serves /metrics: ``metrics_host`` on a local Ray; on an
         existing cluster any address if that is one, else its own node's address ("")."""
-        if self.ray_address is None or self.metrics_host in ("0.0.0.0", "::"):
+        if self.ray_address is None or self.metrics_host in ANY_ADDRESS:
             return self.metrics_host
         return ""
 

@@ -32,7 +32,7 @@ import ray
 
 from early.config import TrainConfig
 from early.torch_setup import THREADS_ENV
-from services.bus import free_port
+from services.bus import ANY_ADDRESS, free_port
 from services.service import ServiceOptions, setup_logging, torch_threads
 
 
@@ -49,9 +49,6 @@ def service_target(
 
         return lambda: run_rrt_worker(options, config, worker_id=ident, **extra)
     raise ValueError(f"Ray hosts actors and demonstrators, not {role!r}")
-
-
-ANY_ADDRESS = ("0.0.0.0", "::")
 
 
 @ray.remote(max_restarts=-1, max_task_retries=-1, num_cpus=0.5, max_concurrency=4)
