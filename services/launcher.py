@@ -504,21 +504,7 @@ def run_embedded(
     env = {**os.environ, "PYTHONUNBUFFERED": "1", LAUNCHER_PID_ENV: str(os.getpid())}
     env[RUN_KEY_ENV] = run_key
     if options.people:
-        # To the station by its environment, never its command line (visible to every user).
-        env.setdefault("EARLY_TEACHING_TOKEN", secrets.token_urlsafe(32))
-        from services.teaching.server import masked, station_url
-
-        token = env["EARLY_TEACHING_TOKEN"]
-        url = station_url(options.teach_host, options.teach_port, token)
-        url_file = run_dir / "teaching_url"
-        url_file.touch(mode=0o600)
-        url_file.chmod(0o600)  # the token is a password: for the run's owner only
-        url_file.write_text(url + "\n")
-        if sys.stderr.isatty():
-            print(f"teaching station: open {url}", file=sys.stderr, flush=True)
-        else:  # a log file: the token stays out of it
-            shown = station_url(options.teach_host, options.teach_port, masked(token))
-            print(f"teaching station: {shown}; its URL is in {url_file}", file=sys.stderr)
+        announce_station(options, run_dir, env)
     registry = CollectorRegistry()
     restarts_total = Counter(
         "early_service_restarts",
@@ -598,6 +584,25 @@ def run_embedded(
     return summary
 
 
+def announce_station(options: EmbeddedOptions, run_dir: Path, env: dict[str, str]) -> None:
+    """Give the teaching station its token and tell the run's owner where it is."""
+    # To the station by its environment, never its command line (visible to every user).
+    env.setdefault("EARLY_TEACHING_TOKEN", secrets.token_urlsafe(32))
+    from services.teaching.server import masked, station_url
+
+    token = env["EARLY_TEACHING_TOKEN"]
+    url = station_url(options.teach_host, options.teach_port, token)
+    url_file = run_dir / "teaching_url"
+    url_file.touch(mode=0o600)
+    url_file.chmod(0o600)  # the token is a password: for the run's owner only
+    url_file.write_text(url + "\n")
+    if sys.stderr.isatty():
+        print(f"teaching station: open {url}", file=sys.stderr, flush=True)
+    else:  # a log file: the token stays out of it
+        shown = station_url(options.teach_host, options.teach_port, masked(token))
+        print(f"teaching station: {shown}; its URL is in {url_file}", file=sys.stderr)
+
+
 def supervise(
     services: list[ServiceProcess],
     run_dir: Path,
@@ -620,84 +625,124 @@ def supervise(
     :class:`LaunchError` when a service crash-loops
     (:class:`services.supervision.RestartPolicy`).
     """
-    due: dict[str, float] = {}  # services waiting out their back-off: when they start
-    tokens = {service.token: service.name for service in services}
-    liveliness = liveliness or Liveliness()
-    lock = threading.Lock()
-
-    def on_token(role: str, ident: str, alive: bool) -> None:
-        if (name := tokens.get((role, ident))) is not None:
-            with lock:
-                liveliness.changed(name, alive, time.monotonic())
-
-    def log_of(service: ServiceProcess) -> Path:
-        return run_dir / "logs" / f"{service.name}.log"
-
+    supervisor = _Supervisor(
+        services, run_dir, start, listed, restarts_total, policy, liveliness or Liveliness()
+    )
+    subscriber = watch(supervisor.on_token) if watch is not None else None
     next_pool_check = time.monotonic() + RAY_CHECK_EVERY
-    subscriber = watch(on_token) if watch is not None else None
     try:
         while not done.wait(0.25):
             now = time.monotonic()
             if check_pool is not None and now >= next_pool_check:
                 check_pool()
                 next_pool_check = time.monotonic() + RAY_CHECK_EVERY
-            with lock:
-                unresponsive = set(liveliness.unresponsive(now))
-            for service in services:
-                if service.name in due:
-                    if now >= due[service.name]:
-                        del due[service.name]
-                        with lock:
-                            liveliness.started(service.name, now)
-                        start(service)
-                        service.restarts += 1
-                        policy.restarted(service.name)
-                        restarts_total.labels(role=service.role).inc()
-                        listed()
-                    continue
-                assert service.process is not None
-                code = service.process.poll()
-                if code is None and service.name in unresponsive:
-                    with lock:
-                        gone = liveliness.gone_for(service.name, now)
-                    print(
-                        f"{service.name} (pid {service.process.pid}) lives but its liveliness "
-                        f"token is gone for {gone:.0f} s; killing it (see {log_of(service)})",
-                        file=sys.stderr,
-                        flush=True,
-                    )
-                    service.process.kill()
-                    code = service.process.wait()
-                    with lock:
-                        liveliness.started(service.name, now)  # judged again once it is back
-                if code is None:
-                    continue
-                if done.is_set() or (
-                    service.role == "learner" and code == 0 and _completed(run_dir)
-                ):
-                    return  # services leave by themselves once the run is done
-                try:
-                    delay = policy.exited(service.name, now)
-                except CrashLoop as error:
-                    raise LaunchError(f"{error}; the run stops; see {log_of(service)}") from None
-                print(
-                    f"{service.name} exited with code {code}; starting it again in {delay:.0f} s "
-                    f"(see {log_of(service)})",
-                    file=sys.stderr,
-                    flush=True,
-                )
-                due[service.name] = now + delay
-                if service.role == "learner":
-                    if "--resume" not in service.command:
-                        service.command.append("--resume")
-                    actors = [s for s in services if s.role == "actor" and s.name not in due]
-                    stop_all(actors, timeout=10.0)
-                    for actor in actors:
-                        due[actor.name] = now + delay
-
+            if supervisor.look(now, done):
+                return
     finally:
         if subscriber is not None:
             subscriber.undeclare()
+
+
+class _Supervisor:
+    """One look at every service per call of :meth:`look`; what :func:`supervise` loops."""
+
+    def __init__(
+        self,
+        services: list[ServiceProcess],
+        run_dir: Path,
+        start: Callable[[ServiceProcess], None],
+        listed: Callable[[], None],
+        restarts_total: Counter,
+        policy: RestartPolicy,
+        liveliness: Liveliness,
+    ):
+        self.services = services
+        self.run_dir = run_dir
+        self.start = start
+        self.listed = listed
+        self.restarts_total = restarts_total
+        self.policy = policy
+        self.liveliness = liveliness
+        self.due: dict[str, float] = {}  # services waiting out their back-off: when they start
+        self.tokens = {service.token: service.name for service in services}
+        self.lock = threading.Lock()  # the liveliness watch calls on_token from zenoh's thread
+
+    def on_token(self, role: str, ident: str, alive: bool) -> None:
+        if (name := self.tokens.get((role, ident))) is not None:
+            with self.lock:
+                self.liveliness.changed(name, alive, time.monotonic())
+
+    def look(self, now: float, done: threading.Event) -> bool:
+        """Start what is due, kill what stopped answering, schedule what exited; True when
+        the run is complete."""
+        with self.lock:
+            unresponsive = set(self.liveliness.unresponsive(now))
+        for service in self.services:
+            if service.name in self.due:
+                if now >= self.due[service.name]:
+                    self._start_again(service, now)
+                continue
+            assert service.process is not None
+            code = service.process.poll()
+            if code is None and service.name in unresponsive:
+                code = self._kill(service, now)
+            if code is None:
+                continue
+            if done.is_set() or (
+                service.role == "learner" and code == 0 and _completed(self.run_dir)
+            ):
+                return True  # services leave by themselves once the run is done
+            self._exited(service, code, now)
+        return False
+
+    def _start_again(self, service: ServiceProcess, now: float) -> None:
+        del self.due[service.name]
+        with self.lock:
+            self.liveliness.started(service.name, now)
+        self.start(service)
+        service.restarts += 1
+        self.policy.restarted(service.name)
+        self.restarts_total.labels(role=service.role).inc()
+        self.listed()
+
+    def _kill(self, service: ServiceProcess, now: float) -> int:
+        assert service.process is not None
+        with self.lock:
+            gone = self.liveliness.gone_for(service.name, now)
+        print(
+            f"{service.name} (pid {service.process.pid}) lives but its liveliness "
+            f"token is gone for {gone:.0f} s; killing it (see {self._log_of(service)})",
+            file=sys.stderr,
+            flush=True,
+        )
+        service.process.kill()
+        code = service.process.wait()
+        with self.lock:
+            self.liveliness.started(service.name, now)  # judged again once it is back
+        return code
+
+    def _exited(self, service: ServiceProcess, code: int, now: float) -> None:
+        try:
+            delay = self.policy.exited(service.name, now)
+        except CrashLoop as error:
+            raise LaunchError(f"{error}; the run stops; see {self._log_of(service)}") from None
+        print(
+            f"{service.name} exited with code {code}; starting it again in {delay:.0f} s "
+            f"(see {self._log_of(service)})",
+            file=sys.stderr,
+            flush=True,
+        )
+        self.due[service.name] = now + delay
+        if service.role == "learner":
+            if "--resume" not in service.command:
+                service.command.append("--resume")
+            actors = [s for s in self.services if s.role == "actor" and s.name not in self.due]
+            stop_all(actors, timeout=10.0)
+            for actor in actors:
+                self.due[actor.name] = now + delay
+
+    def _log_of(self, service: ServiceProcess) -> Path:
+        return self.run_dir / "logs" / f"{service.name}.log"
 
 
 def _completed(run_dir: Path) -> bool:
