@@ -1,10 +1,15 @@
-"""SAC updates per second at each torch thread setting, alone and beside a busy process.
+"""Speed at each torch thread setting, alone and beside a busy process.
 
 A 2-core machine is often shared: a second run, a browser, the suite. OpenMP's
 threads meet at a barrier after every op, and while they spin there they take
-cores from everything else. This bench times the default SAC update (batch 128,
-256x256 networks) in a fresh process per setting, so that OpenMP reads its wait
-policy at start, for three settings:
+cores from everything else. This bench times, in a fresh process per setting (so
+that OpenMP reads its wait policy at start), up to three workloads:
+
+- ``updates``: the default SAC update (batch 128, 256x256 networks), updates/s;
+- ``inline``: ``early train --inline`` on nav-1, env steps/s from its summary;
+- ``distributed``: ``early train`` (embedded services, one actor), the same;
+
+for three settings:
 
 - ``1 thread``: ``EARLY_TORCH_THREADS=1``;
 - ``2 threads, spinning``: every core, ``OMP_WAIT_POLICY=ACTIVE`` (OpenMP's own habit);
@@ -13,19 +18,24 @@ policy at start, for three settings:
 each with the machine as it is and beside a competing CPU-bound process (one core
 busy, a second at a third), in alternating rounds so that load drifts alike. It
 prints each setting's median updates/s per condition and, last, the default's
-ratio to the best setting in each condition::
+ratio to the best setting per workload and condition::
 
-    python bench/threads.py             # 3 rounds, 300 updates a measurement
-    python bench/threads.py --rounds 5 --updates 500
+    python bench/threads.py             # 3 rounds of every workload
+    python bench/threads.py --workloads updates --rounds 5 --updates 500
+    python bench/threads.py --workloads inline,distributed --steps 3000
+
+The runs are not compiled (``--no-compile``): a compile would dominate a short run.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 SETTINGS = {
@@ -67,17 +77,43 @@ while True:
 """
 
 
+ROOT = Path(__file__).resolve().parents[1]
+UNITS = {"updates": "updates/s", "inline": "steps/s", "distributed": "steps/s"}
+
+
+def setting_env(setting: str) -> dict[str, str]:
+    return {**os.environ, **SETTINGS[setting], "PYTHONPATH": str(ROOT)}
+
+
 def updates_per_second(setting: str, updates: int) -> float:
-    env = {**os.environ, **SETTINGS[setting]}
-    env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1])
     result = subprocess.run(
         [sys.executable, "-c", MEASURE, str(updates)],
-        env=env,
+        env=setting_env(setting),
         capture_output=True,
         text=True,
         check=True,
     )
     return float(result.stdout.split()[-1])
+
+
+def train_steps_per_second(setting: str, steps: int, distributed: bool) -> float:
+    """A whole ``early train`` run's env steps/s, as its summary reports it."""
+    with tempfile.TemporaryDirectory() as tmp:
+        run_dir = Path(tmp) / "run"
+        args = [sys.executable, "-m", "early", "train", "--task", "nav-1", "--steps", str(steps)]
+        args += ["--eval-every", str(steps), "--eval-episodes", "10", "--no-compile"]
+        args += ["--run-dir", str(run_dir)]
+        args += ["--actors", "1"] if distributed else ["--inline"]
+        env = setting_env(setting)
+        env.setdefault("XDG_CACHE_HOME", str(Path(tmp) / "cache"))
+        subprocess.run(args, env=env, capture_output=True, text=True, check=True)
+        return float(json.loads((run_dir / "summary.json").read_text())["steps_per_second"])
+
+
+def measure(workload: str, setting: str, args: argparse.Namespace) -> float:
+    if workload == "updates":
+        return updates_per_second(setting, args.updates)
+    return train_steps_per_second(setting, args.steps, distributed=workload == "distributed")
 
 
 def competing() -> list[subprocess.Popen[bytes]]:
@@ -90,31 +126,44 @@ def competing() -> list[subprocess.Popen[bytes]]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--workloads", default="updates,inline,distributed")
     parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--updates", type=int, default=300)
+    parser.add_argument("--updates", type=int, default=300, help="per updates measurement")
+    parser.add_argument("--steps", type=int, default=2000, help="per inline or distributed run")
     args = parser.parse_args()
-    if args.rounds < 1 or args.updates < 1:
-        parser.error("--rounds and --updates must be at least 1")
-    results: dict[tuple[str, str], list[float]] = {}
+    workloads = [w for w in args.workloads.split(",") if w]
+    unknown = sorted(set(workloads) - set(UNITS))
+    if unknown or not workloads:
+        parser.error(f"--workloads: choose from {', '.join(UNITS)} (got {args.workloads!r})")
+    if args.rounds < 1 or args.updates < 1 or args.steps < 100:
+        parser.error("--rounds and --updates must be at least 1, --steps at least 100")
+    conditions = ("as it is", "beside a busy process")
+    results: dict[tuple[str, str, str], list[float]] = {}
     for round_ in range(args.rounds):
-        for condition in ("as it is", "beside a busy process"):
+        for condition in conditions:
             others = competing() if condition != "as it is" else []
             try:
-                for setting in SETTINGS:
-                    rate = updates_per_second(setting, args.updates)
-                    results.setdefault((condition, setting), []).append(rate)
-                    print(f"round {round_ + 1}, {condition}, {setting}: {rate:.1f} updates/s")
+                for workload in workloads:
+                    for setting in SETTINGS:
+                        rate = measure(workload, setting, args)
+                        results.setdefault((workload, condition, setting), []).append(rate)
+                        print(
+                            f"round {round_ + 1}, {condition}, {workload}, {setting}: "
+                            f"{rate:.1f} {UNITS[workload]}",
+                            flush=True,
+                        )
             finally:
                 for process in others:
                     process.kill()
                     process.wait()
     ratios = []
-    for condition in ("as it is", "beside a busy process"):
-        medians = {s: statistics.median(results[(condition, s)]) for s in SETTINGS}
-        best = max(medians, key=medians.__getitem__)
-        line = ", ".join(f"{s} {m:.1f}/s" for s, m in medians.items())
-        print(f"{condition}: {line}; best: {best}")
-        ratios.append(f"{condition} {medians[DEFAULT] / medians[best]:.2f}")
+    for workload in workloads:
+        for condition in conditions:
+            medians = {s: statistics.median(results[(workload, condition, s)]) for s in SETTINGS}
+            best = max(medians, key=medians.__getitem__)
+            line = ", ".join(f"{s} {m:.1f}" for s, m in medians.items())
+            print(f"{workload}, {condition} ({UNITS[workload]}): {line}; best: {best}")
+            ratios.append(f"{workload} {condition} {medians[DEFAULT] / medians[best]:.2f}")
     print(f"default ({DEFAULT}) against the best setting: {', '.join(ratios)}")
 
 

@@ -40,9 +40,10 @@ BENCHMARKS = [
     ),
     (
         "threads.py",
-        ["--rounds", "1", "--updates", "5"],
-        r"^default \(2 threads, sleeping\) against the best setting: as it is \d\.\d\d, "
-        r"beside a busy process \d\.\d\d$",
+        ["--rounds", "1", "--updates", "5", "--steps", "100", "--workloads", "updates,inline"],
+        r"^default \(2 threads, sleeping\) against the best setting: updates as it is \d\.\d\d, "
+        r"updates beside a busy process \d\.\d\d, inline as it is \d\.\d\d, "
+        r"inline beside a busy process \d\.\d\d$",
     ),
     (
         "train_wall.py",
