@@ -21,4 +21,10 @@ python3 -m pip install -q uv
 # Compiled once at install: where the environment forbids writing bytecode at import
 # time, every service would otherwise recompile torch (tens of seconds per start).
 python3 -m uv sync --locked --compile-bytecode
-exec .venv/bin/python -m pytest "$@"
+# Two workers, a test file each: most tests wait on the processes they start, and a
+# file's module fixtures are then built once. EARLY_TEST_WORKERS=0 runs in one process.
+workers="${EARLY_TEST_WORKERS:-2}"
+if [ "$workers" = 0 ]; then
+  exec .venv/bin/python -m pytest "$@"
+fi
+exec .venv/bin/python -m pytest -n "$workers" --dist loadfile "$@"
