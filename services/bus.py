@@ -701,10 +701,10 @@ class AckWaiter:
 class ReliableSender:
     """Publish a message and resend it, same query id, until its ack arrives.
 
-    ``attempts=None`` resends until :meth:`cancel`; with a ``seal``, only sealed acks
-    count (a forged one would stop the resends of a demo never stored). The receiver must be
-    idempotent by query id (the learner's ``DemoStore.add`` is) and ack every
-    copy, duplicates included, since an ack can be lost as well as a demo.
+    ``attempts=None`` resends until :meth:`cancel`; a ``seal`` seals every copy sent and
+    lets only sealed acks count (a forged one would stop the resends of a demo never
+    stored). The receiver must be idempotent by query id (the learner's ``DemoStore.add``
+    is) and ack every copy, duplicates included, since an ack can be lost as well as a demo.
     """
 
     def __init__(
@@ -724,7 +724,7 @@ class ReliableSender:
         # The ack subscriber first: by the time the demo route has matched, the ack
         # route (declared earlier) has had at least as long to reach the receiver.
         self._acks = AckWaiter(session, ack_key, rejected, seal)
-        self._out = publisher(session, key, reliable=True)
+        self._out = publisher(session, key, reliable=True, seal=seal)
 
     def wait_matching(self, timeout: float) -> bool:
         """Wait until a receiver matches; a first copy sent before may reach no one.

@@ -504,12 +504,17 @@ class Learner:
     """The receiving end of demos as the learner does it: store, then ack every copy."""
 
     def __init__(
-        self, session: zenoh.Session, store: DemoStore, rejected: RejectCounter, lose: str = ""
+        self,
+        session: zenoh.Session,
+        store: DemoStore,
+        rejected: RejectCounter,
+        lose: str = "",
+        seal: Seal | None = None,
     ):
         self.store, self.lose = store, lose  # lose the first "demo" or the first "ack"
         self.copies: list[str] = []
-        self.acks = publisher(session, keys.demo_ack, reliable=True)
-        self.sub = subscribe(session, keys.demo_answer, Demo, self.on_demo, rejected)
+        self.acks = publisher(session, keys.demo_ack, reliable=True, seal=seal)
+        self.sub = subscribe(session, keys.demo_answer, Demo, self.on_demo, rejected, seal=seal)
 
     def settle(self, sender: ReliableSender) -> None:
         """Wait for both routes, demo and ack: a copy sent before may reach no one,
@@ -567,6 +572,23 @@ def test_a_demo_sent_twice_is_stored_once_and_acked_as_a_duplicate(
     first, second = sender.send(demo("q0002")), sender.send(demo("q0002"))
     assert (first.ack.duplicate, second.ack.duplicate) == (False, True)
     assert first.attempts == second.attempts == 1 and len(store) == 1
+
+
+def test_a_sealed_sender_seals_every_copy_it_sends(
+    pair: tuple[zenoh.Session, zenoh.Session], rejected: RejectCounter, store: DemoStore
+):
+    oracle, session = pair
+    seal = Seal(b"the run's key")
+    learner = Learner(session, store, rejected, seal=seal)
+    # Two attempts, a long timeout: an unsealed copy would be dropped, twice, and fail it.
+    sender = ReliableSender(
+        oracle, keys.demo_answer, keys.demo_ack, rejected, 10.0, attempts=2, seal=seal
+    )
+    learner.settle(sender)
+    delivery = sender.send(demo("q0005"))
+    assert delivery.attempts == 1 and learner.copies == ["q0005"] and len(store) == 1
+    assert rejected.count("demo", "unsealed") == rejected.count("demo_ack", "unsealed") == 0
+    sender.close()
 
 
 def test_with_no_learner_the_sender_gives_up_after_its_attempts(
