@@ -14,7 +14,11 @@ their checks):
 
 The yardstick is the same data passed inline in one process: the episode's arrays
 straight into a ``DualReplay``, and the learner's tensors straight into an actor's
-copies with ``load_state_dict``::
+copies with ``load_state_dict``.
+
+The bus here is unsealed; what a run's seal (``services.bus.Seal``) adds is timed
+apart, in this process: sealing and checking an actor's 16-step ``TransitionBatch``
+(and a 200-step one) against encoding it, the best of ``--seals`` rounds of 20 calls::
 
     python bench/transport.py
     python bench/transport.py --batches 500 --rounds 20
@@ -31,6 +35,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -39,34 +44,58 @@ import zenoh
 from early.replay import DualReplay
 from early.sac import SAC, SACConfig, build_networks
 from early.torch_setup import configure_torch
+from services.actor.episodes import DEFAULT_BATCH_STEPS
 from services.bus import (
     BusConfig,
     Keys,
     RejectCounter,
+    Seal,
     loopback_endpoint,
     open_session,
     publisher,
     subscribe,
 )
 from services.learner.weights import load_tensors, sac_tensors
-from services.messages import TransitionBatch, Weights
+from services.messages import TransitionBatch, Weights, encode
 
-EPISODE = 200  # transitions per batch: actors send one message per episode
+EPISODE = 200  # transitions per batch here: one message per episode
 CONTROL = "bench/transport/control"  # json replies from the child, reliable
 
 
-def episode_batch(seq: int, rng: np.random.Generator) -> TransitionBatch:
-    obs = rng.uniform(0, 20, (EPISODE, 4)).astype(np.float32)
+def episode_batch(seq: int, rng: np.random.Generator, steps: int = EPISODE) -> TransitionBatch:
+    obs = rng.uniform(0, 20, (steps, 4)).astype(np.float32)
     return TransitionBatch(
         actor_id="bench",
         seq=seq,
         policy_version=0,
         obs=obs,
-        actions=rng.uniform(-1, 1, (EPISODE, 2)).astype(np.float32),
-        rewards=np.full(EPISODE, -1.0, dtype=np.float32),
+        actions=rng.uniform(-1, 1, (steps, 2)).astype(np.float32),
+        rewards=np.full(steps, -1.0, dtype=np.float32),
         next_obs=obs + 0.1,
-        terminated=np.zeros(EPISODE, dtype=np.float32),
+        terminated=np.zeros(steps, dtype=np.float32),
     )
+
+
+def best_microseconds(work: Callable[[], object], rounds: int, calls: int = 20) -> float:
+    """Microseconds per call of ``work``, the best of ``rounds`` rounds of ``calls`` calls:
+    short rounds, so that on a busy machine some of them run undisturbed."""
+    times = []
+    for _ in range(rounds):
+        started = time.perf_counter()
+        for _ in range(calls):
+            work()
+        times.append((time.perf_counter() - started) / calls)
+    return min(times) * 1e6
+
+
+def seal_cost(steps: int, rounds: int) -> tuple[int, float, float]:
+    """A ``steps``-step batch's bytes, and microseconds to encode it, and to seal and check
+    it as a publisher and a subscriber of a sealed run do."""
+    batch = episode_batch(0, np.random.default_rng(1), steps)
+    seal, payload = Seal(b"bench/transport's run key"), encode(batch)
+    encoding = best_microseconds(lambda: encode(batch), rounds)
+    sealing = best_microseconds(lambda: seal.holds(payload, seal.of(payload)), rounds)
+    return len(payload), encoding, sealing
 
 
 def child(endpoint: str) -> None:
@@ -117,6 +146,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--batches", type=int, default=300, help="episodes of transitions sent")
     parser.add_argument("--rounds", type=int, default=15, help="weight broadcasts timed")
+    parser.add_argument("--seals", type=int, default=300, help="rounds of sealing timed")
     parser.add_argument("--role", default="parent", help=argparse.SUPPRESS)
     parser.add_argument("--endpoint", default="", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -193,6 +223,13 @@ def main() -> None:
         critic.load_state_dict(sac.critic.state_dict())
         inline_latencies.append(time.perf_counter() - started)
 
+    seals = []
+    for steps in (DEFAULT_BATCH_STEPS, EPISODE):
+        size, encoding, sealing = seal_cost(steps, args.seals)
+        seals.append(
+            f"{steps} steps ({size} B): encode {encoding:.1f} us, seal and check "
+            f"{sealing:.1f} us ({sealing / encoding:.2f}x encoding)"
+        )
     zenoh_ms = statistics.median(latencies) * 1e3
     inline_ms = statistics.median(inline_latencies) * 1e3
     print(
@@ -203,6 +240,7 @@ def main() -> None:
         f"weights ({weight_bytes / 1e6:.2f} MB) over zenoh: {zenoh_ms:.2f} ms median "
         f"(max {max(latencies) * 1e3:.2f} ms); inline load_state_dict: {inline_ms:.3f} ms"
     )
+    print(f"a batch's seal: {'; '.join(seals)}")
     print(
         f"zenoh/inline: transitions {zenoh_rate / inline_rate:.2f}x, "
         f"weights latency {zenoh_ms / inline_ms:.1f}x"
