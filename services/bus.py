@@ -22,6 +22,9 @@ which resends under the same query id until the learner's :class:`DemoAck` arriv
     sender = ReliableSender(session, keys.demo_answer, keys.demo_ack, rejected)
     delivery = sender.send(Demo.from_trajectory(query_id, "rrt-0", trajectory))
 
+In a run with a key, each of these takes the run's :class:`Seal` (``seal=``), and a
+service's own :class:`~services.service.ServiceRuntime` passes it to every one.
+
 Topology. Zenoh peers do not forward for one another (there is no peer
 link-state routing in zenoh 1.x), so a set of processes on explicit endpoints
 needs either a hub, one peer that listens with every other process a client of
@@ -322,8 +325,8 @@ class Keys:
 
 # --------------------------------------------------------------------------- rejections
 
-# Reasons past the codec's: the handler raised, the codec itself failed, a sealed key's
-# payload had no seal, a demo answered no query the broker issued, or one stored already.
+# Reasons past the codec's: the handler raised, the codec itself failed, a payload had no
+# seal of the run's key, a demo answered no query the broker issued, or one stored already.
 RECEIVER_REASONS = ("decode_error", "handler_error", "unsealed", "unknown_query", "duplicate")
 
 _counters_lock = threading.Lock()
@@ -400,13 +403,22 @@ class RejectCounter:
 
 # --------------------------------------------------------------------------- seals
 
+# The run's secret key: the launcher makes one per launch; in a run of hand-started
+# services each one is given the same (none: nothing is sealed).
+RUN_KEY_ENV = "EARLY_RUN_KEY"
+
 
 class Seal:
     """An HMAC of each payload under the run's key, sent as the sample's attachment.
 
-    What only one role may say (the learner's status, the broker's requests) is sealed
-    by its sender and checked by its receivers, so a process that joined the bus
-    without the run's key cannot end the run or make a query up::
+    In a run with a key every message is sealed by its sender and checked by each of
+    its receivers, whatever its kind: every kind can harm a run when forged (a status
+    ends it, transitions and demos poison what the learner trains on, a summary steers
+    the broker's queries, credit lets an actor run ahead, a return or a form is taken
+    as a person's), and one rule for all needs no judging which kinds matter. A process
+    that joined the bus without the run's key is heard by no service. Sealing and
+    checking an actor's 16-step ``TransitionBatch`` takes 4-6 us, under a fifth of
+    encoding it (docs/performance.md)::
 
         seal = Seal(b"the run's key")
         out = publisher(session, keys.status, reliable=True, seal=seal)

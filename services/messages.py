@@ -16,7 +16,9 @@ No pickle, ever: a payload from the network is data, never code::
 field present with its type and no unknown one, array dtypes and shapes (named
 dimensions such as ``"N"`` must agree across fields), and every float finite.
 :func:`encode` runs the same checks, so a sender learns about a NaN before the
-network does, and whatever it sends is something a receiver accepts.
+network does, and whatever it sends is something a receiver accepts. Who sent it is
+the bus's concern: in a run with a key every payload carries its seal
+(:class:`services.bus.Seal`), checked before it is decoded.
 
 Bounds. Whatever a receiver would trip over later is refused here, where it is
 counted and dropped before it is stored or acted on:
@@ -434,8 +436,7 @@ class LearnerStatus(Message):
     """The learner's progress, a few times a second: what the launcher's progress bar shows.
 
     ``success_rate`` is -1 before the first evaluation; ``done`` is set once, when
-    the run directory's summary is written. Sealed by the learner (see
-    :class:`services.bus.Seal`): receivers with the run's key take no one else's.
+    the run directory's summary is written.
     """
 
     env_step: int

@@ -4,10 +4,14 @@ A service is thin: it wires one piece of :mod:`early` to the bus. This module
 gives each one the same start and stop::
 
     with ServiceRuntime(options, role="learner", ident="0") as runtime:
-        subscribe(runtime.session, runtime.keys.transitions, TransitionBatch, on_batch,
-                  runtime.rejected)
+        runtime.subscribe(runtime.keys.transitions, TransitionBatch, on_batch)
+        weights_out = runtime.publisher(runtime.keys.weights, reliable=True)
         while not runtime.stopping.wait(0.05):
             ...  # the service's own loop
+
+Every publisher, subscriber and acked sender of a service comes from its runtime, which
+gives each the run's seal (:attr:`ServiceOptions.seal`): with a run key, everything
+the service sends is sealed and everything it takes is checked; without, nothing is.
 
 ``SIGTERM`` and ``SIGINT`` set :attr:`ServiceRuntime.stopping`; leaving the
 ``with`` block closes the session (which withdraws the liveliness token) and
@@ -23,25 +27,38 @@ import os
 import signal
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType, TracebackType
-from typing import Any
+from typing import Any, TypeVar
 
 import zenoh
 from prometheus_client import CollectorRegistry, ProcessCollector, start_http_server
 
 from early.torch_setup import threads_from_environment, usable_cores
-from services.bus import BusConfig, Keys, RejectCounter, Seal, declare_alive, open_session
+from services.bus import (
+    RUN_KEY_ENV,
+    BusConfig,
+    Keys,
+    Publisher,
+    RejectCounter,
+    ReliableSender,
+    Seal,
+    declare_alive,
+    open_session,
+    publisher,
+    subscribe,
+)
+from services.messages import Message
 
 log = logging.getLogger(__name__)
+
+M = TypeVar("M", bound=Message)
 
 # Set by the embedded launcher for the services it starts: its pid.
 LAUNCHER_PID_ENV = "EARLY_LAUNCHER_PID"
 LAUNCHER_CHECK_EVERY = 1.0  # seconds between two looks at whether the launcher is alive
-# The run's secret key (see services.bus.Seal): the launcher makes one per launch; in a
-# run of hand-started services each one is given the same (none: nothing is sealed).
-RUN_KEY_ENV = "EARLY_RUN_KEY"
 
 
 def run_key_from_environment() -> str | None:
@@ -91,7 +108,7 @@ class ServiceOptions:
 
     @property
     def seal(self) -> Seal | None:
-        """What seals the learner's status and the broker's requests (None: no run key)."""
+        """What seals every message of the run (None: no run key, nothing is sealed)."""
         return None if self.run_key is None else Seal(self.run_key.encode())
 
     @classmethod
@@ -173,6 +190,7 @@ class ServiceRuntime:
         # CPU seconds, resident memory and open fds of this process, for every service.
         ProcessCollector(registry=self.registry)
         self.stopping = threading.Event()
+        self.seal = options.seal
         self.session: zenoh.Session | None = None
         self.metrics_port: int | None = None
         self._token: object | None = None
@@ -181,6 +199,32 @@ class ServiceRuntime:
     @property
     def metrics_url(self) -> str:
         return f"http://{self.options.metrics_host}:{self.metrics_port}/metrics"
+
+    # ----------------------------------------------------------------- the bus, sealed
+
+    def _open(self) -> zenoh.Session:
+        if self.session is None:
+            raise RuntimeError("the runtime's session opens when its with block is entered")
+        return self.session
+
+    def publisher(self, key: str, reliable: bool) -> Publisher:
+        """A publisher on ``key`` (see :func:`services.bus.publisher`) with the run's seal."""
+        return publisher(self._open(), key, reliable, seal=self.seal)
+
+    def subscribe(
+        self, key: str, message_type: type[M], on_message: Callable[[M], None]
+    ) -> zenoh.Subscriber:
+        """A subscriber (see :func:`services.bus.subscribe`) with the run's seal, counting
+        what it drops in :attr:`rejected`."""
+        return subscribe(self._open(), key, message_type, on_message, self.rejected, seal=self.seal)
+
+    def reliable_sender(
+        self, key: str, ack_key: str, ack_timeout: float = 2.0, attempts: int | None = 5
+    ) -> ReliableSender:
+        """A :class:`~services.bus.ReliableSender` with the run's seal, on copies and acks."""
+        return ReliableSender(
+            self._open(), key, ack_key, self.rejected, ack_timeout, attempts, seal=self.seal
+        )
 
     def __enter__(self) -> ServiceRuntime:
         server, _thread = start_http_server(

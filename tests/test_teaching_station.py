@@ -2,8 +2,9 @@
 
 Three layers. The session and the broker's return and mixed-run rules are checked as
 plain objects. A lone station process (``early oracle --kind human``) on a hub opened
-here shows its token guard, its websocket checks and the request it gives back when its
-page goes. Then one short ``early train --demonstrator human`` run serves the rest in a
+here, with a run key, shows its token guard, its websocket checks, the request it gives
+back (sealed) when its page goes and that it draws only the broker's history sealed with
+the run's key. Then one short ``early train --demonstrator human`` run serves the rest in a
 real headless chromium (Debian's, through Playwright): a person's key presses (planned
 from the oracle's path) make a stored demo with its human seconds, a crash is retried,
 an injected gamepad drives, a tab closed mid-demo is re-sent and stored once, and the
@@ -46,6 +47,7 @@ from services.bus import (
     BusConfig,
     Keys,
     RejectCounter,
+    Seal,
     free_port,
     loopback_endpoint,
     open_session,
@@ -54,9 +56,10 @@ from services.bus import (
     watch_alive,
 )
 from services.launcher import EmbeddedOptions, plan_services
-from services.messages import DemoRequest, DemoReturn
+from services.messages import BrokerStatus, DemoRequest, DemoReturn
 from services.query_broker.dispatcher import Dispatcher
 from services.roles import PERSON, PLANNER
+from services.service import RUN_KEY_ENV
 from services.teaching.server import masked
 from services.teaching.session import Phase, TeachingSession
 from support import scrape, wait_for
@@ -66,6 +69,7 @@ playwright_api = pytest.importorskip("playwright.sync_api")
 ROOT = Path(__file__).resolve().parents[1]
 CHROMIUM = "/usr/bin/chromium"
 TOKEN = "test-token-0123456789abcdef"
+RUN_KEY = "test-run-key-0123456789abcdef"  # the lone station's: the test seals as its run
 TASK = load_task("nav-1")
 WALLS = TASK.wall_array
 FEATURE = np.array([3.0, 4.0, 10.0, 16.0], np.float32)
@@ -184,6 +188,7 @@ class Station:
     hub: zenoh.Session
     keys: Keys
     log: Path
+    seal: Seal
 
     def ws_url(self, token: str | None = TOKEN) -> str:
         query = "" if token is None else f"?token={token}"
@@ -217,12 +222,12 @@ def station(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Station]:
             cwd=ROOT,
             stdout=out,
             stderr=out,
-            env=environment(),
+            env={**environment(), RUN_KEY_ENV: RUN_KEY},
         )
     url = f"http://127.0.0.1:{port}/?token={TOKEN}"
     try:
         wait_for("the station's page", lambda: http_status(url) == 200, 90, log=log)
-        yield Station(url, port, metrics_port, hub, keys, log)
+        yield Station(url, port, metrics_port, hub, keys, log, Seal(RUN_KEY.encode()))
     finally:
         proc.send_signal(signal.SIGTERM)
         try:
@@ -314,14 +319,14 @@ def test_a_page_closed_mid_demo_gives_its_request_back(station: Station):
     returns: list[DemoReturn] = []
     up = threading.Event()
     rejected = RejectCounter("test", registry=CollectorRegistry())
-    sub = subscribe(hub, keys.demo_return, DemoReturn, returns.append, rejected)
+    sub = subscribe(hub, keys.demo_return, DemoReturn, returns.append, rejected, seal=station.seal)
     watcher = watch_alive(
         hub,
         keys,
         lambda _r, i, alive: up.set() if i == "human-t" and alive else None,
         "demonstrator",
     )
-    requests = publisher(hub, keys.demo_request("human-t"), reliable=True)
+    requests = publisher(hub, keys.demo_request("human-t"), reliable=True, seal=station.seal)
     try:
         with ws_connect(station.ws_url(), open_timeout=10) as ws:
             assert up.wait(20)  # a person is there: the token is up
@@ -352,8 +357,57 @@ def test_a_page_closed_mid_demo_gives_its_request_back(station: Station):
         sub.undeclare()
 
 
+def broker_status(budget: int) -> BrokerStatus:
+    return BrokerStatus(
+        history=FEATURE[None, :],
+        uncertainties=np.ones(1, np.float32),
+        threshold=-1.0,
+        answered=0,
+        pending=0,
+        budget=budget,
+        demonstrators=1,
+    )
+
+
+def test_the_page_draws_only_the_history_sealed_with_the_run_key(station: Station):
+    key = station.keys.broker_status
+    forged = [
+        publisher(station.hub, key, reliable=True),
+        publisher(station.hub, key, reliable=True, seal=Seal(b"another run's key")),
+    ]
+    genuine = publisher(station.hub, key, reliable=True, seal=station.seal)
+    before = station.metric(
+        "early_rejected_messages_total", kind="broker_status", reason="unsealed"
+    )
+    try:
+        with ws_connect(station.ws_url(), open_timeout=10) as ws:
+            assert json.loads(ws.recv(timeout=10))["type"] == "hello"
+            assert all(out.wait_matching(10) for out in [*forged, genuine])
+            for out in forged:
+                out.send(broker_status(budget=99))
+            wait_for(
+                "both forged copies counted",
+                lambda: (
+                    station.metric(
+                        "early_rejected_messages_total", kind="broker_status", reason="unsealed"
+                    )
+                    >= before + 2
+                ),
+                20,
+                log=station.log,
+            )
+            genuine.send(broker_status(budget=7))
+            while (msg := json.loads(ws.recv(timeout=10)))["type"] != "history":
+                pass
+            assert msg["budget"] == 7  # the first history drawn is the sealed one
+    finally:
+        for out in [*forged, genuine]:
+            out.close()
+
+
 def test_unguided_the_person_clicks_a_start_on_the_map(station: Station, browser: Any):
-    requests = publisher(station.hub, station.keys.demo_request("human-t"), reliable=True)
+    key = station.keys.demo_request("human-t")
+    requests = publisher(station.hub, key, reliable=True, seal=station.seal)
     page = browser.new_page(viewport={"width": 1180, "height": 900})
     try:
         page.goto(station.url)

@@ -44,7 +44,6 @@ from services.actor.episodes import (
     episode_summary,
     episode_uncertainty,
 )
-from services.bus import publisher, subscribe
 from services.learner.weights import check_tensors, load_tensors, tensor_parts
 from services.messages import Credit, LearnerStatus, TransitionBatch, Weights
 from services.service import ServiceOptions, ServiceRuntime
@@ -238,24 +237,13 @@ class RolloutWorker:
         self.last_batch: TransitionBatch | None = None
         self.metrics = ActorMetrics(runtime.registry)
         self.feed = LearnerFeed(runtime.stopping, fits=self._fits)
-        session, keys, rejected = runtime.session, runtime.keys, runtime.rejected
-        assert session is not None
-        self.batches_out = publisher(session, keys.transitions, reliable=False)
-        self.summaries_out = publisher(session, keys.episodes, reliable=True)
-        feed = self.feed
+        keys, feed = runtime.keys, self.feed
+        self.batches_out = runtime.publisher(keys.transitions, reliable=False)
+        self.summaries_out = runtime.publisher(keys.episodes, reliable=True)
         self.subscriptions = [
-            subscribe(
-                session, keys.weights, Weights, feed.on_weights, rejected, seal=runtime.options.seal
-            ),
-            subscribe(session, keys.credit(actor_id), Credit, feed.on_credit, rejected),
-            subscribe(
-                session,
-                keys.status,
-                LearnerStatus,
-                feed.on_status,
-                rejected,
-                seal=runtime.options.seal,
-            ),
+            runtime.subscribe(keys.weights, Weights, feed.on_weights),
+            runtime.subscribe(keys.credit(actor_id), Credit, feed.on_credit),
+            runtime.subscribe(keys.status, LearnerStatus, feed.on_status),
         ]
 
     def run(self) -> None:

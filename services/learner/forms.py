@@ -7,7 +7,7 @@ of, like a demo. A completed run waits for the forms of sessions still open, so 
 can rate the session once training is over::
 
     forms = TaskLoadForms(learner, acks=task_load_acks)
-    forms.subscribe(session, keys, rejected)           # forms and teacher tokens
+    forms.subscribe(runtime)                           # forms and teacher tokens
     ...                                                # training; zenoh calls on_task_load
     forms.wait(seconds=120.0, stopping=runtime.stopping, tick=progress.publish_if_due)
     forms.close()
@@ -21,12 +21,11 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-import zenoh
-
 from early.learner import Learner
-from services.bus import Keys, Publisher, RejectCounter, subscribe, watch_alive
+from services.bus import Publisher, watch_alive
 from services.messages import TLX_SCALES, DemoAck, TaskLoad
 from services.roles import TEACHER
+from services.service import ServiceRuntime
 
 log = logging.getLogger(__name__)
 
@@ -44,11 +43,12 @@ class TaskLoadForms:
         self.forms: set[str] = set()  # ids of the forms stored
         self.subscriptions: list[Any] = []
 
-    def subscribe(self, session: zenoh.Session, keys: Keys, rejected: RejectCounter) -> None:
+    def subscribe(self, runtime: ServiceRuntime) -> None:
         """Declare the forms' subscription and the watch on teachers' tokens."""
+        assert runtime.session is not None
         self.subscriptions = [
-            subscribe(session, keys.task_load, TaskLoad, self.on_task_load, rejected),
-            watch_alive(session, keys, self.on_teacher, role=TEACHER),
+            runtime.subscribe(runtime.keys.task_load, TaskLoad, self.on_task_load),
+            watch_alive(runtime.session, runtime.keys, self.on_teacher, role=TEACHER),
         ]
 
     def close(self) -> None:

@@ -6,7 +6,7 @@ each demo at once (an ack never waits for a long evaluation), and queue typed ev
 buffer and SAC::
 
     intake = Intake(learner, metrics, acks=acks_out, rejected=runtime.rejected)
-    intake.subscribe(session, keys, seal)      # requests, transitions, episodes, demos, tokens
+    intake.subscribe(runtime)                  # requests, transitions, episodes, demos, tokens
     for event in intake.events(wait=0.05):     # the main loop: BatchArrived, DemoStored, ..
         ...
     intake.close()                             # no demo is stored (nor acked) after this
@@ -24,10 +24,8 @@ import time
 from collections.abc import Iterable, Iterator
 from typing import Any
 
-import zenoh
-
 from early.learner import Learner
-from services.bus import Keys, Publisher, RejectCounter, Seal, check_chunk, subscribe, watch_alive
+from services.bus import Publisher, RejectCounter, check_chunk, watch_alive
 from services.learner.demonstrators import DemonstratorWatch
 from services.learner.events import (
     ActorLiveness,
@@ -39,6 +37,7 @@ from services.learner.events import (
 from services.learner.metrics import LearnerMetrics
 from services.messages import Demo, DemoAck, DemoRequest, EpisodeSummary, TransitionBatch
 from services.roles import DEMONSTRATOR
+from services.service import ServiceRuntime
 
 log = logging.getLogger(__name__)
 
@@ -69,17 +68,16 @@ class Intake:
         self.demonstrators = DemonstratorWatch(time.monotonic())
         self.subscriptions: list[Any] = []
 
-    def subscribe(self, session: zenoh.Session, keys: Keys, seal: Seal | None) -> None:
+    def subscribe(self, runtime: ServiceRuntime) -> None:
         """Declare every subscription whose messages this takes in."""
-        rejected = self.rejected
+        session, keys = runtime.session, runtime.keys
+        assert session is not None
         self.subscriptions = [
             # Before the demos: a request is known by the time its answer can come.
-            subscribe(
-                session, keys.demo_requests, DemoRequest, self.on_request, rejected, seal=seal
-            ),
-            subscribe(session, keys.transitions, TransitionBatch, self.on_batch, rejected),
-            subscribe(session, keys.episodes, EpisodeSummary, self.on_summary, rejected),
-            subscribe(session, keys.demo_answer, Demo, self.on_demo, rejected),
+            runtime.subscribe(keys.demo_requests, DemoRequest, self.on_request),
+            runtime.subscribe(keys.transitions, TransitionBatch, self.on_batch),
+            runtime.subscribe(keys.episodes, EpisodeSummary, self.on_summary),
+            runtime.subscribe(keys.demo_answer, Demo, self.on_demo),
             watch_alive(session, keys, self.on_actor, role="actor"),
             watch_alive(session, keys, self.on_demonstrator, role=DEMONSTRATOR),
         ]

@@ -52,7 +52,7 @@ from early.config import TrainConfig
 from early.learner import Learner
 from early.methods import UPFRONT_METHODS
 from early.run_dir import RunDirectory
-from services.bus import Publisher, publisher
+from services.bus import Publisher
 from services.learner.arrivals import Arrivals
 from services.learner.events import (
     ActorLiveness,
@@ -106,16 +106,14 @@ class LearnerService:
         self.metrics.demos.inc(learner.demos_used)  # reloaded from the demo store
         self._next_weights_retry = 0.0
 
-        session, keys = runtime.session, runtime.keys
-        assert session is not None
-        seal = runtime.options.seal
-        weights_out = publisher(session, keys.weights, reliable=True, seal=seal)
-        status_out = publisher(session, keys.status, reliable=True, seal=seal)
-        acks_out = publisher(session, keys.demo_ack, reliable=True, seal=seal)
-        task_load_acks = publisher(session, keys.task_load_ack, reliable=True, seal=seal)
+        keys = runtime.keys
+        weights_out = runtime.publisher(keys.weights, reliable=True)
+        status_out = runtime.publisher(keys.status, reliable=True)
+        acks_out = runtime.publisher(keys.demo_ack, reliable=True)
+        task_load_acks = runtime.publisher(keys.task_load_ack, reliable=True)
 
         def open_credit(actor_id: str) -> Publisher:
-            return publisher(session, keys.credit(actor_id), reliable=True)
+            return runtime.publisher(keys.credit(actor_id), reliable=True)
 
         self.versions = WeightVersions(learner, weights_out, self.metrics, incarnation)
         self.trainer = Trainer(
@@ -127,9 +125,9 @@ class LearnerService:
         self.intake = Intake(learner, self.metrics, acks_out, runtime.rejected, issued or ())
         self.forms = TaskLoadForms(learner, task_load_acks)
         self.progress = ProgressReport(learner, status_out, self.intake)
-        self.intake.subscribe(session, keys, seal)
+        self.intake.subscribe(runtime)
         # Kept past finish(): a person rates the session once the run is over.
-        self.forms.subscribe(session, keys, runtime.rejected)
+        self.forms.subscribe(runtime)
 
     # ------------------------------------------------------------------ the main loop
 

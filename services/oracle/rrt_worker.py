@@ -32,7 +32,7 @@ from prometheus_client import CollectorRegistry, Counter, Histogram
 from early.config import TrainConfig
 from early.envs import load_task
 from early.oracle import OracleError, RRTStarOracle
-from services.bus import DeliveryFailed, ReliableSender, declare_demonstrator, subscribe
+from services.bus import DeliveryFailed, declare_demonstrator
 from services.messages import Demo, DemoRequest
 from services.roles import PLANNER
 from services.service import ServiceOptions, ServiceRuntime
@@ -158,14 +158,11 @@ class RRTWorker:
         self.inbox = RequestInbox()
         self.cache = AnswerCache()
         keys = runtime.keys
-        self.sender = ReliableSender(
-            runtime.session,
+        self.sender = runtime.reliable_sender(
             keys.demo_answer,
             keys.demo_ack,
-            runtime.rejected,
             ack_timeout=ack_timeout,
             attempts=None,  # until acked or stopping: a demo is never dropped here
-            seal=runtime.options.seal,
         )
 
     def on_request(self, request: DemoRequest) -> None:
@@ -268,13 +265,8 @@ def run_rrt_worker(
     with ServiceRuntime(options, role="oracle", ident=worker_id) as runtime:
         assert runtime.session is not None
         worker = RRTWorker(runtime, config, worker_id, min_seconds, ack_timeout)
-        requests = subscribe(
-            runtime.session,
-            runtime.keys.demo_request(worker_id),
-            DemoRequest,
-            worker.on_request,
-            runtime.rejected,
-            seal=options.seal,
+        requests = runtime.subscribe(
+            runtime.keys.demo_request(worker_id), DemoRequest, worker.on_request
         )
         thread = threading.Thread(target=worker.serve, name=f"oracle-{worker_id}", daemon=True)
         thread.start()

@@ -45,7 +45,7 @@ from early.methods import UPFRONT_METHODS, make_query_rule, upfront_demo_starts,
 from early.query import EarlyQuery, query_id
 from early.run_dir import BROKER_STATE_FILE as STATE_FILE
 from early.run_dir import QueryRow, RunDirectory
-from services.bus import Publisher, publisher, subscribe, watch_demonstrators
+from services.bus import Publisher, watch_demonstrators
 from services.messages import (
     BrokerStatus,
     Demo,
@@ -178,41 +178,27 @@ class Broker:
 
     def start(self) -> None:
         """Declare the subscriptions; from here on, events queue up for :meth:`serve`."""
-        session, keys, rejected = self.runtime.session, self.runtime.keys, self.runtime.rejected
-        assert session is not None
+        runtime, keys = self.runtime, self.runtime.keys
+        assert runtime.session is not None
 
         def enqueue(event: Callable[[Any], BrokerEvent]) -> Callable[[Any], None]:
             return lambda msg: self.events.put(event(msg))
 
         self._subscriptions = [
-            subscribe(session, keys.episodes, EpisodeSummary, enqueue(EpisodeArrived), rejected),
-            subscribe(session, keys.demo_answer, Demo, enqueue(DemoSeen), rejected),
-            subscribe(
-                session,
-                keys.demo_ack,
-                DemoAck,
-                enqueue(AckArrived),
-                rejected,
-                seal=self.runtime.options.seal,
-            ),
-            subscribe(
-                session,
-                keys.status,
-                LearnerStatus,
-                enqueue(LearnerProgress),
-                rejected,
-                seal=self.runtime.options.seal,
-            ),
-            subscribe(session, keys.demo_return, DemoReturn, enqueue(RequestReturned), rejected),
+            runtime.subscribe(keys.episodes, EpisodeSummary, enqueue(EpisodeArrived)),
+            runtime.subscribe(keys.demo_answer, Demo, enqueue(DemoSeen)),
+            runtime.subscribe(keys.demo_ack, DemoAck, enqueue(AckArrived)),
+            runtime.subscribe(keys.status, LearnerStatus, enqueue(LearnerProgress)),
+            runtime.subscribe(keys.demo_return, DemoReturn, enqueue(RequestReturned)),
             watch_demonstrators(
-                session,
+                runtime.session,
                 keys,
                 lambda kind, ident, alive: self.events.put(
                     DemonstratorLiveness(ident, kind, alive)
                 ),
             ),
         ]
-        self._status_out = publisher(session, keys.broker_status, reliable=True)
+        self._status_out = runtime.publisher(keys.broker_status, reliable=True)
 
     def serve(self, tick: float = 0.1) -> None:
         """Apply events in order until the runtime stops; check timeouts every ``tick``."""
@@ -413,11 +399,8 @@ class Broker:
     def _request_publisher(self, worker_id: str) -> Publisher:
         pub = self._requests.get(worker_id)
         if pub is None:
-            assert self.runtime.session is not None
             key = self.runtime.keys.demo_request(worker_id)
-            pub = self._requests[worker_id] = publisher(
-                self.runtime.session, key, reliable=True, seal=self.runtime.options.seal
-            )
+            pub = self._requests[worker_id] = self.runtime.publisher(key, reliable=True)
             # A worker subscribes before it shows its token, so this is quick; a put before
             # the route is known would reach no one and wait for the timeout.
             if not pub.wait_matching(2.0):

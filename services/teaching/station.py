@@ -42,14 +42,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from early.config import TrainConfig
 from early.envs import load_task
 from early.methods import UPFRONT_METHODS
-from services.bus import (
-    DeliveryFailed,
-    ReliableSender,
-    declare_alive,
-    declare_demonstrator,
-    publisher,
-    subscribe,
-)
+from services.bus import DeliveryFailed, ReliableSender, declare_alive, declare_demonstrator
 from services.messages import (
     TLX_SCALES,
     BrokerStatus,
@@ -186,8 +179,7 @@ class TeachingStation:
     def start(self, loop: asyncio.AbstractEventLoop) -> None:
         """Subscribe and start the steady tick, on ``loop`` (the web server's)."""
         self.loop = loop
-        session, keys, rejected = self.runtime.session, self.runtime.keys, self.runtime.rejected
-        assert session is not None
+        keys = self.runtime.keys
 
         def handover(handler: Callable[[Any], None]) -> Callable[[Any], None]:
             def on_message(msg: Any) -> None:
@@ -196,48 +188,22 @@ class TeachingStation:
 
             return on_message
 
-        seal = self.runtime.options.seal
-        self._demo_sender = ReliableSender(
-            session,
-            keys.demo_answer,
-            keys.demo_ack,
-            rejected,
-            self.ack_timeout,
-            attempts=None,
-            seal=seal,
+        runtime = self.runtime
+        self._demo_sender = runtime.reliable_sender(
+            keys.demo_answer, keys.demo_ack, self.ack_timeout, attempts=None
         )
-        self._form_sender = ReliableSender(
-            session,
-            keys.task_load,
-            keys.task_load_ack,
-            rejected,
-            self.ack_timeout,
-            attempts=None,
-            seal=seal,
+        self._form_sender = runtime.reliable_sender(
+            keys.task_load, keys.task_load_ack, self.ack_timeout, attempts=None
         )
         self._senders = [self._demo_sender, self._form_sender]
-        self._returns = publisher(session, keys.demo_return, reliable=True)
+        self._returns = runtime.publisher(keys.demo_return, reliable=True)
         self._subscriptions = [
-            subscribe(
-                session,
-                keys.demo_request(self.station_id),
-                DemoRequest,
-                handover(self._on_request),
-                rejected,
-                seal=self.runtime.options.seal,
+            runtime.subscribe(
+                keys.demo_request(self.station_id), DemoRequest, handover(self._on_request)
             ),
-            subscribe(session, keys.demo_ack, DemoAck, handover(self._on_ack), rejected, seal=seal),
-            subscribe(
-                session,
-                keys.status,
-                LearnerStatus,
-                handover(self._on_status),
-                rejected,
-                seal=self.runtime.options.seal,
-            ),
-            subscribe(
-                session, keys.broker_status, BrokerStatus, handover(self._on_history), rejected
-            ),
+            runtime.subscribe(keys.demo_ack, DemoAck, handover(self._on_ack)),
+            runtime.subscribe(keys.status, LearnerStatus, handover(self._on_status)),
+            runtime.subscribe(keys.broker_status, BrokerStatus, handover(self._on_history)),
         ]
         self._spawn(self._ticks())
 
