@@ -11,7 +11,9 @@ looks at any run on a router it can reach, from the bus alone::
 
 The bus gives who is alive (liveliness tokens) and the learner's progress (its
 status messages); the metrics pages give each service's counters, CPU and memory,
-and two scrapes a listening window apart give its rates.
+and two scrapes a listening window apart give its rates. Given the run's key
+(``$EARLY_RUN_KEY``), it takes only a status sealed with it; without (an embedded run's
+key never leaves its launcher and services), it shows the status as the bus says it.
 """
 
 from __future__ import annotations
@@ -28,7 +30,16 @@ from typing import Any
 from prometheus_client.parser import text_string_to_metric_families
 
 from early.run_dir import BROKER_STATE_FILE
-from services.bus import BusConfig, Keys, RejectCounter, open_session, run_name_for, subscribe
+from services.bus import (
+    RUN_KEY_ENV,
+    BusConfig,
+    Keys,
+    RejectCounter,
+    Seal,
+    open_session,
+    run_name_for,
+    subscribe,
+)
 from services.learner.demonstrators import absence_note
 from services.messages import LearnerStatus
 
@@ -148,10 +159,17 @@ def read_held(run_dir: Path) -> list[Held]:
     ]
 
 
+def seal_from_environment() -> Seal | None:
+    """The seal of the run's key in ``$EARLY_RUN_KEY`` (None: not given, nothing is checked)."""
+    key = os.environ.get(RUN_KEY_ENV)
+    return Seal(key.encode()) if key else None
+
+
 def listen_to_bus(
-    run: str, bus: BusConfig, seconds: float
+    run: str, bus: BusConfig, seconds: float, seal: Seal | None = None
 ) -> tuple[list[str], LearnerStatus | None]:
-    """The liveliness tokens of ``run`` and its learner's last status within ``seconds``."""
+    """The liveliness tokens of ``run`` and its learner's last status within ``seconds``
+    (with a ``seal``, the last status sealed with it)."""
     keys = Keys(run)
     session = open_session(bus)
     last: list[LearnerStatus] = []
@@ -163,7 +181,7 @@ def listen_to_bus(
 
     try:
         rejected = RejectCounter("status")
-        subscriber = subscribe(session, keys.status, LearnerStatus, on_status, rejected)
+        subscriber = subscribe(session, keys.status, LearnerStatus, on_status, rejected, seal=seal)
         tokens = sorted(
             "/".join(parsed)
             for reply in session.liveliness().get(keys.alive_any(), timeout=seconds)
@@ -201,7 +219,12 @@ def observe_run(run_dir: Path, window: float = 1.0) -> RunStatus:
     started = time.monotonic()
     live = summary.get("status") is None
     tokens, learner = (
-        listen_to_bus(run, BusConfig(mode="client", connect=listing["hub"].split(",")), window)
+        listen_to_bus(
+            run,
+            BusConfig(mode="client", connect=listing["hub"].split(",")),
+            window,
+            seal_from_environment(),
+        )
         if live and listing.get("hub")
         else ([], None)
     )
@@ -251,7 +274,7 @@ def observe_run(run_dir: Path, window: float = 1.0) -> RunStatus:
 
 def observe_remote(run: str, bus: BusConfig, window: float = 1.0) -> RunStatus:
     """The status of ``run`` from the bus alone (a router or hub ``bus`` connects to)."""
-    tokens, learner = listen_to_bus(run, bus, window)
+    tokens, learner = listen_to_bus(run, bus, window, seal_from_environment())
     return RunStatus(
         run=run,
         hub=",".join(bus.connect or bus.file_endpoints("connect") or bus.listen),

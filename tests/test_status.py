@@ -2,26 +2,34 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
+import pytest
 from prometheus_client import CollectorRegistry
 
 from services.bus import (
+    RUN_KEY_ENV,
     BusConfig,
     Keys,
     RejectCounter,
+    Seal,
     declare_demonstrator,
+    loopback_endpoint,
     open_session,
+    publisher,
     subscribe,
 )
 from services.messages import DemoRequest
 from services.roles import PLANNER
-from support import Inbox, child_env, wait_for
+from services.status import observe_remote
+from support import Inbox, child_env, learner_done, wait_for
 
 EARLY = [sys.executable, "-m", "services"]
 
@@ -141,6 +149,33 @@ def see_who_holds_each_query(run_dir: Path, hub: str, run: str, env: dict[str, s
         subscription.undeclare()
     finally:
         session.close()
+
+
+def test_status_given_the_run_key_shows_only_the_sealed_status(
+    monkeypatch: pytest.MonkeyPatch,
+):
+    endpoint, keys = loopback_endpoint(), Keys("sealed")
+    hub = open_session(BusConfig.hub(endpoint))
+    genuine = publisher(hub, keys.status, reliable=True, seal=Seal(b"the run's key"))
+    forged = publisher(hub, keys.status, reliable=True)
+    stop = threading.Event()
+
+    def chatter() -> None:  # the forged status always last, so an unchecked look sees it
+        while not stop.wait(0.05):
+            genuine.send(dataclasses.replace(learner_done(7), done=False))
+            forged.send(learner_done(999))
+
+    thread = threading.Thread(target=chatter, daemon=True)
+    thread.start()
+    monkeypatch.setenv(RUN_KEY_ENV, "the run's key")
+    try:
+        view = observe_remote(keys.run, BusConfig.spoke(endpoint), window=2.0)
+    finally:
+        stop.set()
+        thread.join()
+        hub.close()
+    assert view.learner is not None and view.learner["env_step"] == 7
+    assert not view.learner["done"]
 
 
 def test_status_refuses_what_it_cannot_look_at(tmp_path: Path):
