@@ -194,9 +194,8 @@ def test_every_publisher_and_subscriber_of_the_services_is_given_the_seal():
     """Services declare theirs through their runtime, which passes the run's seal; the few
     modules that call the bus's own functions (the launcher, ``early status``) name it."""
     unsealed = []
-    for path in sorted((ROOT / "services").rglob("*.py")):
-        if path.name in ("bus.py", "service.py"):  # the definitions, and the runtime's own
-            continue
+    skipped = {ROOT / "services" / "bus.py", ROOT / "services" / "service.py"}  # the bus's own
+    for path in sorted(set((ROOT / "services").rglob("*.py")) - skipped):
         for node in ast.walk(ast.parse(path.read_text())):
             if (
                 isinstance(node, ast.Call)
