@@ -406,6 +406,9 @@ class RejectCounter:
 # The run's secret key: the launcher makes one per launch; in a run of hand-started
 # services each one is given the same (none: nothing is sealed).
 RUN_KEY_ENV = "EARLY_RUN_KEY"
+# Where an embedded run keeps its key while it runs (owner-only), so that `early status`
+# checks what it shows.
+RUN_KEY_FILE = "run_key"
 
 
 class Seal:

@@ -46,6 +46,7 @@ from early.torch_setup import THREADS_ENV
 from services.actor.episodes import actor_id, actor_seed
 from services.bus import (
     ANY_ADDRESS,
+    RUN_KEY_FILE,
     BusConfig,
     Keys,
     RejectCounter,
@@ -472,6 +473,7 @@ def run_embedded(
     done = threading.Event()
     # Only the services started here hold it: a status they did not seal is not the learner's.
     run_key = secrets.token_urlsafe(32)
+    write_private(run_dir / RUN_KEY_FILE, run_key + "\n")
 
     def on_status(status: LearnerStatus) -> None:
         if progress is not None:
@@ -574,6 +576,7 @@ def run_embedded(
         if pool is not None:
             pool.shutdown()
         discovery_path(run_dir).unlink(missing_ok=True)
+        (run_dir / RUN_KEY_FILE).unlink(missing_ok=True)
         subscriber.undeclare()
         hub.close()
     summary = json.loads((run_dir / "summary.json").read_text())
@@ -582,6 +585,13 @@ def run_embedded(
         summary["restarts"] |= pool.restarts
     write_json_atomic(run_dir / "summary.json", summary)
     return summary
+
+
+def write_private(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` readable by the run's owner only, from the first byte."""
+    path.touch(mode=0o600)
+    path.chmod(0o600)
+    path.write_text(text)
 
 
 def announce_station(options: EmbeddedOptions, run_dir: Path, env: dict[str, str]) -> None:
@@ -593,9 +603,7 @@ def announce_station(options: EmbeddedOptions, run_dir: Path, env: dict[str, str
     token = env["EARLY_TEACHING_TOKEN"]
     url = station_url(options.teach_host, options.teach_port, token)
     url_file = run_dir / "teaching_url"
-    url_file.touch(mode=0o600)
-    url_file.chmod(0o600)  # the token is a password: for the run's owner only
-    url_file.write_text(url + "\n")
+    write_private(url_file, url + "\n")  # the token is a password
     if sys.stderr.isatty():
         print(f"teaching station: open {url}", file=sys.stderr, flush=True)
     else:  # a log file: the token stays out of it

@@ -18,6 +18,7 @@ key never leaves its launcher and services), it shows the status as the bus says
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import threading
@@ -32,6 +33,7 @@ from prometheus_client.parser import text_string_to_metric_families
 from early.run_dir import BROKER_STATE_FILE
 from services.bus import (
     RUN_KEY_ENV,
+    RUN_KEY_FILE,
     BusConfig,
     Keys,
     RejectCounter,
@@ -159,9 +161,13 @@ def read_held(run_dir: Path) -> list[Held]:
     ]
 
 
-def seal_from_environment() -> Seal | None:
-    """The seal of the run's key in ``$EARLY_RUN_KEY`` (None: not given, nothing is checked)."""
+def seal_from_environment(run_dir: Path | None = None) -> Seal | None:
+    """The seal of the run's key: ``$EARLY_RUN_KEY``, else the key a live embedded run
+    keeps in ``run_dir`` (None: neither, and nothing is checked)."""
     key = os.environ.get(RUN_KEY_ENV)
+    if not key and run_dir is not None:
+        with contextlib.suppress(OSError):
+            key = (run_dir / RUN_KEY_FILE).read_text().strip()
     return Seal(key.encode()) if key else None
 
 
@@ -223,7 +229,7 @@ def observe_run(run_dir: Path, window: float = 1.0) -> RunStatus:
             run,
             BusConfig(mode="client", connect=listing["hub"].split(",")),
             window,
-            seal_from_environment(),
+            seal_from_environment(run_dir),
         )
         if live and listing.get("hub")
         else ([], None)

@@ -67,6 +67,9 @@ def test_status_names_every_service_and_the_learners_step(tmp_path: Path):
             alive={"run": run},
         )
         assert step > 0
+        # The status seen through the run directory is checked with the run's own key.
+        assert (run_dir / "run_key").stat().st_mode & 0o777 == 0o600
+        assert "EARLY_RUN_KEY" not in env
         view = json.loads(status(str(run_dir), "--json", env=env).stdout)
         assert view["state"] == "running"
         assert sorted(s["role"] for s in view["services"]) == [
@@ -91,6 +94,7 @@ def test_status_names_every_service_and_the_learners_step(tmp_path: Path):
         run.wait(timeout=120)
     after = json.loads(status(str(run_dir), "--json", env=env).stdout)
     assert after["state"] == "interrupted"
+    assert not (run_dir / "run_key").exists()
     assert not any(s["alive"] for s in after["services"])
 
 
