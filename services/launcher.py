@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import secrets
 import signal
 import subprocess
@@ -143,7 +142,6 @@ class EmbeddedOptions:
 
 
 DEMONSTRATORS = ("rrt", "human", "mixed")
-_ANY_ADDRESS = re.compile(r"^(?P<proto>[a-z-]+)/(?:0\.0\.0\.0|\[::\]):(?P<rest>.*)$")
 
 
 @dataclass(frozen=True)
@@ -169,11 +167,16 @@ def reachable_at(endpoint: str, host: str) -> str:
 
     >>> reachable_at("tls/0.0.0.0:7448", "198.18.0.1")
     'tls/198.18.0.1:7448'
+    >>> reachable_at("tcp/[::]:7447", "10.0.0.1")
+    'tcp/10.0.0.1:7447'
     >>> reachable_at("tcp/198.18.0.1:7447", "10.0.0.1")
     'tcp/198.18.0.1:7447'
     """
-    match = _ANY_ADDRESS.match(endpoint)
-    return f"{match['proto']}/{host}:{match['rest']}" if match else endpoint
+    proto, sep, address = endpoint.partition("/")
+    bound, colon, rest = address.rpartition(":")
+    if sep and colon and bound.strip("[]") in ANY_ADDRESS:
+        return f"{proto}/{host}:{rest}"
+    return endpoint
 
 
 @dataclass

@@ -28,7 +28,7 @@ import zenoh
 
 from early.config import TrainConfig
 from services.bus import BusConfig, Keys, free_port, loopback_endpoint, open_session
-from services.launcher import EmbeddedOptions
+from services.launcher import EmbeddedOptions, reachable_at
 from support import child_env, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -304,3 +304,18 @@ def test_train_on_a_ray_cluster_puts_its_hub_where_the_ray_workers_reach_it(
         assert entry["metrics_url"].startswith(f"http://{node_ip}:")
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["status"] == "completed" and summary["env_steps"] >= 400
+
+
+@pytest.mark.parametrize(
+    ("endpoint", "seen_from_another_host"),
+    [
+        ("tls/0.0.0.0:7448", "tls/198.18.0.9:7448"),
+        ("tcp/[::]:7447", "tcp/198.18.0.9:7447"),
+        ("tcp/198.18.0.1:7447", "tcp/198.18.0.1:7447"),  # a named address stays itself
+        ("tcp/localhost:7447", "tcp/localhost:7447"),
+    ],
+)
+def test_an_endpoint_on_every_interface_is_reached_at_the_hosts_address(
+    endpoint: str, seen_from_another_host: str
+):
+    assert reachable_at(endpoint, "198.18.0.9") == seen_from_another_host
