@@ -40,6 +40,7 @@ import hashlib
 import hmac
 import json
 import logging
+import os
 import random
 import re
 import socket
@@ -409,6 +410,11 @@ RUN_KEY_ENV = "EARLY_RUN_KEY"
 # Where an embedded run keeps its key while it runs (owner-only), so that `early status`
 # checks what it shows.
 RUN_KEY_FILE = "run_key"
+
+
+def run_key_from_environment() -> str | None:
+    """The run's key in ``$EARLY_RUN_KEY`` (None: not given)."""
+    return os.environ.get(RUN_KEY_ENV) or None
 
 
 class Seal:

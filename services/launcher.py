@@ -45,6 +45,7 @@ from early.torch_setup import THREADS_ENV
 from services.actor.episodes import actor_id, actor_seed
 from services.bus import (
     ANY_ADDRESS,
+    RUN_KEY_ENV,
     RUN_KEY_FILE,
     BusConfig,
     Keys,
@@ -58,7 +59,7 @@ from services.bus import (
 )
 from services.learner.demonstrators import absence_note
 from services.messages import LearnerStatus
-from services.service import LAUNCHER_PID_ENV, RUN_KEY_ENV, torch_threads
+from services.service import LAUNCHER_PID_ENV, torch_threads
 from services.supervision import CrashLoop, Liveliness, RestartPolicy
 
 if TYPE_CHECKING:
@@ -476,7 +477,6 @@ def run_embedded(
     done = threading.Event()
     # Only the services started here hold it: a status they did not seal is not the learner's.
     run_key = secrets.token_urlsafe(32)
-    write_private(run_dir / RUN_KEY_FILE, run_key + "\n")
 
     def on_status(status: LearnerStatus) -> None:
         if progress is not None:
@@ -539,6 +539,7 @@ def run_embedded(
         write_services_json(run_dir, endpoint, services, ray_services, metrics_url)
 
     try:
+        write_private(run_dir / RUN_KEY_FILE, run_key + "\n")
         for service in services:
             start(service)
         listed()

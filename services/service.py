@@ -38,7 +38,6 @@ from prometheus_client import CollectorRegistry, ProcessCollector, start_http_se
 
 from early.torch_setup import threads_from_environment, usable_cores
 from services.bus import (
-    RUN_KEY_ENV,
     BusConfig,
     Keys,
     Publisher,
@@ -48,6 +47,7 @@ from services.bus import (
     declare_alive,
     open_session,
     publisher,
+    run_key_from_environment,
     subscribe,
 )
 from services.messages import Message
@@ -59,10 +59,6 @@ M = TypeVar("M", bound=Message)
 # Set by the embedded launcher for the services it starts: its pid.
 LAUNCHER_PID_ENV = "EARLY_LAUNCHER_PID"
 LAUNCHER_CHECK_EVERY = 1.0  # seconds between two looks at whether the launcher is alive
-
-
-def run_key_from_environment() -> str | None:
-    return os.environ.get(RUN_KEY_ENV) or None
 
 
 def torch_threads(role: str) -> int:

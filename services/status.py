@@ -11,9 +11,10 @@ looks at any run on a router it can reach, from the bus alone::
 
 The bus gives who is alive (liveliness tokens) and the learner's progress (its
 status messages); the metrics pages give each service's counters, CPU and memory,
-and two scrapes a listening window apart give its rates. Given the run's key
-(``$EARLY_RUN_KEY``), it takes only a status sealed with it; without (an embedded run's
-key never leaves its launcher and services), it shows the status as the bus says it.
+and two scrapes a listening window apart give its rates. It takes only a learner
+status sealed with the run's key when it has the key: ``$EARLY_RUN_KEY``, or the
+``run_key`` file a live embedded run keeps in its directory; without, it shows the
+status as the bus says it.
 """
 
 from __future__ import annotations
@@ -32,13 +33,13 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from early.run_dir import BROKER_STATE_FILE
 from services.bus import (
-    RUN_KEY_ENV,
     RUN_KEY_FILE,
     BusConfig,
     Keys,
     RejectCounter,
     Seal,
     open_session,
+    run_key_from_environment,
     run_name_for,
     subscribe,
 )
@@ -161,10 +162,10 @@ def read_held(run_dir: Path) -> list[Held]:
     ]
 
 
-def seal_from_environment(run_dir: Path | None = None) -> Seal | None:
+def run_seal(run_dir: Path | None = None) -> Seal | None:
     """The seal of the run's key: ``$EARLY_RUN_KEY``, else the key a live embedded run
     keeps in ``run_dir`` (None: neither, and nothing is checked)."""
-    key = os.environ.get(RUN_KEY_ENV)
+    key = run_key_from_environment()
     if not key and run_dir is not None:
         with contextlib.suppress(OSError):
             key = (run_dir / RUN_KEY_FILE).read_text().strip()
@@ -229,7 +230,7 @@ def observe_run(run_dir: Path, window: float = 1.0) -> RunStatus:
             run,
             BusConfig(mode="client", connect=listing["hub"].split(",")),
             window,
-            seal_from_environment(run_dir),
+            run_seal(run_dir),
         )
         if live and listing.get("hub")
         else ([], None)
@@ -280,7 +281,7 @@ def observe_run(run_dir: Path, window: float = 1.0) -> RunStatus:
 
 def observe_remote(run: str, bus: BusConfig, window: float = 1.0) -> RunStatus:
     """The status of ``run`` from the bus alone (a router or hub ``bus`` connects to)."""
-    tokens, learner = listen_to_bus(run, bus, window, seal_from_environment())
+    tokens, learner = listen_to_bus(run, bus, window, run_seal())
     return RunStatus(
         run=run,
         hub=",".join(bus.connect or bus.file_endpoints("connect") or bus.listen),

@@ -22,7 +22,7 @@ import numpy as np
 from early.demo_store import DemoStore
 from early.envs import ACTION_DIM, OBS_DIM, load_task
 from early.oracle import RRTStarOracle
-from services.bus import BusConfig, Keys, Publisher, Seal, open_session, publisher
+from services.bus import RUN_KEY_ENV, BusConfig, Keys, Publisher, Seal, open_session, publisher
 from services.launcher import run_name_for
 from services.messages import (
     Credit,
@@ -37,7 +37,6 @@ from services.messages import (
     TransitionBatch,
     Weights,
 )
-from services.service import RUN_KEY_ENV
 from support import metric, wait_for
 from test_supervision import pid_of, services, training, wait_for_first_evaluation
 

@@ -44,6 +44,7 @@ from early.envs import load_task
 from early.envs.dynamics import outside_map, segments_touch
 from early.oracle import RRTStarOracle
 from services.bus import (
+    RUN_KEY_ENV,
     BusConfig,
     Keys,
     RejectCounter,
@@ -59,7 +60,6 @@ from services.launcher import EmbeddedOptions, plan_services
 from services.messages import BrokerStatus, DemoRequest, DemoReturn
 from services.query_broker.dispatcher import Dispatcher
 from services.roles import PERSON, PLANNER
-from services.service import RUN_KEY_ENV
 from services.teaching.server import masked
 from services.teaching.session import Phase, TeachingSession
 from support import scrape, wait_for
