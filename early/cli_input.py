@@ -27,6 +27,7 @@ import numpy as np
 # typer vendors its own click, whose exceptions are not the click package's.
 from typer._click import exceptions as click_errors
 from typer.core import TyperGroup
+from typer.exceptions import Abort
 
 from early.envs import Task
 
@@ -60,7 +61,7 @@ class UsageErrorsOnOneLine(TyperGroup):
             message = error.format_message().replace("Value error, ", "")
             print(f"error: {message}{hint}", file=sys.stderr)
             sys.exit(error.exit_code)
-        except click_errors.Abort:
+        except Abort:
             print("aborted", file=sys.stderr)
             sys.exit(1)
         # Not standalone, typer hands back the code of a typer.Exit instead of exiting.

@@ -14,10 +14,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import typer
 from typer.testing import CliRunner
 
 import early.train
-from early.cli_input import parse_count, unsolvable_task_problem
+from early.cli_input import UsageErrorsOnOneLine, parse_count, unsolvable_task_problem
 from early.envs import load_task
 from services.cli import app
 from support import child_env
@@ -216,3 +217,32 @@ def test_a_task_no_demonstrator_can_solve_is_refused_in_seconds(tmp_path: Path):
     result = invoke(["train", "--inline", "--task", str(task), "--run-dir", str(run_dir)])
     assert "the RRT* demonstrator reached the goal from none" in refused(result, "--task")
     assert not run_dir.exists()
+
+
+def test_a_failure_inside_a_command_surfaces_as_itself(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+):
+    def broken(*args: Any, **kwargs: Any) -> dict[str, Any]:
+        raise RuntimeError("the trainer broke")
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(early.train, "train", broken)
+    result = invoke(["train", "--inline", "--steps", "2000"])
+    assert isinstance(result.exception, RuntimeError), result.exception
+    assert "the trainer broke" in str(result.exception)
+
+
+def test_end_of_input_says_aborted_and_an_interrupt_exits_130():
+    group = typer.Typer(cls=UsageErrorsOnOneLine)
+
+    @group.command()
+    def read() -> None:
+        raise EOFError
+
+    @group.command()
+    def wait() -> None:
+        raise KeyboardInterrupt
+
+    ended = CliRunner().invoke(group, ["read"])
+    assert ended.exit_code == 1 and ended.stderr.strip().endswith("aborted"), ended.stderr
+    assert CliRunner().invoke(group, ["wait"]).exit_code == 130
