@@ -470,6 +470,16 @@ def train(
     autotune_entropy: Annotated[
         bool, typer.Option(help="Learn SAC's temperature.", rich_help_panel=SAC_PANEL)
     ] = SAC_DEFAULTS.autotune_entropy,
+    gamma: Annotated[
+        float | None,
+        typer.Option(
+            help="The discount of the method's learner (SAC's, sac-value's or DDPG-LfD's); "
+            "default: that learner's.",
+            parser=real(positive=True),
+            rich_help_panel=SAC_PANEL,
+            show_default=False,
+        ),
+    ] = None,
     alpha: Annotated[
         float,
         typer.Option(
@@ -730,7 +740,13 @@ def train(
     """Train an agent and write its run directory."""
     from early.config import TrainConfig
     from early.envs import TaskError, load_task
-    from early.methods import DISTRIBUTED_METHODS, METHODS, compiles_by_default, validate
+    from early.methods import (
+        DISTRIBUTED_METHODS,
+        METHODS,
+        compiles_by_default,
+        discount_section,
+        validate,
+    )
     from early.torch_setup import threads_from_environment
     from early.train import train as run_training
 
@@ -812,6 +828,11 @@ def train(
         sac=SACConfig(**(nested.get("sac", {}) | sac_settings)),
         **{name: sections[name](**settings) for name, settings in nested.items() if name != "sac"},
     )
+    if gamma is not None:
+        if (section := discount_section(config)) is None:
+            _fail(f"--gamma: {method} learns no values, so it has no discount")
+        learner_settings = dataclasses.replace(getattr(config, section), gamma=gamma)
+        config = dataclasses.replace(config, **{section: learner_settings})
     launch_given = {
         "--inline": inline,
         "--actors": actors is not None,
@@ -845,7 +866,7 @@ def train(
         threads_from_environment()
     except ValueError as error:
         fields = [f.name for f in dataclasses.fields(TrainConfig) if f.name not in CONFIG_SECTIONS]
-        _fail(name_flags(str(error), [*fields, *sac_settings]))
+        _fail(name_flags(str(error), [*fields, *sac_settings, "gamma"]))
     from early.torch_setup import resolve_device
 
     try:

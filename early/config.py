@@ -235,6 +235,9 @@ class TrainConfig:
             raise ValueError(f"demo_budget must not be negative, got {self.demo_budget}")
         if self.sac.n_step < 1:
             raise ValueError(f"n_step must be at least 1, got {self.sac.n_step}")
+        for section in (self.sac, self.sac_value, self.ddpg_lfd):
+            if not 0.0 < section.gamma <= 1.0:
+                raise ValueError(f"gamma must be in (0, 1], got {section.gamma}")
         choices = {
             "eval_protocol": PROTOCOLS,
             "learner": LEARNERS,

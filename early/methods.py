@@ -158,6 +158,17 @@ def load_agent_policy(
     raise ValueError(f"no policy in this checkpoint (method {checkpoint.get('method')})")
 
 
+def discount_section(config: TrainConfig) -> str | None:
+    """The config section whose ``gamma`` the method's learner discounts by: ``sac``,
+    ``sac_value`` or ``ddpg_lfd``; ``None`` for behaviour cloning, which learns no values."""
+    agent = METHODS[config.method].agent
+    if agent == BCAgent.build:
+        return None
+    if agent == DDPGLfD.build:
+        return "ddpg_lfd"
+    return "sac_value" if config.learner == "sac-value" else "sac"
+
+
 def upfront_demo_starts(config: TrainConfig, task: Task) -> np.ndarray:
     """The demo starts of demo-then-train methods: uniform over the task's start distribution.
 

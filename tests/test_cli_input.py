@@ -77,6 +77,9 @@ def refused(result: Any, flag: str) -> str:
         (["--method", "ddpg-lfd", "--alpha", "0.1"], "--alpha"),
         (["--inline", "--learner", "sac-value", "--no-autotune-entropy"], "--autotune-entropy"),
         (["--no-such-flag"], "--no-such-flag"),
+        (["--gamma", "0"], "--gamma"),
+        (["--gamma", "1.5"], "--gamma"),
+        (["--method", "bc", "--gamma", "0.9"], "--gamma"),
     ],
 )
 def test_train_refuses_bad_input_in_one_line_naming_the_flag(
@@ -187,11 +190,34 @@ def test_a_config_file_sets_options_and_nested_settings(
 
 
 @pytest.mark.parametrize(
+    ("args", "section"),
+    [
+        (["--method", "early"], "sac"),
+        (["--method", "gail"], "sac"),
+        (["--method", "sac-lfd", "--learner", "sac-value"], "sac_value"),
+        (["--method", "ddpg-lfd"], "ddpg_lfd"),
+    ],
+)
+def test_gamma_sets_the_discount_of_the_methods_learner_alone(
+    args: list[str], section: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+):
+    seen = capture_train(monkeypatch)
+    run = ["train", "--inline", "--steps", "3000", "--eval-every", "1000", "--no-compile"]
+    result = invoke([*run, *args, "--gamma", "0.9", "--run-dir", str(tmp_path / "r")])
+    assert result.exit_code == 0, result.output
+    (config,) = seen
+    discounts = {name: getattr(config, name).gamma for name in ("sac", "sac_value", "ddpg_lfd")}
+    assert discounts.pop(section) == 0.9
+    assert all(gamma == 0.99 for gamma in discounts.values()), discounts
+
+
+@pytest.mark.parametrize(
     ("text", "words"),
     [
         ("bogus = 1\n", "unknown key 'bogus'"),
         ("[gail]\nnope = 1\n", "[gail] nope: unknown key"),
         ("[sac]\nalpha = 0.3\n", "the option --alpha"),
+        ("[sac]\ngamma = 0.9\n", "the option --gamma"),
         ("[bc]\nbatch_size = 1.5\n", "[bc] batch_size"),
         ("seed = -1\n", "--seed"),
         ("steps = [\n", "not valid TOML"),
