@@ -16,7 +16,7 @@ The yardstick is the same data passed inline in one process: the episode's array
 straight into a ``DualReplay``, and the learner's tensors straight into an actor's
 copies with ``load_state_dict``.
 
-The bus here is unsealed; what a run's seal (``services.bus.Seal``) adds is timed
+The bus here is unsealed; what a run's seal (``services.seal.Seal``) adds is timed
 apart, in this process: sealing and checking an actor's 16-step ``TransitionBatch``
 (and a 200-step one) against encoding it, the best of ``--seals`` rounds of 20 calls::
 
@@ -29,6 +29,7 @@ The last line is ``zenoh/inline: transitions R.RRx, weights latency R.Rx``.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import statistics
 import subprocess
@@ -49,7 +50,6 @@ from services.bus import (
     BusConfig,
     Keys,
     RejectCounter,
-    Seal,
     loopback_endpoint,
     open_session,
     publisher,
@@ -57,6 +57,7 @@ from services.bus import (
 )
 from services.learner.weights import load_tensors, sac_tensors
 from services.messages import TransitionBatch, Weights, encode
+from services.seal import ReplayGuard, Seal, new_sender_id
 
 EPISODE = 200  # transitions per batch here: one message per episode
 CONTROL = "bench/transport/control"  # json replies from the child, reliable
@@ -94,7 +95,13 @@ def seal_cost(steps: int, rounds: int) -> tuple[int, float, float]:
     batch = episode_batch(0, np.random.default_rng(1), steps)
     seal, payload = Seal(b"bench/transport's run key"), encode(batch)
     encoding = best_microseconds(lambda: encode(batch), rounds)
-    sealing = best_microseconds(lambda: seal.holds(payload, seal.of(payload)), rounds)
+    sender, counts, guard = new_sender_id(), itertools.count(), ReplayGuard()
+
+    def seal_and_check() -> None:
+        opened = seal.opened(payload, seal.of(payload, sender, next(counts), time.time()))
+        assert opened is not None and guard.problem(opened, time.time()) is None
+
+    sealing = best_microseconds(seal_and_check, rounds)
     return len(payload), encoding, sealing
 
 

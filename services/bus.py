@@ -22,8 +22,9 @@ which resends under the same query id until the learner's :class:`DemoAck` arriv
     sender = ReliableSender(session, keys.demo_answer, keys.demo_ack, rejected)
     delivery = sender.send(Demo.from_trajectory(query_id, "rrt-0", trajectory))
 
-In a run with a key, each of these takes the run's :class:`Seal` (``seal=``), and a
-service's own :class:`~services.service.ServiceRuntime` passes it to every one.
+In a run with a key, each of these takes the run's :class:`~services.seal.Seal`
+(``seal=``), and a service's own :class:`~services.service.ServiceRuntime` passes it
+to every one.
 
 Topology. Zenoh peers do not forward for one another (there is no peer
 link-state routing in zenoh 1.x), so a set of processes on explicit endpoints
@@ -36,11 +37,9 @@ scouting stays off: it crosses into whatever else is on the LAN.
 
 from __future__ import annotations
 
-import hashlib
-import hmac
+import itertools
 import json
 import logging
-import os
 import random
 import re
 import socket
@@ -56,6 +55,7 @@ from prometheus_client import REGISTRY, CollectorRegistry, Counter
 
 from services.messages import REASONS, BadMessage, DemoAck, Message, decode, encode
 from services.roles import DEMONSTRATOR, DEMONSTRATOR_KINDS, DemonstratorKind
+from services.seal import ReplayGuard, Seal, new_sender_id
 
 log = logging.getLogger(__name__)
 
@@ -327,8 +327,10 @@ class Keys:
 # --------------------------------------------------------------------------- rejections
 
 # Reasons past the codec's: the handler raised, the codec itself failed, a payload had no
-# seal of the run's key, a demo answered no query the broker issued, or one stored already.
+# seal of the run's key, a demo answered no query the broker issued, or one stored already;
+# a sealed copy this receiver took before, or one too old to take (services.seal).
 RECEIVER_REASONS = ("decode_error", "handler_error", "unsealed", "unknown_query", "duplicate")
+RECEIVER_REASONS += ("replayed", "stale")
 
 _counters_lock = threading.Lock()
 _counters: dict[int, tuple[CollectorRegistry, Counter]] = {}
@@ -402,50 +404,6 @@ class RejectCounter:
         return value or 0.0
 
 
-# --------------------------------------------------------------------------- seals
-
-# The run's secret key: the launcher makes one per launch; in a run of hand-started
-# services each one is given the same (none: nothing is sealed).
-RUN_KEY_ENV = "EARLY_RUN_KEY"
-# Where an embedded run keeps its key while it runs (owner-only), so that `early status`
-# checks what it shows.
-RUN_KEY_FILE = "run_key"
-
-
-def run_key_from_environment() -> str | None:
-    """The run's key in ``$EARLY_RUN_KEY`` (None: not given)."""
-    return os.environ.get(RUN_KEY_ENV) or None
-
-
-class Seal:
-    """An HMAC of each payload under the run's key, sent as the sample's attachment.
-
-    In a run with a key every message is sealed by its sender and checked by each of
-    its receivers, whatever its kind: every kind can harm a run when forged (a status
-    ends it, transitions and demos poison what the learner trains on, a summary steers
-    the broker's queries, credit lets an actor run ahead, a return or a form is taken
-    as a person's), and one rule for all needs no judging which kinds matter. A process
-    that joined the bus without the run's key is heard by no service. Sealing and
-    checking an actor's 16-step ``TransitionBatch`` takes 4-6 us, under a fifth of
-    encoding it (docs/performance.md)::
-
-        seal = Seal(b"the run's key")
-        out = publisher(session, keys.status, reliable=True, seal=seal)
-        subscribe(session, keys.status, LearnerStatus, on_status, rejected, seal=seal)
-    """
-
-    def __init__(self, key: bytes):
-        if not key:
-            raise ValueError("a seal needs a non-empty key")
-        self._key = key
-
-    def of(self, payload: bytes | bytearray | memoryview) -> bytes:
-        return hmac.new(self._key, payload, hashlib.sha256).digest()
-
-    def holds(self, payload: bytes, attachment: bytes | None) -> bool:
-        return attachment is not None and hmac.compare_digest(self.of(payload), attachment)
-
-
 # --------------------------------------------------------------------------- pub / sub
 
 
@@ -462,11 +420,13 @@ def subscribe(
 
     ``on_message`` runs on a Python thread of zenoh's, one message at a time per
     subscriber: keep it short (append to a queue) or it holds up delivery. With a
-    ``seal``, a payload without its seal is dropped as ``unsealed``.
+    ``seal``, a payload without its seal is dropped as ``unsealed``, and a sealed copy
+    taken once already, or sealed too long ago, as ``replayed`` or ``stale``.
     """
     kind = message_type.KIND
     limit = message_type.MAX_BYTES if max_bytes is None else max_bytes
     rejected.expect(kind)
+    guard = ReplayGuard()
 
     def on_sample(sample: zenoh.Sample) -> None:
         where = str(sample.key_expr)
@@ -478,8 +438,11 @@ def subscribe(
             payload = sample.payload.to_bytes()
             if seal is not None:
                 attachment = sample.attachment
-                if not seal.holds(payload, None if attachment is None else attachment.to_bytes()):
+                opened = seal.opened(payload, None if attachment is None else attachment.to_bytes())
+                if opened is None:
                     raise BadMessage("unsealed", "no seal of the run's key")
+                if problem := guard.problem(opened, time.time()):
+                    raise BadMessage(problem, f"count {opened.count} of its publisher")
             msg = decode(payload, message_type, limit)
         except BadMessage as err:
             rejected.reject(kind, err.reason, err.detail, where)
@@ -507,6 +470,8 @@ class Publisher:
         self._pub = zenoh_publisher
         self.reliable = reliable
         self.seal = seal
+        self._sender = new_sender_id()
+        self._counts = itertools.count()  # next() is atomic: a resend thread may put too
 
     @property
     def key(self) -> str:
@@ -525,7 +490,8 @@ class Publisher:
             self._pub.put(payload)
             return
         raw = payload.to_bytes() if isinstance(payload, zenoh.ZBytes) else payload
-        self._pub.put(payload, attachment=self.seal.of(raw))
+        seal = self.seal.of(raw, self._sender, next(self._counts), time.time())
+        self._pub.put(payload, attachment=seal)
 
     @property
     def matching(self) -> bool:

@@ -45,12 +45,9 @@ from early.torch_setup import THREADS_ENV
 from services.actor.episodes import actor_id, actor_seed
 from services.bus import (
     ANY_ADDRESS,
-    RUN_KEY_ENV,
-    RUN_KEY_FILE,
     BusConfig,
     Keys,
     RejectCounter,
-    Seal,
     free_port,
     open_session,
     run_name_for,
@@ -59,6 +56,7 @@ from services.bus import (
 )
 from services.learner.demonstrators import absence_note
 from services.messages import LearnerStatus
+from services.seal import RUN_KEY_ENV, RUN_KEY_FILE, Seal
 from services.service import LAUNCHER_PID_ENV, torch_threads
 from services.supervision import CrashLoop, Liveliness, RestartPolicy
 

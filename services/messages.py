@@ -18,7 +18,7 @@ dimensions such as ``"N"`` must agree across fields), and every float finite.
 :func:`encode` runs the same checks, so a sender learns about a NaN before the
 network does, and whatever it sends is something a receiver accepts. Who sent it is
 the bus's concern: in a run with a key every payload carries its seal
-(:class:`services.bus.Seal`), checked before it is decoded.
+(:class:`services.seal.Seal`), checked before it is decoded.
 
 Bounds. Whatever a receiver would trip over later is refused here, where it is
 counted and dropped before it is stored or acted on:

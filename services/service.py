@@ -43,14 +43,13 @@ from services.bus import (
     Publisher,
     RejectCounter,
     ReliableSender,
-    Seal,
     declare_alive,
     open_session,
     publisher,
-    run_key_from_environment,
     subscribe,
 )
 from services.messages import Message
+from services.seal import Seal, run_key_from_environment
 
 log = logging.getLogger(__name__)
 

@@ -32,19 +32,10 @@ from typing import Any
 from prometheus_client.parser import text_string_to_metric_families
 
 from early.run_dir import BROKER_STATE_FILE
-from services.bus import (
-    RUN_KEY_FILE,
-    BusConfig,
-    Keys,
-    RejectCounter,
-    Seal,
-    open_session,
-    run_key_from_environment,
-    run_name_for,
-    subscribe,
-)
+from services.bus import BusConfig, Keys, RejectCounter, open_session, run_name_for, subscribe
 from services.learner.demonstrators import absence_note
 from services.messages import LearnerStatus
+from services.seal import RUN_KEY_FILE, Seal, run_key_from_environment
 
 SPARK = "▁▂▃▄▅▆▇█"
 

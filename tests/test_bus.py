@@ -31,7 +31,6 @@ from services.bus import (
     Keys,
     RejectCounter,
     ReliableSender,
-    Seal,
     declare_alive,
     declare_demonstrator,
     ephemeral_ports,
@@ -61,6 +60,7 @@ from services.messages import (
     encode,
 )
 from services.roles import DEMONSTRATOR, PERSON, PLANNER
+from services.seal import MAX_AGE_SECONDS, Seal, new_sender_id
 from support import Inbox
 
 WAIT = 5.0  # seconds: the bound on any one wait; loopback needs milliseconds
@@ -447,6 +447,36 @@ def test_a_sealed_subscriber_takes_only_what_the_runs_key_sealed(
     time.sleep(0.2)  # the two unsealed copies went first, on other publishers: let them land
     assert [m.episode for m in inbox.items] == [3]
     assert rejected.count("episode", "unsealed") == 2
+
+
+def test_a_sealed_copy_put_again_is_taken_once_and_an_old_one_not_at_all(
+    pair: tuple[zenoh.Session, zenoh.Session], rejected: RejectCounter
+):
+    sender, receiver = pair
+    inbox, captured = Inbox(), Inbox()
+    seal = Seal(b"the run's key")
+    subscribe(receiver, keys.episodes, EpisodeSummary, inbox, rejected, seal=seal)
+    # What anyone on the bus can do without the key: record a sealed sample, put it again.
+    sender.declare_subscriber(
+        keys.episodes,
+        lambda sample: captured((sample.payload.to_bytes(), sample.attachment.to_bytes())),
+    )
+    sealed = publisher(sender, keys.episodes, reliable=True, seal=seal)
+    assert sealed.wait_matching(WAIT)
+    sealed.send(dataclasses.replace(SUMMARY, episode=1))
+    assert inbox.wait(1, WAIT) and captured.wait(1, WAIT)
+    payload, attachment = captured.items[0]
+    replay = sender.declare_publisher(keys.episodes)
+    for _ in range(3):
+        replay.put(payload, attachment=attachment)
+    old = seal.of(payload, new_sender_id(), 0, time.time() - MAX_AGE_SECONDS - 1.0)
+    replay.put(payload, attachment=old)
+    sealed.send(dataclasses.replace(SUMMARY, episode=2))
+    assert inbox.wait(2, WAIT)
+    time.sleep(0.2)
+    assert [m.episode for m in inbox.items] == [1, 2]
+    assert rejected.count("episode", "replayed") == 3
+    assert rejected.count("episode", "stale") == 1
 
 
 def test_a_burst_on_a_reliable_publisher_all_arrives(

@@ -22,7 +22,7 @@ import numpy as np
 from early.demo_store import DemoStore
 from early.envs import ACTION_DIM, OBS_DIM, load_task
 from early.oracle import RRTStarOracle
-from services.bus import RUN_KEY_ENV, BusConfig, Keys, Publisher, Seal, open_session, publisher
+from services.bus import BusConfig, Keys, Publisher, open_session, publisher
 from services.launcher import run_name_for
 from services.messages import (
     Credit,
@@ -37,6 +37,7 @@ from services.messages import (
     TransitionBatch,
     Weights,
 )
+from services.seal import RUN_KEY_ENV, Seal
 from support import metric, wait_for
 from test_supervision import pid_of, services, training, wait_for_first_evaluation
 

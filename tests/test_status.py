@@ -15,11 +15,9 @@ import pytest
 from prometheus_client import CollectorRegistry
 
 from services.bus import (
-    RUN_KEY_ENV,
     BusConfig,
     Keys,
     RejectCounter,
-    Seal,
     declare_demonstrator,
     loopback_endpoint,
     open_session,
@@ -28,6 +26,7 @@ from services.bus import (
 )
 from services.messages import DemoRequest
 from services.roles import PLANNER
+from services.seal import RUN_KEY_ENV, Seal
 from services.status import observe_remote
 from support import Inbox, child_env, learner_done, wait_for
 

@@ -44,11 +44,9 @@ from early.envs import load_task
 from early.envs.dynamics import outside_map, segments_touch
 from early.oracle import RRTStarOracle
 from services.bus import (
-    RUN_KEY_ENV,
     BusConfig,
     Keys,
     RejectCounter,
-    Seal,
     free_port,
     loopback_endpoint,
     open_session,
@@ -60,6 +58,7 @@ from services.launcher import EmbeddedOptions, plan_services
 from services.messages import BrokerStatus, DemoRequest, DemoReturn
 from services.query_broker.dispatcher import Dispatcher
 from services.roles import PERSON, PLANNER
+from services.seal import RUN_KEY_ENV, Seal
 from services.teaching.server import masked
 from services.teaching.session import Phase, TeachingSession
 from support import scrape, wait_for
