@@ -80,6 +80,7 @@ DIMENSIONS: dict[str, tuple[int, int]] = {
     "T": (1, MAX_EPISODE_STEPS),  # a demo's steps
     "T+1": (2, MAX_EPISODE_STEPS + 1),  # and its observations
     "H": (0, MAX_HISTORY),  # the broker's history is empty until the first episode
+    "Q": (0, MAX_HISTORY),  # the queries the broker lists as pending, none most of the time
 }
 
 # The reasons a payload is refused; they label the rejected-messages counter, to which
@@ -117,9 +118,27 @@ class ArraySpec:
     dtype: str = FLOAT32
 
 
-def array(*shape: int | str | None, dtype: str = FLOAT32) -> Any:
-    """Declare a numpy array field of a message: ``obs: np.ndarray = array("N", OBS_DIM)``."""
-    return field(metadata={"array": ArraySpec(tuple(shape), dtype)})
+def array(*shape: int | str | None, dtype: str = FLOAT32, empty: bool = False) -> Any:
+    """Declare a numpy array field of a message: ``obs: np.ndarray = array("N", OBS_DIM)``;
+    ``empty``: by default none long along its named dimensions (those that may be 0)."""
+    spec = ArraySpec(tuple(shape), dtype)
+    if not empty:
+        return field(metadata={"array": spec})
+    zeros = tuple(0 if isinstance(d, str) else d for d in shape)
+    return field(default_factory=lambda: np.zeros(zeros, dtype), metadata={"array": spec})
+
+
+@dataclass(frozen=True)
+class TextsSpec:
+    """A list-of-strings field whose length is a named dimension, as an array's can be."""
+
+    length: str
+
+
+def texts(length: str) -> Any:
+    """Declare a list of strings, as long as a named dimension and by default empty:
+    ``held_by: list[str] = texts("Q")``."""
+    return field(default_factory=list, metadata={"texts": TextsSpec(length)})
 
 
 def integer(low: int = 0, high: int = MAX_COUNT, **kwargs: Any) -> Any:
@@ -161,7 +180,8 @@ def message(kind: str) -> typing.Callable[[type[M]], type[M]]:
         hints = typing.get_type_hints(cls)
         cls.KIND = kind
         cls._FIELDS = {
-            f.name: f.metadata.get("array", hints[f.name]) for f in dataclasses.fields(cls)
+            f.name: f.metadata.get("array", f.metadata.get("texts", hints[f.name]))
+            for f in dataclasses.fields(cls)
         }
         cls._RANGES = {
             f.name: f.metadata.get("range", (0, MAX_COUNT))
@@ -390,11 +410,15 @@ class TaskLoad(Message):
 
 @message("broker_status")
 class BrokerStatus(Message):
-    """The broker's view, about once a second: the rule's history and the budget.
+    """The broker's view, about once a second: the rule's history, the budget, who holds what.
 
     ``history`` holds the ``H`` starts of the shifting history, oldest first, with their
-    ``uncertainties``; ``threshold`` is -1 until the history is full. Teaching stations
-    draw it (where the agent is unsure); nobody depends on receiving every copy.
+    ``uncertainties``; ``threshold`` is -1 until the history is full. The ``Q`` pending
+    queries are listed oldest first: each one's id, the demonstrator holding it ("" while
+    it waits for one), seconds since it went to them (-1 while waiting) and since it was
+    made, and how many times it was sent. Teaching stations draw the history (where the
+    agent is unsure) and ``early status --connect`` the queries; nobody depends on
+    receiving every copy.
     """
 
     history: np.ndarray = array("H", OBS_DIM)
@@ -404,6 +428,11 @@ class BrokerStatus(Message):
     pending: int
     budget: int
     demonstrators: int
+    held_queries: list[str] = texts("Q")
+    held_by: list[str] = texts("Q")
+    held_seconds: np.ndarray = array("Q", empty=True)
+    pending_seconds: np.ndarray = array("Q", empty=True)
+    attempts: np.ndarray = array("Q", empty=True)  # whole numbers, exact in float32 to 2**24
     sent_at: float = field(default_factory=now)
     version: int = SCHEMA_VERSION
 
@@ -490,6 +519,8 @@ def _to_wire(name: str, spec: Any, value: Any) -> Any:
     senders have everywhere; anything else is passed on as it is for the checks to refuse."""
     if isinstance(spec, ArraySpec):
         return _array_to_wire(name, value, spec.dtype)
+    if isinstance(spec, TextsSpec) and isinstance(value, tuple):
+        return list(value)
     if spec is int and isinstance(value, numbers.Integral) and not isinstance(value, bool):
         return operator.index(value)  # np.int64 yes, 3.7 no
     if spec is float and isinstance(value, numbers.Real) and not isinstance(value, bool):
@@ -533,6 +564,8 @@ def _from_wire(wire: Any, cls: type[M], copy: bool = True) -> M:
             raise BadMessage("missing_field", name)
         if isinstance(spec, ArraySpec):
             values[name] = _array_from_wire(name, spec, wire[name], dims, copy=copy)
+        elif isinstance(spec, TextsSpec):
+            values[name] = _texts_from_wire(name, spec, wire[name], dims)
         else:
             values[name] = _scalar_from_wire(name, spec, wire[name], copy)
         if name in cls._RANGES:
@@ -608,13 +641,7 @@ def _array_from_wire(
             raise BadMessage("bad_shape", f"{name} has shape {shape}, expected {spec.shape}")
         for got, want in zip(shape, spec.shape, strict=True):
             if isinstance(want, str):
-                if want not in dims:
-                    low, high = DIMENSIONS[want]
-                    if got < low:
-                        raise BadMessage("bad_shape", f"{name}: {want} = {got} < {low}")
-                    if got > high:
-                        raise BadMessage("too_long", f"{name}: {want} = {got} > {high}")
-                want = dims.setdefault(want, got)
+                want = _named_dimension(name, want, got, dims)
             if want is not None and got != want:
                 raise BadMessage("bad_shape", f"{name} has shape {shape}, expected {spec.shape}")
     itemsize = np.dtype(spec.dtype).itemsize
@@ -629,6 +656,25 @@ def _array_from_wire(
 
 
 _ANY_FLOAT32 = ArraySpec(())  # a weights tensor: float32 of any shape
+
+
+def _named_dimension(name: str, dimension: str, got: int, dims: dict[str, int]) -> int:
+    """The size of ``dimension`` in this message: ``got`` if it is the first field to
+    say, checked against :data:`DIMENSIONS`; else what the first one said."""
+    if dimension not in dims:
+        low, high = DIMENSIONS[dimension]
+        if got < low:
+            raise BadMessage("bad_shape", f"{name}: {dimension} = {got} < {low}")
+        if got > high:
+            raise BadMessage("too_long", f"{name}: {dimension} = {got} > {high}")
+    return dims.setdefault(dimension, got)
+
+
+def _texts_from_wire(name: str, spec: TextsSpec, value: Any, dims: dict[str, int]) -> list[str]:
+    items = _expect(name, value, list)
+    if len(items) != _named_dimension(name, spec.length, len(items), dims):
+        raise BadMessage("bad_shape", f"{name} has {len(items)} items, expected {spec.length}")
+    return [_text(f"{name}[{i}]", _expect(f"{name}[{i}]", v, str)) for i, v in enumerate(items)]
 
 
 def _expect(name: str, value: Any, typ: type) -> Any:

@@ -9,12 +9,12 @@ looks at any run on a router it can reach, from the bus alone::
     for service in status.services:
         print(service.role, service.name, service.alive)
 
-The bus gives who is alive (liveliness tokens) and the learner's progress (its
-status messages); the metrics pages give each service's counters, CPU and memory,
-and two scrapes a listening window apart give its rates. It takes only a learner
-status sealed with the run's key when it has the key: ``$EARLY_RUN_KEY``, or the
-``run_key`` file a live embedded run keeps in its directory; without, it shows the
-status as the bus says it.
+The bus gives who is alive (liveliness tokens), the learner's progress and the
+broker's pending queries with the demonstrator holding each (their status messages);
+the metrics pages give each service's counters, CPU and memory, and two scrapes a
+listening window apart give its rates. It takes only statuses sealed with the run's
+key when it has the key: ``$EARLY_RUN_KEY``, or the ``run_key`` file a live embedded
+run keeps in its directory; without, it shows them as the bus says.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from prometheus_client.parser import text_string_to_metric_families
 from early.run_dir import BROKER_STATE_FILE
 from services.bus import BusConfig, Keys, RejectCounter, open_session, run_name_for, subscribe
 from services.learner.demonstrators import absence_note
-from services.messages import LearnerStatus
+from services.messages import BrokerStatus, LearnerStatus
 from services.seal import RUN_KEY_FILE, Seal, run_key_from_environment
 
 SPARK = "▁▂▃▄▅▆▇█"
@@ -163,33 +163,72 @@ def run_seal(run_dir: Path | None = None) -> Seal | None:
     return Seal(key.encode()) if key else None
 
 
-def listen_to_bus(
-    run: str, bus: BusConfig, seconds: float, seal: Seal | None = None
-) -> tuple[list[str], LearnerStatus | None]:
-    """The liveliness tokens of ``run`` and its learner's last status within ``seconds``
-    (with a ``seal``, the last status sealed with it)."""
+@dataclass
+class BusView:
+    """What a run says on the bus in a listening window."""
+
+    tokens: list[str]  # "role/id" of each liveliness token
+    learner: LearnerStatus | None  # its last status
+    broker: BrokerStatus | None  # the broker's last status
+
+
+def listen_to_bus(run: str, bus: BusConfig, seconds: float, seal: Seal | None = None) -> BusView:
+    """The liveliness tokens of ``run`` and its learner's and broker's last status within
+    ``seconds`` (with a ``seal``, the last ones sealed with it)."""
     keys = Keys(run)
     session = open_session(bus)
-    last: list[LearnerStatus] = []
-    got = threading.Event()
+    learner: list[LearnerStatus] = []
+    broker: list[BrokerStatus] = []
+    heard = {"learner": threading.Event(), "broker": threading.Event()}
 
-    def on_status(status: LearnerStatus) -> None:
-        last[:] = [status]
-        got.set()
+    def on_learner(status: LearnerStatus) -> None:
+        learner[:] = [status]
+        heard["learner"].set()
+
+    def on_broker(status: BrokerStatus) -> None:
+        broker[:] = [status]
+        heard["broker"].set()
 
     try:
         rejected = RejectCounter("status")
-        subscriber = subscribe(session, keys.status, LearnerStatus, on_status, rejected, seal=seal)
+        subscribers = [
+            subscribe(session, keys.status, LearnerStatus, on_learner, rejected, seal=seal),
+            subscribe(session, keys.broker_status, BrokerStatus, on_broker, rejected, seal=seal),
+        ]
         tokens = sorted(
             "/".join(parsed)
             for reply in session.liveliness().get(keys.alive_any(), timeout=seconds)
             if reply.ok is not None and (parsed := keys.parse_alive(str(reply.ok.key_expr)))
         )
-        got.wait(seconds)
-        subscriber.undeclare()
+        deadline = time.monotonic() + seconds
+        for event in heard.values():
+            event.wait(max(0.0, deadline - time.monotonic()))
+        for subscriber in subscribers:
+            subscriber.undeclare()
     finally:
         session.close()
-    return tokens, (last[0] if last else None)
+    return BusView(tokens, learner[0] if learner else None, broker[0] if broker else None)
+
+
+def held_of(status: BrokerStatus) -> list[Held]:
+    """The pending queries a broker's status lists, oldest first."""
+    return [
+        Held(
+            query_id=query_id,
+            demonstrator=holder or None,
+            held_seconds=None if held < 0 else float(held),
+            pending_seconds=float(pending),
+            attempts=int(attempts),
+        )
+        for query_id, holder, held, pending, attempts in zip(
+            status.held_queries,
+            status.held_by,
+            status.held_seconds,
+            status.pending_seconds,
+            status.attempts,
+            strict=True,
+        )
+    ]
 
 
 def pid_alive(pid: int | None) -> bool:
@@ -216,7 +255,7 @@ def observe_run(run_dir: Path, window: float = 1.0) -> RunStatus:
     first = {e["name"]: scrape(e["metrics_url"]) for e in entries if e.get("metrics_url")}
     started = time.monotonic()
     live = summary.get("status") is None
-    tokens, learner = (
+    heard = (
         listen_to_bus(
             run,
             BusConfig(mode="client", connect=listing["hub"].split(",")),
@@ -224,7 +263,7 @@ def observe_run(run_dir: Path, window: float = 1.0) -> RunStatus:
             run_seal(run_dir),
         )
         if live and listing.get("hub")
-        else ([], None)
+        else BusView([], None, None)
     )
     time.sleep(max(0.0, window - (time.monotonic() - started)))
     elapsed = time.monotonic() - started
@@ -255,7 +294,8 @@ def observe_run(run_dir: Path, window: float = 1.0) -> RunStatus:
                 pending=int(after.get("early_queries_pending", 0)),
                 budget_remaining=int(after.get("early_demo_budget_remaining", 0)),
                 demonstrators_alive=int(after.get("early_demonstrators_alive", 0)),
-                held=read_held(run_dir),
+                # The broker's own word is a second fresher than its snapshot.
+                held=read_held(run_dir) if heard.broker is None else held_of(heard.broker),
             )
         states.append(state)
     return RunStatus(
@@ -263,8 +303,8 @@ def observe_run(run_dir: Path, window: float = 1.0) -> RunStatus:
         hub=listing.get("hub", ""),
         state=summary.get("status", "running" if any(s.alive for s in states) else "not running"),
         services=states,
-        on_bus=tokens,
-        learner=None if learner is None else _status_dict(learner),
+        on_bus=heard.tokens,
+        learner=None if heard.learner is None else _status_dict(heard.learner),
         success=read_success(run_dir),
         queries=queries,
     )
@@ -272,13 +312,22 @@ def observe_run(run_dir: Path, window: float = 1.0) -> RunStatus:
 
 def observe_remote(run: str, bus: BusConfig, window: float = 1.0) -> RunStatus:
     """The status of ``run`` from the bus alone (a router or hub ``bus`` connects to)."""
-    tokens, learner = listen_to_bus(run, bus, window, run_seal())
+    heard = listen_to_bus(run, bus, window, run_seal())
+    broker = heard.broker
     return RunStatus(
         run=run,
         hub=",".join(bus.connect or bus.file_endpoints("connect") or bus.listen),
-        state="running" if tokens else "not running",
-        on_bus=tokens,
-        learner=None if learner is None else _status_dict(learner),
+        state="running" if heard.tokens else "not running",
+        on_bus=heard.tokens,
+        learner=None if heard.learner is None else _status_dict(heard.learner),
+        queries=None
+        if broker is None
+        else Queries(
+            pending=broker.pending,
+            budget_remaining=max(0, broker.budget - broker.answered - broker.pending),
+            demonstrators_alive=broker.demonstrators,
+            held=held_of(broker),
+        ),
     )
 
 

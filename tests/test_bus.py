@@ -48,6 +48,7 @@ from services.messages import (
     MAX_META,
     MAX_TEXT,
     BadMessage,
+    BrokerStatus,
     Credit,
     Demo,
     DemoAck,
@@ -112,7 +113,24 @@ def examples() -> list[Message]:
         demo("q0007"),
         DemoAck(query_id="q0007", stored=True, duplicate=False),
         Credit(actor_id="actor-0", grant=5000, env_step=4100),
+        BROKER_STATUS,
     ]
+
+
+BROKER_STATUS = BrokerStatus(
+    history=np.array([[1, 2, 3, 4], [5, 6, 7, 8]], np.float32),
+    uncertainties=np.array([0.5, 0.25], np.float32),
+    threshold=0.4,
+    answered=3,
+    pending=2,
+    budget=60,
+    demonstrators=1,
+    held_queries=["q0004", "q0005"],
+    held_by=["rrt-0", ""],
+    held_seconds=np.array([2.5, -1.0], np.float32),
+    pending_seconds=np.array([3.0, 0.5], np.float32),
+    attempts=np.array([1, 0], np.float32),
+)
 
 
 def demo(query_id: str, steps: int = 3) -> Demo:
@@ -285,6 +303,15 @@ MALFORMED: list[tuple[str, type[Message], bytes, str]] = [
     ("65 dimensions", Weights, changed(SMALL_WEIGHTS, **tensor([1] * 65, bytes(4))), "bad_shape"),
     ("0 x 2**63", Weights, changed(SMALL_WEIGHTS, **tensor([0, 2**63])), "too_large"),
     ("0 x 2**64 - 1", Weights, changed(SMALL_WEIGHTS, **tensor([2**64 - 1, 0])), "too_large"),
+    ("held list short", BrokerStatus, changed(BROKER_STATUS, held_by=["rrt-0"]), "bad_shape"),
+    ("held id a number", BrokerStatus, changed(BROKER_STATUS, held_by=["rrt-0", 3]), "bad_type"),
+    ("held not a list", BrokerStatus, changed(BROKER_STATUS, held_queries="q4"), "bad_type"),
+    (
+        "held id too long",
+        BrokerStatus,
+        changed(BROKER_STATUS, held_queries=["q4", "q" * (MAX_TEXT + 1)]),
+        "too_long",
+    ),
     ("deep kind", Demo, b"\x81\xa4kind" + deep(1000), "wrong_kind"),
     ("deep version", Demo, b"\x82\xa4kind\xa4demo\xa7version" + deep(1000), "bad_version"),
 ]

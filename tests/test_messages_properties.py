@@ -54,6 +54,7 @@ from services.messages import (
     Message,
     MetaValue,
     TaskLoad,
+    TextsSpec,
     TransitionBatch,
     Weights,
     decode,
@@ -136,6 +137,8 @@ def field_values(cls: type[Message], name: str, spec: Any, dims: dict[str, int])
     if isinstance(spec, ArraySpec):
         shape = tuple(dims[d] if isinstance(d, str) else d for d in spec.shape)
         return float32s(shape)
+    if isinstance(spec, TextsSpec):
+        return st.lists(TEXT, min_size=dims[spec.length], max_size=dims[spec.length])
     if spec is int:
         low, high = cls._RANGES[name]
         return st.integers(low, high)
@@ -265,7 +268,7 @@ def mutate_array(draw: st.DrawFn, a: dict[str, Any]) -> None:
 
 # The array ones first: hypothesis draws the first choice most, and they reach deepest.
 MUTATIONS = ["array", "int", "meta", "retype", "array", "text", "int", "deep", "add", "drop"]
-MUTATIONS += ["header"]
+MUTATIONS += ["header", "texts"]
 
 
 def can(mutation: str, wire: dict[str, Any], cls: type[Message]) -> bool:
@@ -276,6 +279,8 @@ def can(mutation: str, wire: dict[str, Any], cls: type[Message]) -> bool:
         return isinstance(wire.get("meta"), dict)
     if mutation == "text":
         return any(s is str for s in cls._FIELDS.values())
+    if mutation == "texts":
+        return any(isinstance(s, TextsSpec) for s in cls._FIELDS.values())
     if mutation == "int":
         return any(s is int and n != "version" for n, s in cls._FIELDS.items())
     if mutation in ("drop", "retype"):
@@ -333,6 +338,16 @@ def mutated_payloads(draw: st.DrawFn, cls: type[Message]) -> bytes:
             if texts:
                 size = draw(st.integers(MAX_TEXT - 1, MAX_TEXT + 2))
                 wire[draw(st.sampled_from(texts))] = "x" * size
+        elif how == "texts":
+            lists = [n for n, s in cls._FIELDS.items() if isinstance(s, TextsSpec) and n in wire]
+            if lists and isinstance(items := wire[draw(st.sampled_from(lists))], list):
+                change = draw(st.sampled_from(["drop", "append", "long"]))
+                if change == "drop" and items:
+                    del items[draw(st.integers(0, len(items) - 1))]
+                elif change == "append":
+                    items.append(draw(WIRE_VALUE))
+                else:
+                    items.append("x" * draw(st.integers(MAX_TEXT - 1, MAX_TEXT + 2)))
         elif how == "deep":
             wire[draw(st.sampled_from(sorted(wire)))] = DEEP
             # str() of a list recurses out near 1000 deep; the unpacker stops at 1024.

@@ -110,6 +110,14 @@ def held_by(run_dir: Path, worker: str, env: dict[str, str]) -> tuple[dict, floa
     return (mine[0], began, ended) if mine else None
 
 
+def held_remotely(hub: str, run: str, worker: str, env: dict[str, str]) -> dict | None:
+    """A pending query ``status --connect`` says ``worker`` holds, or None."""
+    result = status("--connect", hub, "--run", run, "--json", env=env)
+    queries = json.loads(result.stdout)["queries"] if result.returncode == 0 else None
+    mine = [h for h in (queries or {}).get("held", []) if h["demonstrator"] == worker]
+    return mine[0] if mine else None
+
+
 def see_who_holds_each_query(run_dir: Path, hub: str, run: str, env: dict[str, str]) -> None:
     """Join the run as a demonstrator that takes requests and never answers: the broker
     sends it a query once the oracle has been busier more recently, and status must name
@@ -148,6 +156,14 @@ def see_who_holds_each_query(run_dir: Path, hub: str, run: str, env: dict[str, s
             300,
         )
         assert "held by played-0 for" in text
+        # From the bus alone, the broker's own status names the holder too.
+        remote = wait_for(
+            "the remote view to name it",
+            lambda: held_remotely(hub, run, worker, env),
+            120,
+            every=0.5,
+        )
+        assert remote["pending_seconds"] >= remote["held_seconds"] >= 0
         del token
         subscription.undeclare()
     finally:

@@ -47,6 +47,7 @@ from early.run_dir import BROKER_STATE_FILE as STATE_FILE
 from early.run_dir import QueryRow, RunDirectory
 from services.bus import Publisher, watch_demonstrators
 from services.messages import (
+    DIMENSIONS,
     BrokerStatus,
     Demo,
     DemoAck,
@@ -355,6 +356,7 @@ class Broker:
         rule: dict[str, Any] = self.rule.state() if self.rule is not None else {}
         threshold = rule.get("threshold")
         d = self.dispatcher
+        held = d.holdings(now)[: DIMENSIONS["Q"][1]]
         try:
             self._status_out.send(
                 BrokerStatus(
@@ -365,6 +367,14 @@ class Broker:
                     pending=len(d.pending),
                     budget=d.budget,
                     demonstrators=len(d.workers),
+                    held_queries=[h.query_id for h in held],
+                    held_by=[h.worker_id or "" for h in held],
+                    held_seconds=np.array(
+                        [-1.0 if h.held_seconds is None else h.held_seconds for h in held],
+                        np.float32,
+                    ),
+                    pending_seconds=np.array([h.pending_seconds for h in held], np.float32),
+                    attempts=np.array([h.attempts for h in held], np.float32),
                 )
             )
         except Exception:  # a status is a nicety: never let it stop the broker
