@@ -150,7 +150,7 @@ def load_agent_policy(
         value_sac = ValueSAC(OBS_DIM, ACTION_DIM, ValueSACConfig(**checkpoint["sac_value_config"]))
         value_sac.load_state_dict(checkpoint["sac_value"])
         return lambda obs: value_sac.act(obs, deterministic=deterministic)
-    restorers = {"bc": BCAgent.restore, "ddpg_lfd": DDPGLfD.restore}
+    restorers = {"bc": BCAgent.from_checkpoint, "ddpg_lfd": DDPGLfD.from_checkpoint}
     for key, restore in restorers.items():
         if key in checkpoint:
             agent = restore(checkpoint, task)

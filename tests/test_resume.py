@@ -90,12 +90,8 @@ def uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return run
 
 
-def test_resumed_inline_run_is_the_uninterrupted_run(
-    uninterrupted: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-):
-    """Killed at 400 env steps (checkpoint at 250, every demo asked for after it), then
-    resumed: the same metrics and queries as a run never stopped, no demo asked twice."""
-    run = tmp_path / "run"
+def killed_at_400(config: TrainConfig, run: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``train(config, run)`` as if SIGKILLed once it passed env step 400."""
     evaluate = Learner.maybe_evaluate
 
     def dies_at_400(self: Learner):
@@ -103,13 +99,22 @@ def test_resumed_inline_run_is_the_uninterrupted_run(
             raise Killed
         return evaluate(self)
 
-    monkeypatch.setattr(Learner, "maybe_evaluate", dies_at_400)
-    with pytest.raises(Killed):
-        train(config(1000), run)
+    with monkeypatch.context() as patch:
+        patch.setattr(Learner, "maybe_evaluate", dies_at_400)
+        with pytest.raises(Killed):
+            train(config, run)
+
+
+def test_resumed_inline_run_is_the_uninterrupted_run(
+    uninterrupted: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+):
+    """Killed at 400 env steps (checkpoint at 250, every demo asked for after it), then
+    resumed: the same metrics and queries as a run never stopped, no demo asked twice."""
+    run = tmp_path / "run"
+    killed_at_400(config(1000), run, monkeypatch)
     assert load_checkpoint(run / CHECKPOINT_FILE)["env_step"] == 250
     asked = [r["query_id"] for r in rows(run / "queries.csv")]
     assert len(asked) == 5 and all(int(r["env_step"]) > 250 for r in rows(run / "queries.csv"))
-    monkeypatch.setattr(Learner, "maybe_evaluate", evaluate)
 
     def no_oracle(self, feature):
         raise AssertionError("a stored demo was asked for again")
@@ -121,6 +126,30 @@ def test_resumed_inline_run_is_the_uninterrupted_run(
     assert rows(run / "queries.csv") == rows(uninterrupted / "queries.csv")
     full = json.loads((uninterrupted / "summary.json").read_text())
     for key in ("updates", "episodes", "demos_used", "steps_to_converge", "final_success_rate"):
+        assert summary[key] == full[key], key
+
+
+@pytest.mark.parametrize("method", ["sac-lfd", "gail", "bc", "ddpg-lfd"])
+def test_a_resumed_baseline_is_the_uninterrupted_run(
+    method: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+):
+    """Each learner's whole state is in the checkpoint: GAIL's discriminator, BC's
+    optimiser, DDPG-LfD's prioritised replay with its open n-step returns and noise."""
+    settings = TrainConfig(task="nav-1", method=method, steps=1000, seed=3, eval_every=250)
+    settings.eval_episodes, settings.checkpoint_every, settings.demo_budget = 10, 250, 5
+    full = train(settings, tmp_path / "full")
+    run = tmp_path / "run"
+    killed_at_400(settings, run, monkeypatch)
+    assert load_checkpoint(run / CHECKPOINT_FILE)["env_step"] == 250
+
+    def no_oracle(self, feature):
+        raise AssertionError("a stored demo was asked for again")
+
+    monkeypatch.setattr(train_module.RRTStarOracle, "demonstrate", no_oracle)
+    summary = train(settings, run, resume=True)
+    assert summary["status"] == "completed" and summary["env_steps"] == 1000
+    assert without_wall(run / "metrics.csv") == without_wall(tmp_path / "full" / "metrics.csv")
+    for key in ("updates", "episodes", "demos_used", "final_success_rate"):
         assert summary[key] == full[key], key
 
 

@@ -75,6 +75,20 @@ class BCAgent(Agent):
         self.updates += 1
         return Losses(critic=None, actor=loss.item(), alpha=None, mean_q=None)  # type: ignore[arg-type]
 
+    def state(self) -> dict[str, Any]:
+        """What a resumed run needs: the policy, its optimiser and the step count (the
+        demos come back from ``demos.sqlite``)."""
+        return {
+            "actor": self.actor.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "updates": self.updates,
+        }
+
+    def restore(self, state: dict[str, Any]) -> None:
+        self.actor.load_state_dict(state["actor"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.updates = state["updates"]
+
     def checkpoint(self) -> dict[str, Any]:
         return {
             "bc": self.actor.state_dict(),
@@ -83,7 +97,7 @@ class BCAgent(Agent):
         }
 
     @classmethod
-    def restore(cls, checkpoint: dict[str, Any], task: Task) -> BCAgent:
+    def from_checkpoint(cls, checkpoint: dict[str, Any], task: Task) -> BCAgent:
         """The agent a ``policy.pt`` of a BC run holds (for ``early eval``)."""
         obs_high = NavEnv(task).observation_space.high
         actor = Actor(OBS_DIM, ACTION_DIM, checkpoint["bc_hidden"], obs_high)

@@ -24,6 +24,7 @@ for learning from a few demos kept in the buffer from the start:
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from typing import Any
 
@@ -83,6 +84,25 @@ class _Table:
         self._next = (self._next + n) % self.capacity if self.ring else self._next + n
         self.size = min(self.size + n, self.capacity)
 
+    def state(self) -> dict[str, Any]:
+        return {
+            "columns": {name: column[: self.size].clone() for name, column in self.columns.items()},
+            "priorities": self.priorities[: self.size].clone(),
+            "next": self._next,
+        }
+
+    def restore(self, state: dict[str, Any]) -> None:
+        size = len(state["priorities"])
+        if size > self.capacity:
+            if self.ring:
+                raise ValueError(f"{size} rows do not fit a buffer of {self.capacity}")
+            self._grow(size)
+        for name, column in self.columns.items():
+            column[:size] = state["columns"][name]
+        self.priorities.zero_()
+        self.priorities[:size] = state["priorities"]
+        self.size, self._next = size, int(state["next"])
+
     def _grow(self, needed: int) -> None:
         capacity = max(2 * self.capacity, needed)
         for name, column in self.columns.items():
@@ -122,6 +142,20 @@ class PrioritisedReplay:
             return
         bonus = self.demo_bonus if demo else 0.0
         (self.demo if demo else self.agent).add(rows, self.max_priority + bonus)
+
+    def state(self) -> dict[str, Any]:
+        """Both tables with their priorities, demos included: their priorities moved as
+        they were replayed, so the demos a resumed learner adds again are replaced."""
+        return {
+            "demo": self.demo.state(),
+            "agent": self.agent.state(),
+            "max_priority": self.max_priority,
+        }
+
+    def restore(self, state: dict[str, Any]) -> None:
+        self.demo.restore(state["demo"])
+        self.agent.restore(state["agent"])
+        self.max_priority = state["max_priority"]
 
     def probabilities(self) -> torch.Tensor:
         """``P(i)`` over the demos, then the agent's transitions, shape ``(len(self),)``."""
@@ -291,6 +325,30 @@ class DDPGLfD(Agent):
             mean_q=q.detach().mean().item(),
         )
 
+    def state(self) -> dict[str, Any]:
+        """What a resumed run needs: networks, optimisers, the whole replay with its
+        priorities, the n-step returns still open, the exploration noise and the count."""
+        return {
+            "checkpoint": self.checkpoint(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+            "critic_optimizer": self.critic_optimizer.state_dict(),
+            "replay": self.replay.state(),
+            "n_step": copy.deepcopy(self.n_step),
+            "noise": self.noise.bit_generator.state,
+            "updates": self.updates,
+        }
+
+    def restore(self, state: dict[str, Any]) -> None:
+        networks = state["checkpoint"]["ddpg_lfd"]
+        for name in ("actor", "critic", "actor_target", "critic_target"):
+            getattr(self, name).load_state_dict(networks[name])
+        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        self.replay.restore(state["replay"])
+        self.n_step = state["n_step"]
+        self.noise.bit_generator.state = state["noise"]
+        self.updates = state["updates"]
+
     def checkpoint(self) -> dict[str, Any]:
         return {
             "ddpg_lfd": {
@@ -303,7 +361,7 @@ class DDPGLfD(Agent):
         }
 
     @classmethod
-    def restore(cls, checkpoint: dict[str, Any], task: Task) -> DDPGLfD:
+    def from_checkpoint(cls, checkpoint: dict[str, Any], task: Task) -> DDPGLfD:
         """The agent a ``policy.pt`` of a DDPG-LfD run holds (for ``early eval``)."""
         config = DDPGLfDConfig(**checkpoint["ddpg_lfd_config"])
         agent = cls(NavEnv(task).observation_space.high, config, capacity=1, seed=0)

@@ -89,6 +89,16 @@ class GAILAgent(SACAgent):
         self.discriminator_optimizer.step()
         self.discriminator_loss = loss.item()
 
+    def state(self) -> dict[str, Any]:
+        """SAC's resume state, and the discriminator's optimiser beside its weights."""
+        optimizer = self.discriminator_optimizer.state_dict()
+        return {**super().state(), "discriminator_optimizer": optimizer}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        super().restore(state)
+        self.discriminator.load_state_dict(state["checkpoint"]["discriminator"])
+        self.discriminator_optimizer.load_state_dict(state["discriminator_optimizer"])
+
     def checkpoint(self) -> dict[str, Any]:
         # Keeps SACAgent's keys, so `early eval` re-evaluates a GAIL policy as it does SAC's.
         return {
