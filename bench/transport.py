@@ -98,7 +98,9 @@ def seal_cost(steps: int, rounds: int) -> tuple[int, float, float]:
     sender, counts, guard = new_sender_id(), itertools.count(), ReplayGuard()
 
     def seal_and_check() -> None:
-        opened = seal.opened(payload, seal.of(payload, sender, next(counts), time.time()))
+        key = "early/bench/transitions"
+        attachment = seal.of(payload, key, sender, next(counts), time.time())
+        opened = seal.opened(payload, key, attachment)
         assert opened is not None and guard.problem(opened, time.time()) is None
 
     sealing = best_microseconds(seal_and_check, rounds)

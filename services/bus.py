@@ -438,7 +438,8 @@ def subscribe(
             payload = sample.payload.to_bytes()
             if seal is not None:
                 attachment = sample.attachment
-                opened = seal.opened(payload, None if attachment is None else attachment.to_bytes())
+                sealed = None if attachment is None else attachment.to_bytes()
+                opened = seal.opened(payload, where, sealed)
                 if opened is None:
                     raise BadMessage("unsealed", "no seal of the run's key")
                 if problem := guard.problem(opened, time.time()):
@@ -470,6 +471,7 @@ class Publisher:
         self._pub = zenoh_publisher
         self.reliable = reliable
         self.seal = seal
+        self._sealed_key = str(zenoh_publisher.key_expr)  # what the seal covers, made once
         self._sender = new_sender_id()
         self._counts = itertools.count()  # next() is atomic: a resend thread may put too
 
@@ -490,7 +492,7 @@ class Publisher:
             self._pub.put(payload)
             return
         raw = payload.to_bytes() if isinstance(payload, zenoh.ZBytes) else payload
-        seal = self.seal.of(raw, self._sender, next(self._counts), time.time())
+        seal = self.seal.of(raw, self._sealed_key, self._sender, next(self._counts), time.time())
         self._pub.put(payload, attachment=seal)
 
     @property

@@ -7,15 +7,17 @@ the broker's queries, credit lets an actor run ahead, a return or a form is take
 as a person's), and one rule for all needs no judging which kinds matter::
 
     seal = Seal(b"the run's key")
-    attachment = seal.of(payload, sender=publisher_id, count=7, sent_at=time.time())
-    opened = seal.opened(payload, attachment)     # None: not sealed with this key
+    attachment = seal.of(payload, "early/run/status", publisher_id, 7, time.time())
+    opened = seal.opened(payload, "early/run/status", attachment)  # None: not this key's
     guard = ReplayGuard()
     guard.problem(opened, now=time.time())        # None, then "replayed" for the same copy
 
-The attachment carries who put the copy (a publisher's random id), its count on that
-publisher and when it was put, all under the HMAC: a copy captured off the bus and put
-again is refused by a receiver that took it already, and by any receiver once it is
-older than :data:`MAX_AGE_SECONDS`.
+The HMAC covers the key expression the copy was put on, and the attachment carries
+who put it (a publisher's random id), its count on that publisher and when it was put,
+all under the HMAC: a copy captured off the bus and put on another key (a request
+meant for one demonstrator, put to another) opens for no receiver, and put again on
+its own key is refused by a receiver that took it already, and by any receiver once
+it is older than :data:`MAX_AGE_SECONDS`.
 """
 
 from __future__ import annotations
@@ -68,7 +70,7 @@ class Seal:
     """An HMAC of each payload and its header under the run's key, as the sample's attachment.
 
     Sealing and checking an actor's 16-step ``TransitionBatch``, replay check
-    included, takes about 8 us, under a fifth of encoding it (docs/performance.md).
+    included, takes about 10 us, under a fifth of encoding it (docs/performance.md).
     """
 
     def __init__(self, key: bytes):
@@ -77,19 +79,28 @@ class Seal:
         self._key = key
 
     def of(
-        self, payload: bytes | bytearray | memoryview, sender: bytes, count: int, sent_at: float
+        self,
+        payload: bytes | bytearray | memoryview,
+        key: str,
+        sender: bytes,
+        count: int,
+        sent_at: float,
     ) -> bytes:
+        """The attachment of ``payload`` put on key expression ``key``."""
         header = _HEADER.pack(sender, count, sent_at)
+        where = key.encode()
         mac = hmac.new(self._key, header, hashlib.sha256)
+        mac.update(len(where).to_bytes(4, "big") + where)
         mac.update(payload)
         return header + mac.digest()
 
-    def opened(self, payload: bytes, attachment: bytes | None) -> Opened | None:
-        """The header of a copy sealed with this key; ``None`` for any other copy."""
+    def opened(self, payload: bytes, key: str, attachment: bytes | None) -> Opened | None:
+        """The header of a copy sealed with this run's key for key expression ``key``;
+        ``None`` for any other copy."""
         if attachment is None or len(attachment) != _HEADER.size + _DIGEST_BYTES:
             return None
         sender, count, sent_at = _HEADER.unpack_from(attachment)
-        if not hmac.compare_digest(self.of(payload, sender, count, sent_at), attachment):
+        if not hmac.compare_digest(self.of(payload, key, sender, count, sent_at), attachment):
             return None
         return Opened(sender, count, sent_at)
 

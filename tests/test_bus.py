@@ -29,6 +29,7 @@ from services.bus import (
     BusConfig,
     DeliveryFailed,
     Keys,
+    Publisher,
     RejectCounter,
     ReliableSender,
     declare_alive,
@@ -496,14 +497,21 @@ def test_a_sealed_copy_put_again_is_taken_once_and_an_old_one_not_at_all(
     replay = sender.declare_publisher(keys.episodes)
     for _ in range(3):
         replay.put(payload, attachment=attachment)
-    old = seal.of(payload, new_sender_id(), 0, time.time() - MAX_AGE_SECONDS - 1.0)
+    old = seal.of(payload, keys.episodes, new_sender_id(), 0, time.time() - MAX_AGE_SECONDS - 1)
     replay.put(payload, attachment=old)
+    # Put on another key that takes the same kind, a sealed copy opens for no one there.
+    elsewhere = Inbox()
+    subscribe(receiver, keys.episodes + "-too", EpisodeSummary, elsewhere, rejected, seal=seal)
+    moved = sender.declare_publisher(keys.episodes + "-too")
+    assert Publisher(moved, reliable=True).wait_matching(WAIT)
+    moved.put(payload, attachment=attachment)
     sealed.send(dataclasses.replace(SUMMARY, episode=2))
     assert inbox.wait(2, WAIT)
     time.sleep(0.2)
     assert [m.episode for m in inbox.items] == [1, 2]
     assert rejected.count("episode", "replayed") == 3
     assert rejected.count("episode", "stale") == 1
+    assert rejected.count("episode", "unsealed") == 1 and not elsewhere.items
 
 
 def test_a_burst_on_a_reliable_publisher_all_arrives(
