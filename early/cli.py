@@ -432,6 +432,14 @@ def train(
             rich_help_panel=CORE,
         ),
     ] = "history",
+    ask_while_random: Annotated[
+        bool,
+        typer.Option(
+            help="The query rule may ask after roll-outs of the random steps; "
+            "--no-ask-while-random: only the policy's own roll-outs trigger a query.",
+            rich_help_panel=CORE,
+        ),
+    ] = True,
     count_demo_steps: Annotated[
         bool,
         typer.Option(
@@ -767,7 +775,7 @@ def train(
             "the run would end unscored"
         )
     if METHODS[method].rule is None:
-        for name in ("r_query", "history", "distinct_queries"):
+        for name in ("r_query", "history", "distinct_queries", "ask_while_random"):
             if _given(ctx, name):
                 _fail(f"{flag_of(name)} is a setting of the episode query rule; {method} has none")
     from early.agent import SACAgent
@@ -816,6 +824,7 @@ def train(
         r_query=r_query,
         history=history,
         distinct_queries=distinct_queries,
+        ask_while_random=ask_while_random,
         random_steps=random_steps,
         mean_episodes_every=mean_episodes_every,
         eval_protocol=eval_protocol,

@@ -192,6 +192,10 @@ class TrainConfig:
     distinct_queries: bool = False  # a variant of the rule: see EarlyQuery(distinct=True)
     buffer_capacity: int = 1_000_000
     random_steps: int = 0  # uniform random actions before the policy takes over
+    # Whether the query rule may ask after a roll-out of those random steps. Off, their
+    # roll-outs enter its history but only the policy's own trigger a query: the budget
+    # goes on where the policy is unsure, not where random actions led.
+    ask_while_random: bool = True
     # Every this many training episodes, one acts with the policy's mean action, as the
     # task protocol evaluates it (0: never). Sampled actions leave the critics no data
     # on where the mean action goes, so a point where the mean stands still can stay

@@ -204,6 +204,7 @@ def validate(config: TrainConfig) -> None:
             )
     for name, used in (
         ("count_demo_steps", config.count_demo_steps),
+        ("ask_while_random", not config.ask_while_random),
         ("threshold_rule", config.threshold_rule != "history"),
     ):
         if used and method.rule is None:

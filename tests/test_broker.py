@@ -11,6 +11,7 @@ closed by its fixture; waits poll with generous deadlines (the machine is shared
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -45,9 +46,9 @@ from services.messages import Demo, DemoAck, DemoRequest, EpisodeSummary
 from services.query_broker import BudgetExceeded, Dispatcher, Send
 from services.query_broker.broker import Broker
 from services.query_broker.dispatcher import Holding
-from services.query_broker.events import EpisodeArrived
+from services.query_broker.events import EpisodeArrived, LearnerProgress
 from services.service import ServiceOptions, ServiceRuntime
-from support import metric, sample, scrape, wait_for
+from support import learner_done, metric, sample, scrape, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 FEATURE = np.array([5.0, 4.0, 10.0, 16.0], np.float32)
@@ -278,6 +279,24 @@ def test_a_restarted_broker_keeps_its_ids_budget_and_history(tmp_path: Path):
     assert second.dispatcher.remaining == 0 and second.rule.used == 3
     with pytest.raises(ValueError, match="from a early run"):
         broker(TrainConfig(task="nav-1", method="sac-lfd"))
+
+
+def test_held_while_random_the_rule_asks_only_after_the_policys_own_roll_outs(tmp_path: Path):
+    config = TrainConfig(task="nav-1", method="early", demo_budget=5, history=2, r_query=0.5)
+    config.random_steps, config.ask_while_random = 250, False
+    runtime = ServiceRuntime(ServiceOptions(run="held"), role="broker", ident="0")
+    broker = Broker(runtime, config, tmp_path, request_timeout=30.0)
+    starts = load_task("nav-1").sample_initial_states(np.random.default_rng(4), 8)
+    for i in range(4):  # env steps 50 to 200: random actions, uncertainty rising
+        broker.handle(EpisodeArrived(summary(i, starts[i], 1.0 + i)))
+    assert not broker.dispatcher.pending and broker.rule is not None
+    assert len(broker.rule.uncertainties) == 2  # they entered the history all the same
+    broker.handle(EpisodeArrived(summary(4, starts[4], 9.0)))  # env step 250: the policy's
+    assert sorted(broker.dispatcher.pending) == ["q0001"]
+    # The learner's own count, once heard, is the one that decides.
+    broker.handle(LearnerProgress(dataclasses.replace(learner_done(100), done=False)))
+    broker.handle(EpisodeArrived(summary(5, starts[5], 20.0)))
+    assert sorted(broker.dispatcher.pending) == ["q0001"]
 
 
 @pytest.mark.parametrize("method", ["sac-lfd", "sac"])

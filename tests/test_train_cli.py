@@ -453,3 +453,19 @@ def test_random_steps_default_to_a_twentieth_of_the_run_on_the_sac_learner_only(
     assert result.returncode == 0, result.stderr
     config = json.loads((tmp_path / "r" / "config.json").read_text())["config"]
     assert config["random_steps"] == random_steps
+
+
+def query_steps(run_dir: Path) -> list[int]:
+    with (run_dir / "queries.csv").open() as rows:
+        return [int(row["env_step"]) for row in csv.DictReader(rows)]
+
+
+def test_held_while_random_the_first_query_follows_the_random_steps(tmp_path: Path):
+    args = ["train", "--inline", "--steps", "1200", "--eval-every", "600", "--eval-episodes"]
+    args += ["10", "--random-steps", "600", "--history", "3", "--r-query", "0.5"]
+    args += ["--demo-budget", "4", "--no-compile"]
+    asking = run_cli([*args, "--run-dir", str(tmp_path / "asks")], tmp_path)
+    held = run_cli([*args, "--no-ask-while-random", "--run-dir", str(tmp_path / "h")], tmp_path)
+    assert asking.returncode == held.returncode == 0, asking.stderr + held.stderr
+    assert min(query_steps(tmp_path / "asks")) < 600  # the same seed asks early unheld
+    assert query_steps(tmp_path / "h") and min(query_steps(tmp_path / "h")) >= 600

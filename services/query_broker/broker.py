@@ -288,10 +288,11 @@ class Broker:
                 "episode", "bad_feature", detail, self.runtime.keys.episodes
             )
             return
-        decision = self.rule.decide(msg.phi, msg.uncertainty)
+        step = self.learner_step if self.learner_step is not None else msg.env_steps
+        may_ask = self.config.ask_while_random or step >= self.config.random_steps
+        decision = self.rule.decide(msg.phi, msg.uncertainty, may_ask)
         self._dirty = True
         if self.tensorboard is not None:
-            step = self.learner_step if self.learner_step is not None else msg.env_steps
             seen = {"episode/uncertainty": msg.uncertainty, "query/threshold": decision.threshold}
             self.tensorboard.scalars(step, seen)
         if decision.threshold is not None:
@@ -300,7 +301,7 @@ class Broker:
             return
         info = {
             # The learner's count when we have heard it; a lone actor's own count is the same.
-            "env_step": self.learner_step if self.learner_step is not None else msg.env_steps,
+            "env_step": step,
             "uncertainty": decision.feature_uncertainty,
             "threshold": decision.threshold,
             "trigger_uncertainty": msg.uncertainty,
