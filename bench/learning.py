@@ -118,7 +118,8 @@ def summarize_metrics(run_dir: Path) -> dict:
         **protocols[own],
         "protocols": protocols,
         "demos_used": int(rows[-1]["demos_used"]),
-        "wall_seconds": float(rows[-1]["wall_seconds"]),
+        # Run data kept in docs/runs holds the success columns alone; its summary the time.
+        "wall_seconds": float(rows[-1].get("wall_seconds") or summary.get("wall_seconds", "nan")),
         "env_steps": steps[-1],
     }
 
