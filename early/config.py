@@ -46,18 +46,21 @@ or ``sac-value`` (the paper's code: a state-value network, :class:`early.sac_val
 class SACConfig:
     """SAC hyper-parameters.
 
-    Network sizes, learning rate, discount, batch and target rate are the reference
-    code's; rewards are learned on their raw +-1000 scale with a tuned temperature,
+    Network sizes, learning rate, batch and target rate are the reference code's,
+    the discount is shorter (0.95 against its 0.99); rewards are learned on their raw
+    +-1000 scale with a tuned temperature,
     the networks see raw map coordinates, as the reference's do, and the critics'
     hidden layers are layer-normalised. Without layer norm the critics over-estimated
     actions they had not seen and the policy collapsed again and again on nav-1;
     with coordinates scaled to [0, 1] it converged at a median of 20 000 steps
-    against 7 000 raw (docs/results.md).
+    against 7 000 raw (docs/results.md). At 0.99 a critic valued standing still near a
+    wall by its own value, each backup lowering it by 1 %, less than its error there,
+    and policies that stood still held nav-2 and nav-3 below the expert level.
     """
 
     hidden: int = 256
     learning_rate: float = 3e-4
-    gamma: float = 0.99
+    gamma: float = 0.95
     tau: float = 0.01  # soft target update rate
     batch_size: int = 128
     reward_scale: float = 1.0  # rewards are multiplied by this before learning (Haarnoja 2018)
@@ -131,7 +134,7 @@ class DDPGLfDConfig:
     hidden: int = 256
     actor_learning_rate: float = 3e-4
     critic_learning_rate: float = 3e-4
-    gamma: float = 0.99
+    gamma: float = SACConfig.gamma
     tau: float = 0.01
     batch_size: int = 128
     n_step: int = 10

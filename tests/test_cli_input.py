@@ -19,6 +19,7 @@ from typer.testing import CliRunner
 
 import early.train
 from early.cli_input import UsageErrorsOnOneLine, parse_count, unsolvable_task_problem
+from early.config import TrainConfig
 from early.envs import load_task
 from services.cli import app
 from support import child_env
@@ -207,9 +208,11 @@ def test_gamma_sets_the_discount_of_the_methods_learner_alone(
     result = invoke([*run, *args, "--gamma", "0.9", "--run-dir", str(tmp_path / "r")])
     assert result.exit_code == 0, result.output
     (config,) = seen
-    discounts = {name: getattr(config, name).gamma for name in ("sac", "sac_value", "ddpg_lfd")}
+    sections = ("sac", "sac_value", "ddpg_lfd")
+    discounts = {name: getattr(config, name).gamma for name in sections}
+    defaults = {name: getattr(TrainConfig(), name).gamma for name in sections}
     assert discounts.pop(section) == 0.9
-    assert all(gamma == 0.99 for gamma in discounts.values()), discounts
+    assert all(gamma == defaults[name] for name, gamma in discounts.items()), discounts
 
 
 @pytest.mark.parametrize(

@@ -153,9 +153,10 @@ def reference_sample(replay: DualReplay, batch_size: int, generator: torch.Gener
     return Batch(*(torch.cat([a, d]) for a, d in zip(agent, demo, strict=True)))
 
 
-def filled_replay(seed: int = 0) -> DualReplay:
+def filled_replay(seed: int = 0, gamma: float = SACConfig.gamma) -> DualReplay:
+    """Agent and demo rows whose discounts are ``gamma``'s, as the agent builds its replay."""
     rng = np.random.default_rng(seed)
-    replay = DualReplay(4, 2, capacity=500)
+    replay = DualReplay(4, 2, capacity=500, gamma=gamma)
     for _ in range(3):  # wraps the ring: 3 x 300 into 500
         n = 300
         obs = rng.uniform(0, 20, (n, 4)).astype(np.float32)
@@ -176,7 +177,7 @@ def run_both(config: SACConfig, reference_config: SACConfig | None = None, batch
     torch.manual_seed(0)
     fast = SAC(4, 2, np.full(4, 20.0), config)
     reference = ReferenceSAC(fast, reference_config or config)
-    replay = filled_replay()
+    replay = filled_replay(gamma=config.gamma)
     fast_gen, ref_gen = torch.Generator().manual_seed(1), torch.Generator().manual_seed(1)
     fast_losses, ref_losses = [], []
     for step in range(UPDATES):

@@ -16,10 +16,10 @@ def private_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_short_early_run_spends_its_budget_and_starts_learning(tmp_path: Path):
-    """4000 steps: EARLY asks for its whole budget of 20 demos, never more, and the policy
+    """6000 steps: EARLY asks for its whole budget of 20 demos, never more, and the policy
     starts to succeed (60 demos take 7 000-10 000 steps on the defaults)."""
     config = TrainConfig(
-        task="nav-1", method="early", steps=4000, seed=0, eval_episodes=200, demo_budget=20
+        task="nav-1", method="early", steps=6000, seed=0, eval_episodes=200, demo_budget=20
     )
     summary = train(config, tmp_path / "run")
     assert summary["demos_used"] == 20

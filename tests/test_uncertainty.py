@@ -81,7 +81,8 @@ def test_the_agent_asks_its_learner_for_td_errors_start_and_checkpoint(learner: 
     if learner == "sac":
         sac = agent.sac
         assert isinstance(sac, SAC)
-        expected = td_errors(traj, sac.critic, sac.actor, 0.99, 0.01)  # on the critics' scale
+        gamma = sac.config.gamma
+        expected = td_errors(traj, sac.critic, sac.actor, gamma, 0.01)  # on the critics' scale
         assert set(agent.checkpoint()) == {"sac", "sac_config"}
     else:
         expected = agent.sac.td_errors(traj)
