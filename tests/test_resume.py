@@ -29,15 +29,15 @@ EARLY = [sys.executable, "-m", "early"]
 OPTIONS = ["--task", "nav-1", "--eval-every", "250", "--eval-episodes", "10"]
 OPTIONS += ["--checkpoint-every", "250", "--no-compile", "--demo-budget", "5"]
 OPTIONS += ["--history", "5", "--r-query", "0.5", "--seed", "3"]
-OPTIONS += ["--scale-inputs", "--random-steps", "0"]  # as config() below
+OPTIONS += ["--scale-inputs", "--random-steps", "0", "--gamma", "0.99"]  # as config() below
 
 
 def config(steps: int) -> TrainConfig:
     config = TrainConfig(task="nav-1", steps=steps, seed=3, eval_every=250, eval_episodes=10)
     config.checkpoint_every, config.demo_budget, config.history, config.r_query = 250, 5, 5, 0.5
     # The checkpoint (250) and the kill (400) bracket this seed's five queries on scaled
-    # inputs; raw coordinates ask for some before 250.
-    config.sac.scale_inputs = True
+    # inputs at the discount 0.99; raw coordinates, or 0.95, ask for some before 250.
+    config.sac.scale_inputs, config.sac.gamma = True, 0.99
     return config
 
 
