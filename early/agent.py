@@ -99,7 +99,7 @@ class SACAgent:
 
     @classmethod
     def build(cls, config: TrainConfig, task: Task) -> SACAgent:
-        gamma = config.sac_value.gamma if config.learner == "sac-value" else config.sac.gamma
+        gamma = getattr(config, config.sac_learner_section).gamma
         hindsight = None
         if config.hindsight_goals:
             rng = np.random.default_rng([config.seed, 0x4E5])

@@ -275,6 +275,18 @@ class TrainConfig:
             if self.learner == "sac-value":
                 raise ValueError(f"{setting} is a setting of the sac learner, not of sac-value")
 
+    @property
+    def sac_learner_section(self) -> str:
+        """The section whose settings the SAC-based methods' learner takes (LEARNERS):
+        ``sac``, or ``sac_value`` for the paper's state-value SAC."""
+        return "sac_value" if self.learner == "sac-value" else "sac"
+
+    def may_ask_after(self, env_step: int) -> bool:
+        """Whether a roll-out that ended at learner env step ``env_step`` may trigger a
+        query, inline and in the broker alike: any, or with ``ask_while_random`` off
+        only those past the random steps."""
+        return self.ask_while_random or env_step >= self.random_steps
+
     def mean_episode(self, episode: int) -> bool:
         """Whether training episode ``episode`` (from 0) acts with the policy's mean action:
         the last of every ``mean_episodes_every``, inline and on every actor alike."""

@@ -166,7 +166,7 @@ def discount_section(config: TrainConfig) -> str | None:
         return None
     if agent == DDPGLfD.build:
         return "ddpg_lfd"
-    return "sac_value" if config.learner == "sac-value" else "sac"
+    return config.sac_learner_section
 
 
 def upfront_demo_starts(config: TrainConfig, task: Task) -> np.ndarray:

@@ -25,6 +25,7 @@ import os
 import threading
 import time
 import urllib.request
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -177,23 +178,22 @@ def listen_to_bus(run: str, bus: BusConfig, seconds: float, seal: Seal | None = 
     ``seconds`` (with a ``seal``, the last ones sealed with it)."""
     keys = Keys(run)
     session = open_session(bus)
-    learner: list[LearnerStatus] = []
-    broker: list[BrokerStatus] = []
-    heard = {"learner": threading.Event(), "broker": threading.Event()}
+    kinds = {keys.status: LearnerStatus, keys.broker_status: BrokerStatus}
+    last: dict[str, Any] = {}  # key -> the last status heard on it
+    heard = {key: threading.Event() for key in kinds}
 
-    def on_learner(status: LearnerStatus) -> None:
-        learner[:] = [status]
-        heard["learner"].set()
+    def keep(key: str) -> Callable[[Any], None]:
+        def on_status(status: Any) -> None:
+            last[key] = status
+            heard[key].set()
 
-    def on_broker(status: BrokerStatus) -> None:
-        broker[:] = [status]
-        heard["broker"].set()
+        return on_status
 
     try:
         rejected = RejectCounter("status")
         subscribers = [
-            subscribe(session, keys.status, LearnerStatus, on_learner, rejected, seal=seal),
-            subscribe(session, keys.broker_status, BrokerStatus, on_broker, rejected, seal=seal),
+            subscribe(session, key, kind, keep(key), rejected, seal=seal)
+            for key, kind in kinds.items()
         ]
         tokens = sorted(
             "/".join(parsed)
@@ -207,7 +207,7 @@ def listen_to_bus(run: str, bus: BusConfig, seconds: float, seal: Seal | None = 
             subscriber.undeclare()
     finally:
         session.close()
-    return BusView(tokens, learner[0] if learner else None, broker[0] if broker else None)
+    return BusView(tokens, last.get(keys.status), last.get(keys.broker_status))
 
 
 def held_of(status: BrokerStatus) -> list[Held]:
