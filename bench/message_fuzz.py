@@ -11,7 +11,7 @@ it runs ``--examples`` examples, shared evenly by the properties of that test mo
 
 where ``decode`` must give a valid message or raise ``BadMessage``, and nothing
 else. The default, 10 000 examples per type (2 500 of each property), is 110 000
-examples: about ten minutes on a busy two-core machine (5 ms an example)::
+examples: about 15 minutes on a busy two-core machine (8 ms an example)::
 
     python bench/message_fuzz.py
     python bench/message_fuzz.py --examples 500 --kind demo --kind weights

@@ -16,8 +16,7 @@ from typing import Annotated, Any
 
 import typer
 
-import early.cli as early_cli
-from early.cli import app
+from early.cli import app, console, use_distributed_runner
 from services.actor.cli import actor_command
 from services.learner.cli import learner_command
 from services.options import ListenOption, ZenohConfigOption, check_endpoints, service_options
@@ -33,11 +32,11 @@ def _run_distributed(
     try:
         return run_embedded(config, run_dir, EmbeddedOptions(**options), progress)
     except LaunchError as error:
-        early_cli.console.print(f"[red]error:[/red] {error}", soft_wrap=True, highlight=False)
+        console.print(f"[red]error:[/red] {error}", soft_wrap=True, highlight=False)
         raise typer.Exit(code=1) from None
 
 
-early_cli.DISTRIBUTED_RUNNER = _run_distributed
+use_distributed_runner(_run_distributed)
 app.command("learner")(learner_command)
 app.command("actor")(actor_command)
 app.command("broker")(broker_command)

@@ -1,28 +1,27 @@
-"""The ``early`` command line: one typer app for training, evaluation and services."""
+"""``early train``: one run of a method on a task, inline or on the distributed services."""
 
 from __future__ import annotations
 
-import contextvars
 import dataclasses
 import json
-import sys
-import time
-from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import Annotated, Any
 
 import typer
-from rich.console import Console
-from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeRemainingColumn
+from typer._click.core import Parameter
 
-# typer vendors its own click: its parameter sources are not the click package's.
-from typer._click import exceptions as click_errors
-from typer._click.core import Parameter, ParameterSource
-
-from early import __version__
+from early.cli.progress import TrainProgress
+from early.cli.shared import (
+    CHECK_ONLY,
+    console,
+    default_run_dir,
+    distributed_runner,
+    fail,
+    given,
+    port_number,
+)
 from early.cli_input import (
     ConfigFileError,
-    UsageErrorsOnOneLine,
     choice,
     flag_of,
     name_flags,
@@ -43,172 +42,12 @@ from early.config import PROTOCOLS as PROTOCOL_NAMES
 from early.interrupts import sigterm_as_interrupt
 from early.run_dir import LAUNCH_FILE
 
-if TYPE_CHECKING:
-    from early.learner import Progress as LearnerProgress
-
-app = typer.Typer(
-    cls=UsageErrorsOnOneLine,
-    help="EARLY: episodic active reinforcement learning from demonstrations.",
-    no_args_is_help=True,
-    context_settings={"help_option_names": ["-h", "--help"]},
-)
-console = Console(stderr=True)
 SAC_DEFAULTS = SACConfig()
-
-
-def _show_version(value: bool) -> None:
-    if value:
-        typer.echo(f"early {__version__}")
-        raise typer.Exit()
-
-
-@app.callback()
-def _main(
-    version: Annotated[
-        bool,
-        typer.Option(
-            "--version",
-            help="Print the version and exit.",
-            callback=_show_version,
-            is_eager=True,
-        ),
-    ] = False,
-) -> None:
-    """EARLY: episodic active reinforcement learning from demonstrations."""
-
-
-def port_number(text: str) -> int:
-    """A TCP port, 0 for one the system picks."""
-    value = whole(0)(text)
-    if value > 65535:
-        raise ValueError(f"not a port: {value}")
-    return value
-
-
-# How `early train` runs without --inline. The library cannot import the services
-# (early/ never imports services/), so the services' CLI registers the launcher here.
-DistributedRunner = Callable[[Any, Path, dict[str, Any], Callable[[Any], None]], dict[str, Any]]
-DISTRIBUTED_RUNNER: DistributedRunner | None = None
-
-
-def default_run_dir(task: str, method: str, seed: int) -> Path:
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    return Path("runs") / f"{Path(task).stem}-{method}-{seed}-{stamp}"
-
-
-def _duration(seconds: float) -> str:
-    """``1h02m``, ``3m05s`` or ``42s``: an ETA that reads at a glance."""
-    seconds = max(0, round(seconds))
-    hours, rest = divmod(seconds, 3600)
-    minutes, secs = divmod(rest, 60)
-    if hours:
-        return f"{hours}h{minutes:02d}m"
-    return f"{minutes}m{secs:02d}s" if minutes else f"{secs}s"
-
-
-class TrainProgress:
-    """The learner's :class:`early.learner.Progress` reports, for a person or a log.
-
-    On a terminal, rich bars: the expert level's counts the test starts planned,
-    training's the environment steps. Elsewhere (a pipe, a file, a batch job) one
-    plain line per evaluation, which a log keeps and ``grep`` reads.
-    """
-
-    def __init__(self, eval_every: int = 1, plain: bool | None = None) -> None:
-        self.plain = not console.is_terminal if plain is None else plain
-        self.eval_every = max(1, eval_every)
-        self.last_line: int | None = None  # the evaluation the last plain line reported
-        self.note = ""  # the last note a plain line said
-        self.expert_started = False
-        self.bar = Progress(
-            TextColumn("[bold]{task.description}"),
-            BarColumn(),
-            TaskProgressColumn(),
-            TextColumn("{task.completed:>7.0f}/{task.total:.0f} {task.fields[unit]}"),
-            TextColumn("{task.fields[detail]}"),
-            TimeRemainingColumn(),
-            console=console,
-            disable=self.plain,
-        )
-        self.expert = self.bar.add_task(
-            "expert level", total=1, visible=False, unit="starts planned", detail=""
-        )
-        self.job = self.bar.add_task("training", total=1, visible=False, unit="steps", detail="")
-
-    def __enter__(self) -> TrainProgress:
-        self.bar.__enter__()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.bar.__exit__(*exc)
-
-    def __call__(self, report: LearnerProgress) -> None:
-        if report.phase == "expert":
-            if self.plain and not self.expert_started:
-                console.print(
-                    f"expert level: planning the demonstrator's paths from "
-                    f"{report.total_steps} test starts (cached afterwards)",
-                    soft_wrap=True,
-                )
-            self.expert_started = True
-            self.bar.update(
-                self.expert, visible=True, total=report.total_steps, completed=report.env_step
-            )
-            return
-        success = "-" if report.success_rate is None else f"{report.success_rate:.3f}"
-        demos = f"{report.demos_used}/{report.demo_budget}"
-        speed = f"{report.steps_per_second:.0f}"
-        self.bar.update(
-            self.job,
-            visible=True,
-            total=report.total_steps,
-            completed=report.env_step,
-            detail=f"success {success}  demos {demos}  {speed} steps/s"
-            + (f"  [red]{report.note}[/red]" if report.note else ""),
-        )
-        if self.plain:
-            self._line(report, success, demos)
-            if report.note and not self.note:  # at once: a stuck run has no evaluations
-                console.print(f"step {report.env_step}: {report.note}", soft_wrap=True)
-            self.note = report.note
-
-    def _line(self, report: LearnerProgress, success: str, demos: str) -> None:
-        """One line per evaluation: distributed runs report more often than they evaluate."""
-        evaluation = report.env_step // self.eval_every
-        if report.success_rate is None or evaluation == self.last_line:
-            return
-        self.last_line = evaluation
-        left = report.total_steps - report.env_step
-        eta = _duration(left / report.steps_per_second) if report.steps_per_second > 0 else "?"
-        console.print(
-            f"step {report.env_step}/{report.total_steps}  success {success}  demos {demos}  "
-            f"{report.steps_per_second:.0f} steps/s  ETA {eta}",
-            soft_wrap=True,
-            highlight=False,
-        )
-
-
-# What a usage error is about when `early train`'s checks run for another command (an
-# experiment's --train-args of one method): the message says so before naming the flag.
-_FAILING_FOR: contextvars.ContextVar[str | None] = contextvars.ContextVar(
-    "failing_for", default=None
-)
-# The ctx.meta key that makes `early train` return once every option is checked.
-CHECK_ONLY = "early.train.check_only"
-
-
-def _fail(message: str) -> None:
-    """A usage error: one line naming the option, exit code 2, before anything is written."""
-    if (where := _FAILING_FOR.get()) is not None:
-        message = f"{where}: {message}"
-    console.print(f"[red]error:[/red] {message}", soft_wrap=True, markup=True, highlight=False)
-    raise typer.Exit(code=2)
-
-
 CORE = "Core"
 SAC_PANEL = "SAC"
 DISTRIBUTED = "Distributed (without --inline)"
 TEACHING = "Teaching (--demonstrator human or mixed)"
+
 
 # The nested settings `early train --config FILE` takes as TOML tables ([sac], [gail], ...),
 # besides the options themselves.
@@ -245,12 +84,6 @@ def _read_config_file(ctx: typer.Context, param: Parameter, path: Path | None) -
     return path
 
 
-def _given(ctx: typer.Context, name: str) -> bool:
-    """Whether the user set option ``name``, on the command line or in the --config file."""
-    source = ctx.get_parameter_source(name)
-    return source in (ParameterSource.COMMANDLINE, ParameterSource.DEFAULT_MAP)
-
-
 # `early train` options that may differ on --resume: they shape no learning.
 RESUME_MAY_CHANGE = {"checkpoint_every"}
 # The command-line names of TrainConfig fields that are not spelled alike.
@@ -264,9 +97,9 @@ def _resumed_config(ctx: typer.Context, run_dir: Path, given: Any) -> tuple[Any,
 
     summary, config_file = run_dir / "summary.json", run_dir / "config.json"
     if not config_file.is_file():
-        _fail(f"--resume {run_dir}: no run started there (no config.json)")
+        fail(f"--resume {run_dir}: no run started there (no config.json)")
     if summary.is_file() and json.loads(summary.read_text()).get("status") == "completed":
-        _fail(f"--resume {run_dir}: the run is complete; nothing to resume")
+        fail(f"--resume {run_dir}: the run is complete; nothing to resume")
     recorded = json.loads(config_file.read_text())
     stored = TrainConfig.from_dict(recorded["config"])
     launch_file = run_dir / LAUNCH_FILE
@@ -289,11 +122,10 @@ def _resumed_config(ctx: typer.Context, run_dir: Path, given: Any) -> tuple[Any,
                 setattr(stored, key, mine)
                 continue
             flag = "--" + option.replace("_", "-")
-            _fail(f"{flag} {mine} differs from the run's {value} ({config_file})")
+            fail(f"{flag} {mine} differs from the run's {value} ({config_file})")
     return stored, launch
 
 
-@app.command(epilog="Step counts may be written 100000, 100_000 or 1e5.")
 def train(
     ctx: typer.Context,
     config_file: Annotated[
@@ -762,22 +594,22 @@ def train(
     try:
         chosen_task = load_task(task)
     except TaskError as error:
-        _fail(f"--task: {error}")
+        fail(f"--task: {error}")
     if method not in METHODS:
-        _fail(f"--method: unknown method '{method}'; choose one of {', '.join(METHODS)}")
+        fail(f"--method: unknown method '{method}'; choose one of {', '.join(METHODS)}")
     from early.evaluate import protocol_problem
 
     if problem := protocol_problem(eval_protocol, chosen_task, eval_episodes):
-        _fail(f"--eval-protocol {eval_protocol}: {problem}")
+        fail(f"--eval-protocol {eval_protocol}: {problem}")
     if steps < eval_every:
-        _fail(
+        fail(
             f"--steps {steps} is shorter than one evaluation (--eval-every {eval_every}): "
             "the run would end unscored"
         )
     if METHODS[method].rule is None:
         for name in ("r_query", "history", "distinct_queries", "ask_while_random"):
-            if _given(ctx, name):
-                _fail(f"{flag_of(name)} is a setting of the episode query rule; {method} has none")
+            if given(ctx, name):
+                fail(f"{flag_of(name)} is a setting of the episode query rule; {method} has none")
     from early.agent import SACAgent
     from early.baselines.gail import GAILAgent
 
@@ -788,11 +620,11 @@ def train(
     uses_sac = METHODS[method].agent in (SACAgent.build, GAILAgent.build)
     if random_steps is None:
         random_steps = default_random_steps(steps) if uses_sac and learner == "sac" else 0
-    for name in (n for n in sac_only if _given(ctx, n)):
+    for name in (n for n in sac_only if given(ctx, n)):
         if not uses_sac:
-            _fail(f"{flag_of(name)} is a setting of SAC; {method} does not use it")
+            fail(f"{flag_of(name)} is a setting of SAC; {method} does not use it")
         if learner == "sac-value":
-            _fail(f"{flag_of(name)} is a setting of the sac learner, not of sac-value")
+            fail(f"{flag_of(name)} is a setting of the sac learner, not of sac-value")
     nested, file_settings = ctx.meta.get(CONFIG_META, ({}, {}))
     if compile_updates is None:
         compile_updates = compiles_by_default(method, steps) and learner == "sac"
@@ -839,7 +671,7 @@ def train(
     )
     if gamma is not None:
         if (section := discount_section(config)) is None:
-            _fail(f"--gamma: {method} learns no values, so it has no discount")
+            fail(f"--gamma: {method} learns no values, so it has no discount")
         learner_settings = dataclasses.replace(getattr(config, section), gamma=gamma)
         config = dataclasses.replace(config, **{section: learner_settings})
     launch_given = {
@@ -855,15 +687,15 @@ def train(
         "--listen": bool(listen),
         "--connect": bool(connect),
         "--zenoh-config": zenoh_config is not None,
-        "--metrics-host": _given(ctx, "metrics_host"),
+        "--metrics-host": given(ctx, "metrics_host"),
     }
     if resume is not None:
         if run_dir is not None and run_dir.resolve() != resume.resolve():
-            _fail("--resume names the run directory; leave out --run-dir")
+            fail("--resume names the run directory; leave out --run-dir")
         if overwrite:
-            _fail("--resume and --overwrite exclude each other")
-        for flag in (flag for flag, given in launch_given.items() if given):
-            _fail(f"{flag}: --resume goes on as the run was started ({LAUNCH_FILE})")
+            fail("--resume and --overwrite exclude each other")
+        for flag in (flag for flag, was_given in launch_given.items() if was_given):
+            fail(f"{flag}: --resume goes on as the run was started ({LAUNCH_FILE})")
         config, launch = _resumed_config(ctx, resume, config)
         task, method, steps = config.task, config.method, config.steps
         compile_updates = config.sac.compile
@@ -875,14 +707,15 @@ def train(
         threads_from_environment()
     except ValueError as error:
         fields = [f.name for f in dataclasses.fields(TrainConfig) if f.name not in CONFIG_SECTIONS]
-        _fail(name_flags(str(error), [*fields, *sac_settings, "gamma"]))
+        fail(name_flags(str(error), [*fields, *sac_settings, "gamma"]))
     from early.torch_setup import resolve_device
 
     try:
         resolve_device(config.sac.device)
     except ValueError as error:
-        _fail(f"--device {config.sac.device}: {error}")
-    distributed = not inline and DISTRIBUTED_RUNNER is not None
+        fail(f"--device {config.sac.device}: {error}")
+    runner = distributed_runner()
+    distributed = not inline and runner is not None
     service_flags = {
         "--actors": "actors",
         "--oracle-workers": "oracle_workers",
@@ -897,16 +730,16 @@ def train(
         "--metrics-host": "metrics_host",
     }
     for flag, name in service_flags.items():
-        if not _given(ctx, name):
+        if not given(ctx, name):
             continue
         if inline:
-            _fail(f"{flag} is an option of the distributed services (no --inline)")
+            fail(f"{flag} is an option of the distributed services (no --inline)")
         if method not in DISTRIBUTED_METHODS:
-            _fail(
+            fail(
                 f"{flag} is an option of the distributed services, which run "
                 f"{', '.join(DISTRIBUTED_METHODS)}; {method} trains inline (--inline)"
             )
-    if not inline and DISTRIBUTED_RUNNER is None:
+    if not inline and runner is None:
         console.print("note: the distributed services are not installed here; running inline")
     if distributed and method not in DISTRIBUTED_METHODS:
         console.print(
@@ -919,16 +752,16 @@ def train(
         "--count-demo-steps": count_demo_steps,
     }
     for setting in (name for name, used in inline_settings.items() if used and distributed):
-        _fail(f"{setting} runs inline only (add --inline)")
+        fail(f"{setting} runs inline only (add --inline)")
     if demonstrator != "rrt" and not distributed:
-        _fail(
+        fail(
             f"--demonstrator {demonstrator} needs the distributed services (no --inline), "
             f"which run {', '.join(DISTRIBUTED_METHODS)}"
         )
     if demonstrator == "rrt":
         for name in ("teach_port", "teach_host", "human_timeout", "teach_rate"):
-            if _given(ctx, name):
-                _fail(f"{flag_of(name)} is an option of --demonstrator human or mixed")
+            if given(ctx, name):
+                fail(f"{flag_of(name)} is an option of --demonstrator human or mixed")
     if zenoh_config is not None and zenoh_config.is_dir():
         needed = {"observer", "learner", "broker", "actor"}
         needed |= {"station"} if demonstrator != "rrt" else set()
@@ -937,7 +770,7 @@ def train(
             f"{role}.json5" for role in needed if not (zenoh_config / f"{role}.json5").is_file()
         )
         if missing:
-            _fail(f"--zenoh-config {zenoh_config}: the directory lacks {', '.join(missing)}")
+            fail(f"--zenoh-config {zenoh_config}: the directory lacks {', '.join(missing)}")
     learner_args: list[str] = []
     for flag, value in (
         ("--window", window),
@@ -949,7 +782,7 @@ def train(
     if ctx.meta.get(CHECK_ONLY):
         return  # the task's solvability is the experiment's to check once per task
     if demonstrator != "human" and (problem := unsolvable_task_problem(chosen_task)):
-        _fail(f"--task {task}: {problem}")
+        fail(f"--task {task}: {problem}")
     run_dir = run_dir or default_run_dir(task, method, seed)
     from early.run_dir import RunDirectoryInUse, claim_run_directory
 
@@ -957,7 +790,7 @@ def train(
         try:
             claim_run_directory(run_dir, overwrite=overwrite)
         except RunDirectoryInUse as error:
-            _fail(f"{error}; --resume {run_dir} goes on with it, --overwrite replaces it")
+            fail(f"{error}; --resume {run_dir} goes on with it, --overwrite replaces it")
     console.print(f"run directory: [bold]{run_dir}[/bold]")
     if compile_updates:
         console.print(
@@ -1002,319 +835,10 @@ def train(
         try:
             if distributed:
                 options = options | {"resume": resumed}
-                summary = DISTRIBUTED_RUNNER(config, run_dir, options, progress)
+                summary = runner(config, run_dir, options, progress)
             else:
                 summary = run_training(config, run_dir, progress, resume=resumed)
         except CheckpointError as error:
-            _fail(f"cannot resume {run_dir}: {error}")
+            fail(f"cannot resume {run_dir}: {error}")
     # The summary alone on stdout, so it pipes (`| jq`); progress and notes go to stderr.
     typer.echo(json.dumps(summary, indent=2))
-
-
-@app.command("eval")
-def evaluate(
-    run_dir: Annotated[
-        Path | None,
-        typer.Argument(help="A run directory with a policy.pt checkpoint.", show_default=False),
-    ] = None,
-    run_dir_option: Annotated[
-        Path | None, typer.Option("--run-dir", hidden=True, help="The same as RUN_DIR.")
-    ] = None,
-    episodes: Annotated[
-        int | None,
-        typer.Option(help="Test episodes; default: the run's.", parser=whole(1)),
-    ] = None,
-    eval_protocol: Annotated[
-        str | None,
-        typer.Option(
-            help="task (the task's starts, mean action) or reference (the paper's code's "
-            "starts, sampled actions); default: the run's.",
-            parser=choice(PROTOCOL_NAMES),
-        ),
-    ] = None,
-    best: Annotated[
-        bool, typer.Option("--best", help="Score policy_best.pt (the best evaluation's policy).")
-    ] = False,
-    plot: Annotated[
-        bool,
-        typer.Option(
-            "--plot", help="Also draw where it fails: eval_outcomes.png in the run directory."
-        ),
-    ] = False,
-) -> None:
-    """Re-evaluate a saved policy on the task's fixed test starts.
-
-    Writes eval.json (the success rate, and how many episodes reached the goal,
-    crashed or ran out of time) and with --plot a map of the failures.
-    """
-    # RUN_DIR is positional, as for `early report`; --run-dir stays for older scripts.
-    if run_dir is not None and run_dir_option is not None:
-        _fail("give the run directory once: RUN_DIR or --run-dir")
-    run_dir = run_dir or run_dir_option
-    if run_dir is None:
-        _fail("RUN_DIR is missing: early eval RUN_DIR")
-    import torch
-
-    from early.envs import parse_task
-    from early.evaluate import Evaluator, ProtocolError, samples_actions
-    from early.methods import load_agent_policy
-    from early.run_dir import RunDirectory
-
-    run = RunDirectory(run_dir) if run_dir.is_dir() else None
-    name = "policy_best.pt" if best else "policy.pt"
-    if run is None:
-        _fail(f"{run_dir} is not a run directory")
-    path = run.best_checkpoint_path if best else run.checkpoint_path
-    if not path.is_file():
-        _fail(f"{run_dir} holds no {name} checkpoint")
-    checkpoint = torch.load(path, weights_only=False)
-    task = parse_task(checkpoint["task"], where=str(path))
-    config = run.read_json("config.json")["config"] if (run.path / "config.json").is_file() else {}
-    if episodes is None:
-        episodes = int(config.get("eval_episodes", 1000))
-    protocol = eval_protocol or config.get("eval_protocol", "task")
-    try:
-        evaluator = Evaluator(task, episodes=episodes, protocol=protocol)
-    except ProtocolError as error:
-        _fail(f"--eval-protocol: {error}")
-    try:
-        policy = load_agent_policy(checkpoint, task, deterministic=not samples_actions(protocol))
-    except ValueError as error:
-        _fail(f"{path}: {error}")
-    result = evaluator.evaluate(policy, record_paths=plot)
-    record = {
-        "task": task.name,
-        "checkpoint": name,
-        "eval_protocol": protocol,
-        "episodes": episodes,
-        "env_step": checkpoint["env_step"],
-        "success_rate": result.success_rate,
-        "mean_return": result.mean_return,
-        "mean_length": result.mean_length,
-        "outcomes": result.outcome_counts(),
-    }
-    run.write_json("eval.json", record)
-    typer.echo(json.dumps(record, indent=2))
-    if plot:
-        from early.plots import plot_eval_outcomes
-
-        title = f"{task.name}, {config.get('method', '?')} seed {config.get('seed', '?')}"
-        title += f", env step {checkpoint['env_step']}"
-        path = plot_eval_outcomes(result, task, run.path / "eval_outcomes.png", title=title)
-        console.print(f"failures drawn in {path}")
-
-
-# --- experiments and reports (`early experiment`, `early report`) -----------------------
-
-
-class ExperimentProgress:
-    """The grid's progress bar, plus one bar per run in flight (its last evaluation)."""
-
-    def __init__(self) -> None:
-        self.bar = Progress(
-            TextColumn("[bold]{task.description:<28}"),
-            BarColumn(),
-            TaskProgressColumn(),
-            TextColumn("{task.fields[detail]}"),
-            TimeRemainingColumn(),
-            console=console,
-        )
-        self.grid = self.bar.add_task("grid", total=1, detail="")
-        self.rows: dict[str, Any] = {}
-
-    def __enter__(self) -> ExperimentProgress:
-        self.bar.__enter__()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.bar.__exit__(*exc)
-
-    def __call__(self, status: Any) -> None:
-        failed = f", [red]{status.failed} failed[/red]" if status.failed else ""
-        # Runs in flight count by their share of steps, so the grid's time left moves too.
-        partial = sum((step or 0) / status.steps for step in status.running.values())
-        self.bar.update(
-            self.grid,
-            total=status.total,
-            completed=status.done + partial,
-            detail=f"{status.done}/{status.total} runs{failed}",
-        )
-        for run in status.ended:  # a line per run, kept in logs where no bar is drawn
-            word = "done" if run.completed else "[red]failed[/red]"
-            self.bar.console.print(f"{word} {run.name}: {run.outcome}", soft_wrap=True)
-        for name in [n for n in self.rows if n not in status.running]:
-            self.bar.remove_task(self.rows.pop(name))
-        for name, step in status.running.items():
-            if name not in self.rows:
-                self.rows[name] = self.bar.add_task(name, total=status.steps, detail="starting")
-            detail = "starting" if step is None else f"{step}/{status.steps} steps"
-            self.bar.update(self.rows[name], completed=step or 0, detail=detail)
-
-
-def check_train_args(config: Any) -> None:
-    """Every run's ``early train`` arguments of an experiment (an ``ExperimentConfig``)
-    through train's own checks, one (task, method) at a time, before any run starts: an
-    option that does not apply to a method, or a bad value, fails naming both."""
-    from early.experiment import GridRun
-
-    train_command = typer.main.get_command(app).get_command(None, "train")  # type: ignore[attr-defined]
-    for task in config.tasks:
-        for method in config.methods:
-            where = f"--train-args for {method}" + (f" on {task}" if len(config.tasks) > 1 else "")
-            args = config.train_args_of(GridRun(task, method, config.seeds[0]))
-            token = _FAILING_FOR.set(where)
-            try:
-                with train_command.make_context("early train", [*args, "--run-dir", "-"]) as ctx:
-                    ctx.meta[CHECK_ONLY] = True
-                    train_command.invoke(ctx)
-            except click_errors.ClickException as error:
-                _fail(error.format_message())
-            finally:
-                _FAILING_FOR.reset(token)
-
-
-def _split(text: str) -> list[str]:
-    return [part.strip() for part in text.split(",") if part.strip()]
-
-
-@app.command()
-def experiment(
-    out: Annotated[Path, typer.Option(help="The experiment's folder (runs/, report.md, ...).")],
-    tasks: Annotated[str, typer.Option(help="Tasks, comma-separated.")] = "nav-1,nav-2,nav-3",
-    methods: Annotated[
-        str, typer.Option(help="Methods, comma-separated (any of `early train --method`).")
-    ] = "early,sac-lfd,ddpg-lfd,i-arld,gail,bc",
-    seeds: Annotated[str, typer.Option(help="Seeds, comma-separated.")] = "0,1,2,3,4",
-    steps: Annotated[
-        int, typer.Option(help="Environment steps per run.", parser=step_count(1))
-    ] = 100_000,
-    jobs: Annotated[
-        int, typer.Option(help="Runs at once (processes, or Ray tasks).", parser=whole(1))
-    ] = 1,
-    ray_address: Annotated[
-        str | None,
-        typer.Option(help="Run each run as a Ray task on this cluster (HOST:PORT, or 'local')."),
-    ] = None,
-    eval_every: Annotated[
-        int, typer.Option(help="Evaluate every this many env steps.", parser=step_count(1))
-    ] = 1000,
-    eval_episodes: Annotated[
-        int, typer.Option(help="Test episodes per evaluation.", parser=whole(1))
-    ] = 1000,
-    demo_budget: Annotated[
-        int, typer.Option(help="Most demos a run may use.", parser=whole(0))
-    ] = 60,
-    torch_threads: Annotated[
-        int | None,
-        typer.Option(help="Torch threads per run; default: the machine's split between jobs."),
-    ] = None,
-    train_args: Annotated[
-        str, typer.Option(help="More `early train` options for every run, e.g. '--alpha 0.1'.")
-    ] = "",
-) -> None:
-    """Train every (task, method, seed) of a grid, resuming what is done, then report it."""
-    import shlex
-
-    from early.experiment import (
-        ExperimentConfig,
-        ExperimentError,
-        ExperimentInterrupted,
-        run_experiment,
-    )
-
-    try:
-        seed_list = [int(s) for s in _split(seeds)]
-    except ValueError:
-        _fail(f"--seeds must be integers separated by commas, got {seeds!r}")
-    config = ExperimentConfig(
-        tasks=_split(tasks),
-        methods=_split(methods),
-        seeds=seed_list,
-        steps=steps,
-        out=out,
-        jobs=jobs,
-        ray_address=ray_address,
-        eval_every=eval_every,
-        eval_episodes=eval_episodes,
-        demo_budget=demo_budget,
-        train_args=shlex.split(train_args),
-        torch_threads=torch_threads,
-    )
-    try:
-        config.validate()
-    except ExperimentError as error:
-        _fail(str(error))
-    check_train_args(config)
-    command = "early " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    count = len(config.grid())
-    console.print(f"experiment: [bold]{out}[/bold], {count} run{'' if count == 1 else 's'}")
-    try:
-        with ExperimentProgress() as progress:
-            result = run_experiment(config, on_status=progress, command=command)
-    except ExperimentError as error:
-        _fail(str(error))
-    except ExperimentInterrupted as stopped:
-        console.print(f"[yellow]interrupted:[/yellow] {stopped}; run the same command to resume")
-        raise typer.Exit(code=130) from None
-    console.print(
-        f"{len(result.completed)} trained, {len(result.skipped)} already complete, "
-        f"{len(result.failed)} failed"
-    )
-    for run in result.failed:
-        console.print(f"[red]failed:[/red] {out / 'runs' / run.name / 'train.log'}")
-    if result.report is not None:
-        console.print(f"report: [bold]{result.report.report}[/bold]")
-    if result.failed:
-        raise typer.Exit(code=1)
-
-
-@app.command()
-def report(
-    run_dirs: Annotated[
-        list[Path],
-        typer.Argument(help="Run directories, or folders holding run directories (runs/)."),
-    ],
-    out: Annotated[Path, typer.Option(help="Where report.md, summary.csv, figures/ go.")] = Path(
-        "report"
-    ),
-    title: Annotated[str, typer.Option(help="The report's heading.")] = "EARLY: results",
-    methods: Annotated[
-        str, typer.Option(help="Order of methods in tables and figures, comma-separated.")
-    ] = "",
-) -> None:
-    """Tables and figures (the paper's Figures 3 and 5, steps-to-converge) for any runs."""
-    import shlex
-
-    from early.report import ReportConfig, write_report
-
-    paths: list[Path] = []
-    for path in run_dirs:
-        if not path.is_dir():
-            _fail(f"RUN_DIR {path} is not a directory")
-        if (path / "config.json").is_file():
-            paths.append(path)
-            continue
-        # A folder of runs, such as an experiment's runs/.
-        found = sorted(p for p in path.iterdir() if (p / "config.json").is_file())
-        if not found:
-            _fail(
-                f"RUN_DIR {path} is not a run directory (no config.json) and holds none; "
-                "give run directories or folders of them, such as an experiment's runs/"
-            )
-        paths.extend(found)
-    command = "early " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    config = ReportConfig(out=out, title=title, methods=_split(methods), command=command)
-    try:
-        files = write_report(paths, config)
-    except ValueError as error:
-        _fail(str(error))
-    for warning in files.warnings:
-        console.print(f"[yellow]skipped:[/yellow] {warning}", soft_wrap=True)
-    console.print(f"report: [bold]{files.report}[/bold], {len(files.figures)} figures")
-
-
-# --- end of experiments and reports ------------------------------------------------------
-
-
-def main() -> None:
-    app()
