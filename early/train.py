@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from early.baselines.i_arld import IARLDTeacher, Takeover
-from early.checkpoint import CheckpointError, CheckpointSchedule
+from early.checkpoint import CheckpointSchedule
 from early.config import TrainConfig
 from early.envs import NavEnv, random_action
 from early.learner import Learner, ProgressCallback
@@ -51,8 +51,6 @@ def train(
     """
     validate(config)
     method = METHODS[config.method]
-    if resume and method.takeover:
-        raise CheckpointError(f"method {config.method} cannot be resumed")
     learner = Learner(
         config,
         RunDirectory(run_dir),
@@ -67,10 +65,8 @@ def train(
     oracle = RRTStarOracle(task, dataclasses.replace(config.oracle, seed=config.seed))
     rule = make_query_rule(config, task)
     teacher = IARLDTeacher(config.i_arld, oracle, learner.sac.actor) if method.takeover else None
-    # I-ARLD's takeovers span steps in ways the checkpoint does not hold.
     schedule = CheckpointSchedule(
-        config.checkpoint_every if learner.resumable and teacher is None else 0,
-        learner.env_steps,
+        config.checkpoint_every if learner.resumable else 0, learner.env_steps
     )
 
     def take_demo(query_id: str, feature: np.ndarray) -> Trajectory:
@@ -101,8 +97,15 @@ def train(
         action_rng, env, rule = saved["action_rng"], saved["env"], saved["rule"]
         obs, policy_action, recorder = saved["obs"], saved["policy_action"], saved["recorder"]
 
+    takeover: Takeover | None = None  # I-ARLD: the oracle is driving
+    shown = EpisodeRecorder(obs)  # ...and the steps it has shown so far
+    if learner.resumed is not None and teacher is not None:
+        teacher.restore(learner.resumed["teacher"])
+        takeover, shown = learner.resumed["takeover"], learner.resumed["shown"]
+
     def loop_state() -> dict[str, Any]:
-        """The loop's own part of a checkpoint, at the end of an iteration."""
+        """The loop's own part of a checkpoint, at the end of an iteration (which may fall
+        inside an I-ARLD takeover: its planned actions and the steps shown go with it)."""
         return {
             "action_rng": action_rng,
             "env": env,
@@ -110,10 +113,11 @@ def train(
             "obs": obs,
             "policy_action": policy_action,
             "recorder": recorder,
+            "teacher": None if teacher is None else teacher.state(),
+            "takeover": takeover,
+            "shown": shown,
         }
 
-    takeover: Takeover | None = None  # I-ARLD: the oracle is driving
-    shown = EpisodeRecorder(obs)  # ...and the steps it has shown so far
     try:
         while learner.env_steps < config.steps:
             if teacher is not None and takeover is None:
@@ -202,6 +206,6 @@ def train(
     except KeyboardInterrupt:
         # Mid-step the loop's state is not whole: a resume starts from the last checkpoint.
         status = "interrupted"
-    if status == "completed" and learner.resumable and teacher is None:
+    if status == "completed" and learner.resumable:
         learner.save_checkpoint(loop_state())
     return learner.finish(status)

@@ -153,6 +153,36 @@ def test_a_resumed_baseline_is_the_uninterrupted_run(
         assert summary[key] == full[key], key
 
 
+def test_a_resumed_i_arld_run_is_the_uninterrupted_run(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+):
+    """I-ARLD's rule (its history of states, the teacher steps spent) is in the checkpoint,
+    and so is a takeover under way: the resumed run takes over where the first one did,
+    and stores each takeover once."""
+    settings = TrainConfig(task="nav-1", method="i-arld", steps=1000, seed=3, eval_every=250)
+    # A short history, so that takeovers come before and after the checkpoint; this
+    # seed's takeover t0016 runs from env step 259 to 268, across the checkpoint at 260.
+    settings.eval_episodes, settings.checkpoint_every = 10, 260
+    settings.i_arld.history, settings.i_arld.step_budget = 50, 300
+    full = train(settings, tmp_path / "full")
+    run = tmp_path / "run"
+    killed_at_400(settings, run, monkeypatch)
+    saved = load_checkpoint(run / CHECKPOINT_FILE)
+    assert saved["env_step"] == 260 and saved["driver"]["teacher"]["takeovers"] > 0
+    assert saved["driver"]["takeover"] is not None, "the checkpoint is not mid-takeover"
+    after = [r for r in rows(run / "queries.csv") if int(r["env_step"]) > 260]
+    assert after, "no takeover between the checkpoint and the kill"
+    summary = train(settings, run, resume=True)
+    assert summary["status"] == "completed" and summary["env_steps"] == 1000
+    assert without_wall(run / "metrics.csv") == without_wall(tmp_path / "full" / "metrics.csv")
+    assert rows(run / "queries.csv") == rows(tmp_path / "full" / "queries.csv")
+    with sqlite3.connect(run / "demos.sqlite") as db:
+        stored = [row[0] for row in db.execute("SELECT query_id FROM demos")]
+    assert sorted(stored) == sorted(r["query_id"] for r in rows(run / "queries.csv"))
+    for key in ("updates", "episodes", "demos_used", "demo_steps", "final_success_rate"):
+        assert summary[key] == full[key], key
+
+
 def early(args: list[str], tmp_path: Path) -> subprocess.CompletedProcess:
     return subprocess.run(
         EARLY + args, capture_output=True, text=True, timeout=900, env=child_env(tmp_path)

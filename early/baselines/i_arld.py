@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -142,3 +143,12 @@ class IARLDTeacher:
         """The takeover is over after ``steps`` environment steps."""
         self.rule.spend(steps)
         self.takeovers += 1
+
+    def state(self) -> dict[str, Any]:
+        """What a resumed run needs to ask as this one would have: the rule's history,
+        its budget spent and the counts (the oracle plans each query from its seed)."""
+        return {"rule": self.rule, "takeovers": self.takeovers, "failed_plans": self.failed_plans}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        self.rule = state["rule"]
+        self.takeovers, self.failed_plans = state["takeovers"], state["failed_plans"]
