@@ -179,6 +179,11 @@ class BCConfig:
     weight_decay: float = 0.0
 
 
+# The baselines' own config sections, by the method that reads each: no other method
+# does, so a run of another method is not told apart by them.
+BASELINE_SECTIONS = {"ddpg_lfd": "ddpg-lfd", "i_arld": "i-arld", "gail": "gail", "bc": "bc"}
+
+
 @dataclass
 class TrainConfig:
     """One training run. ``r_query`` of ``None`` takes the task's own ratio."""

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from early.config import BASELINE_SECTIONS
 from early.run_dir import read_csv
 
 __all__ = [
@@ -162,13 +163,20 @@ def label_variants(runs: Sequence[RunRecord]) -> None:
     groups: dict[tuple[str, str], list[RunRecord]] = {}
     for run in runs:
         groups.setdefault((run.task, run.method), []).append(run)
-    for group in groups.values():
+    for (_, method), group in groups.items():
         shared = set.intersection(*(set(r.settings) for r in group)) - PER_RUN_SETTINGS
+        shared = {key for key in shared if _read_by(key, method)}
         differing = sorted(k for k in shared if len({repr(r.settings[k]) for r in group}) > 1)
         if not differing:
             continue
         for run in group:
             run.method += " (" + ", ".join(f"{k}={run.settings[k]}" for k in differing) + ")"
+
+
+def _read_by(setting: str, method: str) -> bool:
+    """Whether ``method`` reads ``setting`` (a baseline's section is its method's alone)."""
+    section = setting.partition(".")[0] if "." in setting else None
+    return section not in BASELINE_SECTIONS or BASELINE_SECTIONS[section] == method
 
 
 def base_method(label: str) -> str:

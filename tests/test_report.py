@@ -152,6 +152,61 @@ def test_runs_of_one_method_with_other_settings_are_told_apart(tmp_path: Path):
     assert report.count("≈40k, expert level") == 2
 
 
+def test_a_baselines_own_settings_tell_apart_only_runs_of_that_baseline(tmp_path: Path):
+    # DDPG-LfD's discount follows SAC's default; SAC-LfD never reads it.
+    runs = [
+        make_run(
+            tmp_path / "a",
+            "sac-lfd",
+            0,
+            1000,
+            final=1.0,
+            best=1.0,
+            demos=60,
+            ddpg_lfd={"gamma": 0.99},
+        ),
+        make_run(
+            tmp_path / "b",
+            "sac-lfd",
+            1,
+            2000,
+            final=1.0,
+            best=1.0,
+            demos=60,
+            ddpg_lfd={"gamma": 0.95},
+        ),
+        make_run(
+            tmp_path / "a",
+            "ddpg-lfd",
+            0,
+            1000,
+            final=1.0,
+            best=1.0,
+            demos=60,
+            ddpg_lfd={"gamma": 0.99},
+        ),
+        make_run(
+            tmp_path / "b",
+            "ddpg-lfd",
+            1,
+            None,
+            final=0.5,
+            best=0.6,
+            demos=60,
+            ddpg_lfd={"gamma": 0.95},
+        ),
+    ]
+    out = tmp_path / "report"
+    run_report(runs, out)
+    rows = read_summary(out)
+    assert set(rows) == {
+        "sac-lfd",
+        "ddpg-lfd (ddpg_lfd.gamma=0.95)",
+        "ddpg-lfd (ddpg_lfd.gamma=0.99)",
+    }
+    assert rows["sac-lfd"]["seeds"] == "0 1"
+
+
 def test_report_takes_a_folder_of_runs_and_skips_unfinished_ones(runs: list[Path], tmp_path):
     unfinished = runs[0].parent / "nav-1-early-9"
     unfinished.mkdir()
