@@ -14,6 +14,8 @@ for three settings:
 - ``1 thread``: ``EARLY_TORCH_THREADS=1``;
 - ``2 threads, spinning``: every core, ``OMP_WAIT_POLICY=ACTIVE`` (OpenMP's own habit);
 - ``2 threads, sleeping``: every core, ``OMP_WAIT_POLICY=PASSIVE`` (``early``'s default);
+- with ``--spins N,...``: every core, each waiting thread spinning N times before it
+  sleeps (``GOMP_SPINCOUNT``, passive otherwise);
 
 each with the machine as it is and beside a competing CPU-bound process (one core
 busy, a second at a third), in alternating rounds so that load drifts alike. It
@@ -23,6 +25,7 @@ ratio to the best setting per workload and condition::
     python bench/threads.py             # 3 rounds of every workload
     python bench/threads.py --workloads updates --rounds 5 --updates 500
     python bench/threads.py --workloads inline,distributed --steps 3000
+    python bench/threads.py --spins 10000,100000     # also two short spins
 
 The runs are not compiled (``--no-compile``): a compile would dominate a short run.
 """
@@ -44,6 +47,14 @@ SETTINGS = {
     "2 threads, sleeping": {"EARLY_TORCH_THREADS": "0", "OMP_WAIT_POLICY": "PASSIVE"},
 }
 DEFAULT = "2 threads, sleeping"
+
+
+def spin_setting(spins: int) -> tuple[str, dict[str, str]]:
+    """Every core, each waiting thread spinning ``spins`` times (libgomp's GOMP_SPINCOUNT,
+    about 100 000 a millisecond) before it sleeps."""
+    env = {"EARLY_TORCH_THREADS": "0", "OMP_WAIT_POLICY": "PASSIVE", "GOMP_SPINCOUNT": str(spins)}
+    return f"2 threads, {spins} spins then sleeping", env
+
 
 # Run in a child: the policy must be in the environment before torch loads OpenMP.
 MEASURE = """
@@ -130,7 +141,16 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--updates", type=int, default=300, help="per updates measurement")
     parser.add_argument("--steps", type=int, default=2000, help="per inline or distributed run")
+    parser.add_argument(
+        "--spins",
+        default="",
+        help="also these GOMP_SPINCOUNT settings, comma-separated (e.g. 10000,100000)",
+    )
     args = parser.parse_args()
+    try:
+        SETTINGS.update(spin_setting(int(n)) for n in args.spins.split(",") if n.strip())
+    except ValueError:
+        parser.error(f"--spins: whole numbers separated by commas (got {args.spins!r})")
     workloads = [w for w in args.workloads.split(",") if w]
     unknown = sorted(set(workloads) - set(UNITS))
     if unknown or not workloads:
