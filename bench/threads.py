@@ -9,11 +9,13 @@ that OpenMP reads its wait policy at start), up to three workloads:
 - ``inline``: ``early train --inline`` on nav-1, env steps/s from its summary;
 - ``distributed``: ``early train`` (embedded services, one actor), the same;
 
-for three settings:
+for these settings:
 
-- ``1 thread``: ``EARLY_TORCH_THREADS=1``;
-- ``2 threads, spinning``: every core, ``OMP_WAIT_POLICY=ACTIVE`` (OpenMP's own habit);
-- ``2 threads, sleeping``: every core, ``OMP_WAIT_POLICY=PASSIVE`` (``early``'s default);
+- ``1 thread``: ``EARLY_TORCH_THREADS=1`` (``early``'s default on two cores: a learner
+  gets half the cores, inline or as a service);
+- ``every core, spinning``: ``OMP_WAIT_POLICY=ACTIVE`` (OpenMP's own habit);
+- ``every core, sleeping``: ``OMP_WAIT_POLICY=PASSIVE`` (what ``early`` sets);
+- ``half the cores, sleeping``: ``early``'s default where that is more than one thread;
 - with ``--spins N,...``: every core, each waiting thread spinning N times before it
   sleeps (``GOMP_SPINCOUNT``, passive otherwise);
 
@@ -41,19 +43,30 @@ import sys
 import tempfile
 from pathlib import Path
 
+from early.torch_setup import default_threads, usable_cores
+
+CORES = str(usable_cores())
 SETTINGS = {
     "1 thread": {"EARLY_TORCH_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"},
-    "2 threads, spinning": {"EARLY_TORCH_THREADS": "0", "OMP_WAIT_POLICY": "ACTIVE"},
-    "2 threads, sleeping": {"EARLY_TORCH_THREADS": "0", "OMP_WAIT_POLICY": "PASSIVE"},
+    "every core, spinning": {"EARLY_TORCH_THREADS": CORES, "OMP_WAIT_POLICY": "ACTIVE"},
+    "every core, sleeping": {"EARLY_TORCH_THREADS": CORES, "OMP_WAIT_POLICY": "PASSIVE"},
 }
-DEFAULT = "2 threads, sleeping"
+# What an inline run gets unless told: the learner's share of the cores, sleeping threads.
+if default_threads("learner") == 1:
+    DEFAULT = "1 thread"
+else:
+    DEFAULT = "half the cores, sleeping"
+    SETTINGS[DEFAULT] = {
+        "EARLY_TORCH_THREADS": str(default_threads("learner")),
+        "OMP_WAIT_POLICY": "PASSIVE",
+    }
 
 
 def spin_setting(spins: int) -> tuple[str, dict[str, str]]:
     """Every core, each waiting thread spinning ``spins`` times (libgomp's GOMP_SPINCOUNT,
     about 100 000 a millisecond) before it sleeps."""
-    env = {"EARLY_TORCH_THREADS": "0", "OMP_WAIT_POLICY": "PASSIVE", "GOMP_SPINCOUNT": str(spins)}
-    return f"2 threads, {spins} spins then sleeping", env
+    env = {"EARLY_TORCH_THREADS": CORES, "OMP_WAIT_POLICY": "PASSIVE", "GOMP_SPINCOUNT": str(spins)}
+    return f"every core, {spins} spins then sleeping", env
 
 
 # Run in a child: the policy must be in the environment before torch loads OpenMP.

@@ -59,7 +59,7 @@ from early.provenance import provenance
 from early.run_dir import RunDirectory
 from early.sac import SAC, Losses
 from early.sac_value import ValueSAC
-from early.torch_setup import configure_torch
+from early.torch_setup import configure_torch, torch_threads
 from early.trajectory import Trajectory
 
 
@@ -130,7 +130,7 @@ class Learner:
         resume: bool = False,
     ):
         config.validate()
-        configure_torch()
+        configure_torch(torch_threads("learner"))
         self.config = config
         self.task = load_task(config.task)
         self.run = run

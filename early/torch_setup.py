@@ -64,6 +64,30 @@ def configure_torch(threads: int | None = None) -> int:
     return torch.get_num_threads()
 
 
+def torch_threads(role: str) -> int:
+    """Torch threads for a process of ``role``: ``$EARLY_TORCH_THREADS`` if set, else half
+    the cores for a learner (inline or the service) and one for anything else.
+
+    The learner's update is the one piece of torch work big enough to split, and even
+    it gains little from a second core's thread on a small machine: on two cores one
+    thread ran inline runs faster than two in all four measured cases, alone and beside
+    a busy process (docs/performance.md). An actor's single-row actions never split;
+    with more threads it would keep OpenMP threads waking after each of those short
+    loops, on the cores the learner trains on. On two cores, two threads for every
+    service made the embedded run 1.6-1.7x slower than two for the learner alone::
+
+        torch_threads("learner")   # 4 on an 8-core machine, 1 on 2 cores
+        torch_threads("actor")     # 1
+    """
+    chosen = threads_from_environment()
+    return default_threads(role) if chosen is None else chosen
+
+
+def default_threads(role: str) -> int:
+    """:func:`torch_threads` when ``$EARLY_TORCH_THREADS`` is not set."""
+    return max(1, usable_cores() // 2) if role == "learner" else 1
+
+
 def threads_from_environment() -> int | None:
     """``$EARLY_TORCH_THREADS`` as a thread count; ``None`` when it is unset, empty or 0
     (every core). ``ValueError`` naming it when it is not a whole number >= 0."""

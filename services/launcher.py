@@ -41,7 +41,7 @@ from early.config import TrainConfig
 from early.learner import Progress
 from early.methods import validate
 from early.run_dir import write_json_atomic
-from early.torch_setup import THREADS_ENV
+from early.torch_setup import THREADS_ENV, torch_threads
 from services.actor.episodes import actor_id, actor_seed
 from services.bus import (
     ANY_ADDRESS,
@@ -57,7 +57,7 @@ from services.bus import (
 from services.learner.demonstrators import absence_note
 from services.messages import LearnerStatus
 from services.seal import RUN_KEY_ENV, RUN_KEY_FILE, Seal
-from services.service import LAUNCHER_PID_ENV, torch_threads
+from services.service import LAUNCHER_PID_ENV
 from services.supervision import CrashLoop, Liveliness, RestartPolicy
 
 if TYPE_CHECKING:

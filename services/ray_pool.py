@@ -31,9 +31,9 @@ from typing import Any
 import ray
 
 from early.config import TrainConfig
-from early.torch_setup import THREADS_ENV
+from early.torch_setup import THREADS_ENV, torch_threads
 from services.bus import ANY_ADDRESS, free_port
-from services.service import ServiceOptions, setup_logging, torch_threads
+from services.service import ServiceOptions, setup_logging
 
 
 def service_target(

@@ -36,7 +36,6 @@ from typing import Any, TypeVar
 import zenoh
 from prometheus_client import CollectorRegistry, ProcessCollector, start_http_server
 
-from early.torch_setup import threads_from_environment, usable_cores
 from services.bus import (
     BusConfig,
     Keys,
@@ -58,25 +57,6 @@ M = TypeVar("M", bound=Message)
 # Set by the embedded launcher for the services it starts: its pid.
 LAUNCHER_PID_ENV = "EARLY_LAUNCHER_PID"
 LAUNCHER_CHECK_EVERY = 1.0  # seconds between two looks at whether the launcher is alive
-
-
-def torch_threads(role: str) -> int:
-    """Torch threads for a local service of ``role``: ``$EARLY_TORCH_THREADS`` if set, else
-    half the cores for the learner and one for every other service.
-
-    The learner's update is the one piece of torch work big enough to split. An actor's
-    single-row actions never are, and its episode scoring is short; with more threads
-    it would keep OpenMP threads spinning after each of those short loops, on the
-    cores the learner trains on. On two cores, two threads for every service made the
-    embedded run 1.6-1.7x slower than two for the learner alone (docs/performance.md)::
-
-        torch_threads("learner")   # 4 on an 8-core machine, 1 on 2 cores
-        torch_threads("actor")     # 1
-    """
-    chosen = threads_from_environment()
-    if chosen is not None:
-        return chosen
-    return max(1, usable_cores() // 2) if role == "learner" else 1
 
 
 @dataclass

@@ -41,7 +41,7 @@ BENCHMARKS = [
     (
         "threads.py",
         ["--rounds", "1", "--updates", "5", "--steps", "100", "--workloads", "updates,inline"],
-        r"^default \(2 threads, sleeping\) against the best setting: updates as it is \d\.\d\d, "
+        r"^default \([^)]+\) against the best setting: updates as it is \d\.\d\d, "
         r"updates beside a busy process \d\.\d\d, inline as it is \d\.\d\d, "
         r"inline beside a busy process \d\.\d\d$",
     ),

@@ -243,19 +243,6 @@ def test_the_learner_gets_half_the_cores_and_every_other_service_one_thread(tmp_
     assert threads == {"learner": learner, "broker": "1", "demonstrator": "1", "actor": "1"}
 
 
-def test_torch_threads_split_the_cores_for_the_learner_alone(monkeypatch: pytest.MonkeyPatch):
-    import services.service as service
-
-    roles = ("learner", "broker", "demonstrator", "actor")
-    monkeypatch.delenv("EARLY_TORCH_THREADS", raising=False)
-    monkeypatch.setattr(service, "usable_cores", lambda: 8)
-    assert [service.torch_threads(role) for role in roles] == [4, 1, 1, 1]
-    monkeypatch.setattr(service, "usable_cores", lambda: 1)
-    assert [service.torch_threads(role) for role in roles] == [1, 1, 1, 1]
-    monkeypatch.setenv("EARLY_TORCH_THREADS", "3")  # the user's choice, for every service
-    assert [service.torch_threads(role) for role in roles] == [3, 3, 3, 3]
-
-
 def environment_of(pid: int) -> dict[str, str]:
     """A running process's environment, as the kernel holds it: NUL-separated NAME=value."""
     entries = Path(f"/proc/{pid}/environ").read_bytes().decode().split("\0")

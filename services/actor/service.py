@@ -36,7 +36,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge
 from early.config import TrainConfig
 from early.envs import ACTION_DIM, OBS_DIM, NavEnv, load_task, random_action
 from early.sac import build_networks
-from early.torch_setup import configure_torch
+from early.torch_setup import configure_torch, torch_threads
 from early.trajectory import Trajectory
 from services.actor.episodes import (
     DEFAULT_BATCH_STEPS,
@@ -407,7 +407,7 @@ class RolloutWorker:
 def run_actor(options: ServiceOptions, config: TrainConfig, actor_id: str, seed: int) -> None:
     """Roll out episodes for the run's learner until it is done or the service is stopped."""
     config.validate()
-    configure_torch()
+    configure_torch(torch_threads("actor"))
     torch.manual_seed(seed)  # the policy's action noise
     with ServiceRuntime(options, role="actor", ident=actor_id) as runtime:
         worker = RolloutWorker(runtime, config, actor_id, seed)
