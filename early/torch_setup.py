@@ -70,8 +70,8 @@ def torch_threads(role: str) -> int:
 
     The learner's update is the one piece of torch work big enough to split, and even
     it gains little from a second core's thread on a small machine: on two cores one
-    thread ran inline runs faster than two in all four measured cases, alone and beside
-    a busy process (docs/performance.md). An actor's single-row actions never split;
+    thread ran inline runs 1.1-2.6x as fast as two sleeping threads alone and 0.95-1.4x
+    beside a busy process (docs/performance.md). An actor's single-row actions never split;
     with more threads it would keep OpenMP threads waking after each of those short
     loops, on the cores the learner trains on. On two cores, two threads for every
     service made the embedded run 1.6-1.7x slower than two for the learner alone::
