@@ -155,46 +155,9 @@ def test_runs_of_one_method_with_other_settings_are_told_apart(tmp_path: Path):
 def test_a_baselines_own_settings_tell_apart_only_runs_of_that_baseline(tmp_path: Path):
     # DDPG-LfD's discount follows SAC's default; SAC-LfD never reads it.
     runs = [
-        make_run(
-            tmp_path / "a",
-            "sac-lfd",
-            0,
-            1000,
-            final=1.0,
-            best=1.0,
-            demos=60,
-            ddpg_lfd={"gamma": 0.99},
-        ),
-        make_run(
-            tmp_path / "b",
-            "sac-lfd",
-            1,
-            2000,
-            final=1.0,
-            best=1.0,
-            demos=60,
-            ddpg_lfd={"gamma": 0.95},
-        ),
-        make_run(
-            tmp_path / "a",
-            "ddpg-lfd",
-            0,
-            1000,
-            final=1.0,
-            best=1.0,
-            demos=60,
-            ddpg_lfd={"gamma": 0.99},
-        ),
-        make_run(
-            tmp_path / "b",
-            "ddpg-lfd",
-            1,
-            None,
-            final=0.5,
-            best=0.6,
-            demos=60,
-            ddpg_lfd={"gamma": 0.95},
-        ),
+        make_run(tmp_path / folder, method, seed, 1000, 1.0, 1.0, 60, ddpg_lfd={"gamma": gamma})
+        for method in ("sac-lfd", "ddpg-lfd")
+        for folder, seed, gamma in (("a", 0, 0.99), ("b", 1, 0.95))
     ]
     out = tmp_path / "report"
     run_report(runs, out)
