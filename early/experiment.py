@@ -79,10 +79,10 @@ class ExperimentConfig:
     """The grid and how to run it.
 
     ``train_args`` are further ``early train`` options passed to every run as
-    they are (``["--alpha", "0.1"]``). ``torch_threads`` per run defaults to the
-    machine's threads (``$EARLY_TORCH_THREADS`` if set, else every core) split
-    between the ``jobs`` runs, and to 1 on Ray, where each task reserves that
-    many CPUs.
+    they are (``["--alpha", "0.1"]``). ``torch_threads`` per run defaults to
+    ``$EARLY_TORCH_THREADS`` split between the ``jobs`` runs, else to what ``early
+    train`` gives a learner (half the cores) within a run's share of the cores, and
+    to 1 on Ray, where each task reserves that many CPUs.
     """
 
     tasks: list[str]
@@ -178,8 +178,15 @@ class ExperimentConfig:
             return self.torch_threads
         if self.ray_address is not None:
             return 1
-        total = int(os.environ.get("EARLY_TORCH_THREADS") or 0) or os.cpu_count() or 1
-        return max(1, total // self.jobs)
+        # Here, not at the top: the torch_setup module loads torch, which the CLI's
+        # checks of an experiment's options do without.
+        from early.torch_setup import default_threads, threads_from_environment, usable_cores
+
+        chosen = threads_from_environment()
+        if chosen is not None:
+            return max(1, chosen // self.jobs)
+        # What `early train` gives a learner, within this run's share of the cores.
+        return max(1, min(default_threads("learner"), usable_cores() // self.jobs))
 
     @property
     def runs_dir(self) -> Path:
