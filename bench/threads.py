@@ -52,14 +52,11 @@ SETTINGS = {
     "every core, sleeping": {"EARLY_TORCH_THREADS": CORES, "OMP_WAIT_POLICY": "PASSIVE"},
 }
 # What an inline run gets unless told: the learner's share of the cores, sleeping threads.
-if default_threads("learner") == 1:
-    DEFAULT = "1 thread"
-else:
-    DEFAULT = "half the cores, sleeping"
-    SETTINGS[DEFAULT] = {
-        "EARLY_TORCH_THREADS": str(default_threads("learner")),
-        "OMP_WAIT_POLICY": "PASSIVE",
-    }
+LEARNER_THREADS = default_threads("learner")
+DEFAULT = "1 thread" if LEARNER_THREADS == 1 else "half the cores, sleeping"
+SETTINGS.setdefault(
+    DEFAULT, {"EARLY_TORCH_THREADS": str(LEARNER_THREADS), "OMP_WAIT_POLICY": "PASSIVE"}
+)
 
 
 def spin_setting(spins: int) -> tuple[str, dict[str, str]]:

@@ -175,8 +175,8 @@ def label_variants(runs: Sequence[RunRecord]) -> None:
 
 def _read_by(setting: str, method: str) -> bool:
     """Whether ``method`` reads ``setting`` (a baseline's section is its method's alone)."""
-    section = setting.partition(".")[0] if "." in setting else None
-    return section not in BASELINE_SECTIONS or BASELINE_SECTIONS[section] == method
+    section, dot, _ = setting.partition(".")
+    return not dot or BASELINE_SECTIONS.get(section, method) == method
 
 
 def base_method(label: str) -> str:
