@@ -204,6 +204,10 @@ class TrainConfig:
     # roll-outs enter its history but only the policy's own trigger a query: the budget
     # goes on where the policy is unsure, not where random actions led.
     ask_while_random: bool = True
+    # The n-th episode query (from 0) waits until env step n * query_spacing (0: no
+    # wait), so the budget is spread over the run instead of spent in its first
+    # roll-outs: later demos start where the later policy is unsure.
+    query_spacing: int = 0
     # Every this many training episodes, one acts with the policy's mean action, as the
     # task protocol evaluates it (0: never). Sampled actions leave the critics no data
     # on where the mean action goes, so a point where the mean stands still can stay
@@ -272,6 +276,8 @@ class TrainConfig:
             raise ValueError(
                 f"mean_episodes_every must not be negative, got {self.mean_episodes_every}"
             )
+        if self.query_spacing < 0:
+            raise ValueError(f"query_spacing must not be negative, got {self.query_spacing}")
         if self.hindsight_goals < 0:
             raise ValueError(f"hindsight_goals must not be negative, got {self.hindsight_goals}")
         if self.hindsight_goals and self.sac.n_step > 1:
@@ -286,11 +292,13 @@ class TrainConfig:
         ``sac``, or ``sac_value`` for the paper's state-value SAC."""
         return "sac_value" if self.learner == "sac-value" else "sac"
 
-    def may_ask_after(self, env_step: int) -> bool:
+    def may_ask_after(self, env_step: int, asked: int = 0) -> bool:
         """Whether a roll-out that ended at learner env step ``env_step`` may trigger a
-        query, inline and in the broker alike: any, or with ``ask_while_random`` off
-        only those past the random steps."""
-        return self.ask_while_random or env_step >= self.random_steps
+        query once ``asked`` episode queries were made, inline and in the broker alike:
+        any, or with ``ask_while_random`` off only those past the random steps, and
+        with ``query_spacing`` only from env step ``asked * query_spacing`` on."""
+        past_random = self.ask_while_random or env_step >= self.random_steps
+        return past_random and env_step >= asked * self.query_spacing
 
     def mean_episode(self, episode: int) -> bool:
         """Whether training episode ``episode`` (from 0) acts with the policy's mean action:

@@ -205,6 +205,7 @@ def validate(config: TrainConfig) -> None:
     for name, used in (
         ("count_demo_steps", config.count_demo_steps),
         ("ask_while_random", not config.ask_while_random),
+        ("query_spacing", config.query_spacing > 0),
         ("threshold_rule", config.threshold_rule != "history"),
     ):
         if used and method.rule is None:

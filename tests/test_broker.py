@@ -299,6 +299,20 @@ def test_held_while_random_the_rule_asks_only_after_the_policys_own_roll_outs(tm
     assert sorted(broker.dispatcher.pending) == ["q0001"]
 
 
+def test_spaced_queries_wait_for_their_env_step(tmp_path: Path):
+    config = TrainConfig(task="nav-1", method="early", demo_budget=5, history=2, r_query=0.5)
+    config.query_spacing = 200
+    runtime = ServiceRuntime(ServiceOptions(run="spaced"), role="broker", ident="0")
+    broker = Broker(runtime, config, tmp_path, request_timeout=30.0)
+    starts = load_task("nav-1").sample_initial_states(np.random.default_rng(4), 8)
+    for i in range(3):  # env steps 50 to 150, uncertainty rising: the first query at once
+        broker.handle(EpisodeArrived(summary(i, starts[i], 1.0 + i)))
+    assert sorted(broker.dispatcher.pending) == ["q0001"]
+    broker.handle(EpisodeArrived(summary(3, starts[3], 9.0)))  # env step 200: the second
+    broker.handle(EpisodeArrived(summary(4, starts[4], 19.0)))  # 250: the third waits to 400
+    assert sorted(broker.dispatcher.pending) == ["q0001", "q0002"]
+
+
 @pytest.mark.parametrize("method", ["sac-lfd", "sac"])
 def test_demo_then_train_asks_for_the_whole_budget_at_start_and_sac_for_nothing(
     tmp_path: Path, method: str

@@ -69,6 +69,7 @@ def refused(result: Any, flag: str) -> str:
         (["--inline", "--actors", "3"], "--actors"),
         (["--method", "sac", "--history", "5"], "--history"),
         (["--method", "sac-lfd", "--no-ask-while-random"], "--ask-while-random"),
+        (["--method", "sac-lfd", "--query-spacing", "1000"], "--query-spacing"),
         (["--method", "bc", "--r-query", "0.5"], "--r-query"),
         (["--teach-rate", "5"], "--teach-rate"),
         (["--teach-port", "70000"], "--teach-port"),

@@ -469,3 +469,14 @@ def test_held_while_random_the_first_query_follows_the_random_steps(tmp_path: Pa
     assert asking.returncode == held.returncode == 0, asking.stderr + held.stderr
     assert min(query_steps(tmp_path / "asks")) < 600  # the same seed asks early unheld
     assert query_steps(tmp_path / "h") and min(query_steps(tmp_path / "h")) >= 600
+
+
+def test_query_spacing_spreads_the_queries_over_the_run(tmp_path: Path):
+    args = ["train", "--inline", "--steps", "1500", "--eval-every", "750", "--eval-episodes"]
+    args += ["10", "--history", "3", "--r-query", "0.5", "--demo-budget", "4", "--no-compile"]
+    args += ["--query-spacing", "400", "--run-dir", str(tmp_path / "spaced")]
+    result = run_cli(args, tmp_path)
+    assert result.returncode == 0, result.stderr
+    steps = query_steps(tmp_path / "spaced")
+    assert len(steps) >= 2, steps  # the same seed asks for 4 unspaced (test above)
+    assert all(step >= 400 * n for n, step in enumerate(steps)), steps

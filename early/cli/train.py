@@ -272,6 +272,15 @@ def train(
             rich_help_panel=CORE,
         ),
     ] = True,
+    query_spacing: Annotated[
+        int,
+        typer.Option(
+            help="Spread the budget: the n-th query (from 0) waits until env step "
+            "n x this (0: no wait).",
+            parser=step_count(0),
+            rich_help_panel=CORE,
+        ),
+    ] = 0,
     count_demo_steps: Annotated[
         bool,
         typer.Option(
@@ -607,7 +616,7 @@ def train(
             "the run would end unscored"
         )
     if METHODS[method].rule is None:
-        for name in ("r_query", "history", "distinct_queries", "ask_while_random"):
+        for name in ("r_query", "history", "distinct_queries", "ask_while_random", "query_spacing"):
             if given(ctx, name):
                 fail(f"{flag_of(name)} is a setting of the episode query rule; {method} has none")
     from early.agent import SACAgent
@@ -657,6 +666,7 @@ def train(
         history=history,
         distinct_queries=distinct_queries,
         ask_while_random=ask_while_random,
+        query_spacing=query_spacing,
         random_steps=random_steps,
         mean_episodes_every=mean_episodes_every,
         eval_protocol=eval_protocol,

@@ -289,7 +289,8 @@ class Broker:
             )
             return
         step = self.learner_step if self.learner_step is not None else msg.env_steps
-        decision = self.rule.decide(msg.phi, msg.uncertainty, self.config.may_ask_after(step))
+        may_ask = self.config.may_ask_after(step, self.rule.used)
+        decision = self.rule.decide(msg.phi, msg.uncertainty, may_ask)
         self._dirty = True
         if self.tensorboard is not None:
             seen = {"episode/uncertainty": msg.uncertainty, "query/threshold": decision.threshold}
