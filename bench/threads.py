@@ -11,11 +11,12 @@ that OpenMP reads its wait policy at start), up to three workloads:
 
 for these settings:
 
-- ``1 thread``: ``EARLY_TORCH_THREADS=1`` (``early``'s default on two cores: a learner
-  gets half the cores, inline or as a service);
+- ``the default``: what ``early`` does unless told: a learner times its updates at
+  1 thread and at every core and keeps the faster, looking again now and then
+  (``early.thread_tuner``); waiting threads spin about 0.1 ms, then sleep;
+- ``1 thread``: ``EARLY_TORCH_THREADS=1``;
 - ``every core, spinning``: ``OMP_WAIT_POLICY=ACTIVE`` (OpenMP's own habit);
-- ``every core, sleeping``: ``OMP_WAIT_POLICY=PASSIVE`` (what ``early`` sets);
-- ``half the cores, sleeping``: ``early``'s default where that is more than one thread;
+- ``every core, sleeping``: ``OMP_WAIT_POLICY=PASSIVE`` (``early``'s wait before the tuner);
 - with ``--spins N,...``: every core, each waiting thread spinning N times before it
   sleeps (``GOMP_SPINCOUNT``, passive otherwise);
 
@@ -43,27 +44,33 @@ import sys
 import tempfile
 from pathlib import Path
 
-from early.torch_setup import default_threads, usable_cores
+from early.torch_setup import usable_cores
 
 CORES = str(usable_cores())
-SETTINGS = {
-    "1 thread": {"EARLY_TORCH_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"},
-    "every core, spinning": {"EARLY_TORCH_THREADS": CORES, "OMP_WAIT_POLICY": "ACTIVE"},
-    "every core, sleeping": {"EARLY_TORCH_THREADS": CORES, "OMP_WAIT_POLICY": "PASSIVE"},
+WAIT = ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")
+# Each setting's environment; None removes a variable, so that `early` sets its own.
+SETTINGS: dict[str, dict[str, str | None]] = {
+    "the default": {"EARLY_TORCH_THREADS": None, **dict.fromkeys(WAIT)},
+    "1 thread": {"EARLY_TORCH_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE", "GOMP_SPINCOUNT": None},
+    "every core, spinning": {
+        "EARLY_TORCH_THREADS": CORES,
+        "OMP_WAIT_POLICY": "ACTIVE",
+        "GOMP_SPINCOUNT": None,
+    },
+    "every core, sleeping": {
+        "EARLY_TORCH_THREADS": CORES,
+        "OMP_WAIT_POLICY": "PASSIVE",
+        "GOMP_SPINCOUNT": None,
+    },
 }
-# What an inline run gets unless told: the learner's share of the cores, sleeping threads.
-LEARNER_THREADS = default_threads("learner")
-DEFAULT = "1 thread" if LEARNER_THREADS == 1 else "half the cores, sleeping"
-SETTINGS.setdefault(
-    DEFAULT, {"EARLY_TORCH_THREADS": str(LEARNER_THREADS), "OMP_WAIT_POLICY": "PASSIVE"}
-)
+DEFAULT = "the default"
 
 
 def spin_setting(spins: int) -> tuple[str, dict[str, str]]:
     """Every core, each waiting thread spinning ``spins`` times (libgomp's GOMP_SPINCOUNT,
     about 100 000 a millisecond) before it sleeps."""
-    env = {"EARLY_TORCH_THREADS": CORES, "OMP_WAIT_POLICY": "PASSIVE", "GOMP_SPINCOUNT": str(spins)}
-    return f"every core, {spins} spins then sleeping", env
+    env: dict[str, str | None] = {"EARLY_TORCH_THREADS": CORES, "OMP_WAIT_POLICY": "PASSIVE"}
+    return f"every core, {spins} spins then sleeping", {**env, "GOMP_SPINCOUNT": str(spins)}
 
 
 # Run in a child: the policy must be in the environment before torch loads OpenMP.
@@ -71,8 +78,11 @@ MEASURE = """
 import sys, time
 import numpy as np, torch
 from early.sac import SAC, Batch, SACConfig
-from early.torch_setup import configure_torch
-configure_torch()
+from early.thread_tuner import ThreadTuner, candidate_threads
+from early.torch_setup import configure_torch, torch_threads, tunes_threads, usable_cores
+configure_torch(torch_threads("learner"))
+# As the learner does unless told: time each update, keep the faster thread count.
+tuner = ThreadTuner(candidate_threads(usable_cores())) if tunes_threads("learner") else None
 g = torch.Generator().manual_seed(0)
 obs = torch.rand(128, 4, generator=g) * 20
 done = (torch.rand(128, generator=g) < 0.1).float()
@@ -83,7 +93,10 @@ for _ in range(20):
     sac.update(batch)
 start = time.perf_counter()
 for _ in range(int(sys.argv[1])):
+    began = time.perf_counter()
     sac.update(batch)
+    if tuner is not None:
+        tuner.record(time.perf_counter() - began)
 print(int(sys.argv[1]) / (time.perf_counter() - start))
 """
 
@@ -103,7 +116,13 @@ UNITS = {"updates": "updates/s", "inline": "steps/s", "distributed": "steps/s"}
 
 
 def setting_env(setting: str) -> dict[str, str]:
-    return {**os.environ, **SETTINGS[setting], "PYTHONPATH": str(ROOT)}
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    for name, value in SETTINGS[setting].items():
+        if value is None:
+            env.pop(name, None)
+        else:
+            env[name] = value
+    return env
 
 
 def updates_per_second(setting: str, updates: int) -> float:
@@ -149,8 +168,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workloads", default="updates,inline,distributed")
     parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--updates", type=int, default=300, help="per updates measurement")
-    parser.add_argument("--steps", type=int, default=2000, help="per inline or distributed run")
+    parser.add_argument("--updates", type=int, default=1000, help="per updates measurement")
+    parser.add_argument("--steps", type=int, default=4000, help="per inline or distributed run")
     parser.add_argument(
         "--spins",
         default="",

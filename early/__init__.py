@@ -7,11 +7,16 @@ never opens a socket or starts a process; ``services`` wires it to the bus.
 
 import os
 
-# OpenMP threads that wait for work sleep instead of spinning. Spinning threads take
-# cores from every other busy process on the machine, and beside one 2-thread SAC
-# updates ran 10-20x slower than beside sleeping ones (docs/performance.md). OpenMP
-# reads this once, when torch loads it, so it is set before anything imports torch.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# OpenMP threads that wait for work spin for about a tenth of a millisecond, then sleep.
+# Spinning for good takes cores from every other busy process (beside one, 2-thread SAC
+# updates ran 10-20x slower), and sleeping at once makes every op of an update wake a
+# thread, which made 2 threads slower than 1 on a machine of their own; a short spin
+# keeps a thread awake through one update (docs/performance.md). OpenMP reads these
+# once, when torch loads it, so they are set before anything imports torch, and only
+# when the user set neither.
+if "OMP_WAIT_POLICY" not in os.environ and "GOMP_SPINCOUNT" not in os.environ:
+    os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+    os.environ["GOMP_SPINCOUNT"] = "10000"
 
 import early.envs  # noqa: F401  (registers the gymnasium environments)
 

@@ -173,18 +173,27 @@ class ExperimentConfig:
             *self.train_args,
         ]
 
-    def threads_per_run(self) -> int:
+    def threads_per_run(self) -> int | None:
+        """Torch threads for each run, or ``None`` for a lone local run's learner to choose
+        while it runs (early.thread_tuner), as ``early train`` does."""
         if self.torch_threads is not None:
             return self.torch_threads
         if self.ray_address is not None:
             return 1
         # Here, not at the top: the torch_setup module loads torch, which the CLI's
         # checks of an experiment's options do without.
-        from early.torch_setup import default_threads, threads_from_environment, usable_cores
+        from early.torch_setup import (
+            default_threads,
+            threads_from_environment,
+            tunes_threads,
+            usable_cores,
+        )
 
         chosen = threads_from_environment()
         if chosen is not None:
             return max(1, chosen // self.jobs)
+        if self.jobs == 1 and tunes_threads("learner"):
+            return None
         # What `early train` gives a learner, within this run's share of the cores.
         return max(1, min(default_threads("learner"), usable_cores() // self.jobs))
 
@@ -251,13 +260,15 @@ class LocalRunner:
 
     resumes = True  # a run's directory stays here, so a half-finished run can go on
 
-    def __init__(self, jobs: int, threads: int):
+    def __init__(self, jobs: int, threads: int | None):
         self.slots = jobs
-        self.threads = threads
+        self.threads = threads  # None: each run's learner chooses
         self._procs: dict[GridRun, subprocess.Popen[bytes]] = {}
 
     def start(self, run: GridRun, args: list[str], run_dir: Path) -> None:
-        env = {**os.environ, "EARLY_TORCH_THREADS": str(self.threads)}
+        env = dict(os.environ)
+        if self.threads is not None:
+            env["EARLY_TORCH_THREADS"] = str(self.threads)
         with (run_dir / "train.log").open("ab") as log:  # a resumed run's goes on
             # Own session: a Ctrl-C at the terminal reaches only the experiment, which
             # then interrupts each run once (a second SIGINT could break its clean exit).
@@ -464,7 +475,7 @@ def run_experiment(
     if runner is None and todo:
         threads = config.threads_per_run()
         if config.ray_address is not None:
-            runner = RayRunner(config.ray_address, config.jobs, threads)
+            runner = RayRunner(config.ray_address, config.jobs, threads or 1)
         else:
             runner = LocalRunner(config.jobs, threads)
 

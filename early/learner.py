@@ -59,7 +59,8 @@ from early.provenance import provenance
 from early.run_dir import RunDirectory
 from early.sac import SAC, Losses
 from early.sac_value import ValueSAC
-from early.torch_setup import configure_torch, torch_threads
+from early.thread_tuner import ThreadTuner, candidate_threads
+from early.torch_setup import configure_torch, torch_threads, tunes_threads, usable_cores
 from early.trajectory import Trajectory
 
 
@@ -131,6 +132,12 @@ class Learner:
     ):
         config.validate()
         configure_torch(torch_threads("learner"))
+        compiled = bool(getattr(config.sac, "compile", False))
+        self.thread_tuner = (
+            ThreadTuner(candidate_threads(usable_cores()))
+            if tunes_threads("learner", compiled)
+            else None
+        )
         self.config = config
         self.task = load_task(config.task)
         self.run = run
@@ -374,19 +381,29 @@ class Learner:
 
     def update(self) -> Losses | None:
         """One gradient step of the agent (for SAC: on a half-agent, half-demo batch)."""
-        return self._took(self.agent.update(self.sample_generator))
+        started = time.perf_counter()
+        return self._took(self.agent.update(self.sample_generator), started)
 
     def update_and_act(self, obs: np.ndarray) -> np.ndarray:
         """:meth:`update`, then the agent's roll-out action at ``obs`` from the updated
         policy: the inline loop's step, one call for SAC (:meth:`Agent.update_and_act`)."""
+        started = time.perf_counter()
         losses, action = self.agent.update_and_act(self.sample_generator, obs)
-        self._took(losses)
+        self._took(losses, started)
         return action
 
-    def _took(self, losses: Losses | None) -> Losses | None:
+    def _took(self, losses: Losses | None, started: float) -> Losses | None:
         if losses is not None:
             self.losses = losses
+            if self.thread_tuner is not None:
+                self.thread_tuner.record(time.perf_counter() - started)
         return losses
+
+    def threads_state(self) -> dict[str, Any]:
+        """How torch's threads were set: fixed, or what the tuner chose (summary.json)."""
+        if self.thread_tuner is None:
+            return {"tuned": False, "threads": torch.get_num_threads()}
+        return self.thread_tuner.state()
 
     def can_update(self) -> bool:
         """Whether the agent's buffers hold enough for an update."""
@@ -511,6 +528,7 @@ class Learner:
             "best_step": None if self.best is None else self.best[0],
             "wall_seconds": wall,
             "steps_per_second": self.env_steps / max(wall, 1e-9),
+            "torch_threads": self.threads_state(),
             "protocols": {
                 p: protocol_figures(h, self.experts[p]) for p, h in self.histories.items()
             },

@@ -65,8 +65,10 @@ def configure_torch(threads: int | None = None) -> int:
 
 
 def torch_threads(role: str) -> int:
-    """Torch threads for a process of ``role``: ``$EARLY_TORCH_THREADS`` if set, else half
-    the cores for a learner (inline or the service) and one for anything else.
+    """Torch threads for a process of ``role`` to start with: ``$EARLY_TORCH_THREADS`` if
+    set, else half the cores for a learner (inline or the service) and one for anything
+    else. A learner then chooses its count while it runs unless the variable is set
+    (:func:`tunes_threads`).
 
     The learner's update is the one piece of torch work big enough to split, and even
     it gains little from a second core's thread on a small machine: on two cores one
@@ -81,6 +83,15 @@ def torch_threads(role: str) -> int:
     """
     chosen = threads_from_environment()
     return default_threads(role) if chosen is None else chosen
+
+
+def tunes_threads(role: str, compiled: bool = False) -> bool:
+    """Whether a process of ``role`` chooses its thread count while it runs
+    (:mod:`early.thread_tuner`): a learner, unless ``$EARLY_TORCH_THREADS`` fixes the count,
+    its update is compiled (inductor fixes the count in the code it generates) or it has
+    one core."""
+    fixed = threads_from_environment() is not None or compiled
+    return role == "learner" and not fixed and usable_cores() > 1
 
 
 def default_threads(role: str) -> int:

@@ -255,16 +255,17 @@ def test_each_run_gets_a_learners_threads_within_its_share_of_the_cores(
 ):
     import early.torch_setup as torch_setup
 
-    def threads(jobs: int, **settings: object) -> int:
+    def threads(jobs: int, **settings: object) -> int | None:
         grid = ExperimentConfig(["nav-1"], ["sac"], [0], out=tmp_path, jobs=jobs, **settings)
         return grid.threads_per_run()
 
     monkeypatch.delenv("EARLY_TORCH_THREADS", raising=False)
     monkeypatch.setattr(torch_setup, "usable_cores", lambda: 8)
     # As `early train` would (half the cores), and never more than a run's share.
-    assert [threads(jobs) for jobs in (1, 2, 4, 16)] == [4, 4, 2, 1]
+    # A lone run's learner chooses while it runs, as `early train`'s does.
+    assert [threads(jobs) for jobs in (1, 2, 4, 16)] == [None, 4, 2, 1]
     monkeypatch.setattr(torch_setup, "usable_cores", lambda: 2)
-    assert [threads(1), threads(2)] == [1, 1]
+    assert [threads(1), threads(2)] == [None, 1]
     monkeypatch.setenv("EARLY_TORCH_THREADS", "6")  # the user's threads, split between jobs
     assert [threads(1), threads(2), threads(12)] == [6, 3, 1]
     assert threads(2, torch_threads=5) == 5
