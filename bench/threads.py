@@ -13,7 +13,7 @@ for these settings:
 
 - ``the default``: what ``early`` does unless told: a learner times its updates at
   1 thread and at every core and keeps the faster, looking again now and then
-  (``early.thread_tuner``); waiting threads spin about 0.1 ms, then sleep;
+  (``early.thread_tuner``); waiting threads spin about 1 ms, then sleep;
 - ``1 thread``: ``EARLY_TORCH_THREADS=1``;
 - ``every core, spinning``: ``OMP_WAIT_POLICY=ACTIVE`` (OpenMP's own habit);
 - ``every core, sleeping``: ``OMP_WAIT_POLICY=PASSIVE`` (``early``'s wait before the tuner);
@@ -76,6 +76,7 @@ def spin_setting(spins: int) -> tuple[str, dict[str, str]]:
 # Run in a child: the policy must be in the environment before torch loads OpenMP.
 MEASURE = """
 import sys, time
+import early  # first: it sets OpenMP's wait before torch loads
 import numpy as np, torch
 from early.sac import SAC, Batch, SACConfig
 from early.thread_tuner import ThreadTuner, candidate_threads
