@@ -41,7 +41,7 @@ from early.config import TrainConfig
 from early.learner import Progress
 from early.methods import validate
 from early.run_dir import write_json_atomic
-from early.torch_setup import THREADS_ENV, torch_threads, tunes_threads
+from early.torch_setup import THREADS_ENV, torch_threads
 from services.actor.episodes import actor_id, actor_seed
 from services.bus import (
     ANY_ADDRESS,
@@ -193,14 +193,6 @@ class ServiceProcess:
     @property
     def metrics_url(self) -> str:
         return f"http://{self.metrics_host}:{self.metrics_port}/metrics"
-
-
-def service_env(env: dict[str, str], role: str) -> dict[str, str]:
-    """A service's environment: its torch threads fixed for its role, except for a learner
-    that chooses them while it runs (early.thread_tuner)."""
-    if tunes_threads(role):
-        return {k: v for k, v in env.items() if k != THREADS_ENV}
-    return {**env, THREADS_ENV: str(torch_threads(role))}
 
 
 def _module_command(module: str, *args: str) -> list[str]:
@@ -538,7 +530,9 @@ def run_embedded(
             service.command,
             stdout=service.log,
             stderr=subprocess.STDOUT,
-            env=service_env(env, service.role),
+            # Fixed, the learner's too: on a shared host a learner timing its own updates
+            # does not see what its second thread takes from the actors.
+            env={**env, THREADS_ENV: str(torch_threads(service.role))},
         )
 
     def listed() -> None:

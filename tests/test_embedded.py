@@ -223,10 +223,9 @@ def test_ctrl_c_or_sigterm_stops_every_service(signum: int, tmp_path: Path):
     assert summary["status"] == "interrupted"
 
 
-def test_the_learner_chooses_its_threads_and_every_other_service_has_one(tmp_path: Path):
-    """Without ``$EARLY_TORCH_THREADS`` each service starts with the launcher's rule, read
-    back from the running processes' environments: the learner's left unset (it tunes
-    its own), one thread for the others."""
+def test_the_learner_gets_half_the_cores_and_every_other_service_one_thread(tmp_path: Path):
+    """Without ``$EARLY_TORCH_THREADS`` each service starts with the launcher's rule,
+    read back from the running processes' environments (on two cores: one each)."""
     env = child_env(tmp_path)
     del env["EARLY_TORCH_THREADS"]
     run_dir = tmp_path / "runs" / "threads"
@@ -240,7 +239,7 @@ def test_the_learner_chooses_its_threads_and_every_other_service_has_one(tmp_pat
         process.send_signal(signal.SIGTERM)
         process.communicate(timeout=150)
         assert_all_exit(pids, within=20)
-    learner = None if usable_cores() > 1 else "1"
+    learner = str(max(1, usable_cores() // 2))
     assert threads == {"learner": learner, "broker": "1", "demonstrator": "1", "actor": "1"}
 
 
