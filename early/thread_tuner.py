@@ -18,7 +18,10 @@ A look (a *probe*) times ``probe_updates`` updates at each candidate, after
 kept for ``hold_seconds``, a hold that doubles each time a probe keeps the same
 count (to ``max_hold_seconds``), so that once the machine is steady probing costs
 little; a probe starts at once when the kept count's updates slow to
-``slowdown`` times their probed median (another process has started).
+``slowdown`` times their probed median (another process has started). A
+candidate is given up at its first update slower than ``give_up`` times the
+fastest median of the probe so far, so a probe beside a busy process costs about
+one slow update.
 
 It changes nothing but speed: SAC's update gives the same numbers bit for bit at
 any thread count on the CPU (tests/test_thread_tuner.py checks a run's metrics).
@@ -58,6 +61,7 @@ class ThreadTuner:
         hold_seconds: float = 15.0,
         max_hold_seconds: float = 300.0,
         slowdown: float = 1.5,
+        give_up: float = 3.0,
         clock: Callable[[], float] = time.monotonic,
         set_threads: Callable[[int], None] = torch.set_num_threads,
     ):
@@ -71,6 +75,7 @@ class ThreadTuner:
         self.initial_hold = hold_seconds
         self.max_hold = max_hold_seconds
         self.slowdown = slowdown
+        self.give_up = give_up
         self.clock = clock
         self.set_threads = set_threads
         self.hold = hold_seconds
@@ -92,6 +97,11 @@ class ThreadTuner:
 
     def record(self, seconds: float) -> None:
         """One update's wall time at the thread count in use."""
+        if self._probing and self.medians and seconds > self.give_up * min(self.medians.values()):
+            # Hopeless: beside a busy process one 2-thread update took up to 60 times a
+            # 1-thread one, so a count this slow is not timed any further.
+            self._end_candidate(seconds)
+            return
         if self._skip:
             self._skip -= 1
             return
@@ -101,11 +111,7 @@ class ThreadTuner:
         median = statistics.median(self._times)
         self._times.clear()
         if self._probing:
-            self.medians[self._probing.pop(0)] = median
-            if self._probing:
-                self._use(self._probing[0])
-            else:
-                self._finish_probe()
+            self._end_candidate(median)
         else:
             slowed = median > self.slowdown * self._kept_median()
             if slowed:
@@ -126,7 +132,15 @@ class ThreadTuner:
 
     def _start_probe(self) -> None:
         self._probing = list(self.candidates)
+        self.medians = {}
         self._use(self._probing[0])
+
+    def _end_candidate(self, median: float) -> None:
+        self.medians[self._probing.pop(0)] = median
+        if self._probing:
+            self._use(self._probing[0])
+        else:
+            self._finish_probe()
 
     def _finish_probe(self) -> None:
         best = min(self.medians, key=self.medians.__getitem__)

@@ -74,6 +74,15 @@ def test_a_slowdown_starts_a_probe_at_once_and_the_other_count_takes_over():
     }
 
 
+def test_a_hopeless_count_is_given_up_at_its_first_slow_update():
+    machine = Machine({1: 0.010, 2: 0.400})  # beside a busy process
+    tuner = machine.tuner()
+    machine.run(tuner, 5)  # 1 thread timed
+    assert tuner.threads == 2
+    machine.run(tuner, 1)
+    assert tuner.threads == 1 and tuner.probes == 1 and tuner.medians == {1: 0.010, 2: 0.400}
+
+
 def test_bad_candidates_are_refused():
     with pytest.raises(ValueError, match="candidates"):
         ThreadTuner(())
