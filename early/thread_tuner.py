@@ -14,14 +14,15 @@ keeps the fastest and looks again now and then::
     tuner.threads   # the count in use now
 
 A look (a *probe*) times ``probe_updates`` updates at each candidate, after
-``settle_updates`` that let the switch's new threads wake. The fastest median is
-kept for ``hold_seconds``, a hold that doubles each time a probe keeps the same
-count (to ``max_hold_seconds``), so that once the machine is steady probing costs
-little; a probe starts at once when the kept count's updates slow to
-``slowdown`` times their probed median (another process has started). A
-candidate is given up at its first update slower than ``give_up`` times the
-fastest median of the probe so far, so a probe beside a busy process costs about
-one slow update.
+``settle_updates`` that let the switch's new threads wake. The fastest mean (not
+the median: beside a busy process a second thread's updates are mostly quick, with
+a few that wait many times as long, and throughput is the mean) is kept for
+``hold_seconds``, a hold that doubles each time a probe keeps the same count (to
+``max_hold_seconds``), so that once the machine is steady probing costs little; a
+probe starts at once when the kept count's updates slow to ``slowdown`` times their
+probed mean (another process has started). A candidate is given up at its first
+update slower than ``give_up`` times the fastest mean of the probe so far, so a
+probe beside a busy process costs about one slow update.
 
 It changes nothing but speed: SAC's update gives the same numbers bit for bit at
 any thread count on the CPU (tests/test_thread_tuner.py checks a run's metrics).
@@ -56,7 +57,7 @@ class ThreadTuner:
     def __init__(
         self,
         candidates: Sequence[int],
-        probe_updates: int = 16,
+        probe_updates: int = 24,
         settle_updates: int = 2,
         hold_seconds: float = 15.0,
         max_hold_seconds: float = 300.0,
@@ -82,8 +83,8 @@ class ThreadTuner:
         self.probes = 0  # probes finished
         self.switches = 0  # times a probe's choice differed from the count held before it
         self.kept: int | None = None  # the count a finished probe chose
-        self.kept_median: float | None = None
-        self.medians: dict[int, float] = {}  # the last probe's median seconds per count
+        self.kept_mean: float | None = None
+        self.means: dict[int, float] = {}  # the last probe's mean seconds per count
         self._times: list[float] = []
         self._skip = 0
         self._probing: list[int] = []
@@ -97,7 +98,7 @@ class ThreadTuner:
 
     def record(self, seconds: float) -> None:
         """One update's wall time at the thread count in use."""
-        if self._probing and self.medians and seconds > self.give_up * min(self.medians.values()):
+        if self._probing and self.means and seconds > self.give_up * min(self.means.values()):
             # Hopeless: beside a busy process one 2-thread update took up to 60 times a
             # 1-thread one, so a count this slow is not timed any further.
             self._end_candidate(seconds)
@@ -108,12 +109,12 @@ class ThreadTuner:
         self._times.append(seconds)
         if len(self._times) < self.probe_updates:
             return
-        median = statistics.median(self._times)
+        mean = statistics.fmean(self._times)
         self._times.clear()
         if self._probing:
-            self._end_candidate(median)
+            self._end_candidate(mean)
         else:
-            slowed = median > self.slowdown * self._kept_median()
+            slowed = mean > self.slowdown * self._kept_mean()
             if slowed:
                 self.hold = self.initial_hold  # the machine changed: look again soon after
             if slowed or self._hold_over():
@@ -127,29 +128,29 @@ class ThreadTuner:
             "threads": self.threads,
             "probes": self.probes,
             "switches": self.switches,
-            "median_update_ms": {str(n): round(s * 1000, 3) for n, s in self.medians.items()},
+            "mean_update_ms": {str(n): round(s * 1000, 3) for n, s in self.means.items()},
         }
 
     def _start_probe(self) -> None:
         self._probing = list(self.candidates)
-        self.medians = {}
+        self.means = {}
         self._use(self._probing[0])
 
-    def _end_candidate(self, median: float) -> None:
-        self.medians[self._probing.pop(0)] = median
+    def _end_candidate(self, mean: float) -> None:
+        self.means[self._probing.pop(0)] = mean
         if self._probing:
             self._use(self._probing[0])
         else:
             self._finish_probe()
 
     def _finish_probe(self) -> None:
-        best = min(self.medians, key=self.medians.__getitem__)
+        best = min(self.means, key=self.means.__getitem__)
         if best == self.kept:
             self.hold = min(2 * self.hold, self.max_hold)
         else:
             self.switches += self.kept is not None
             self.hold = self.initial_hold
-        self.kept, self.kept_median = best, self.medians[best]
+        self.kept, self.kept_mean = best, self.means[best]
         self.probes += 1
         self._use(best)
         self._held_since = self.clock()
@@ -166,6 +167,6 @@ class ThreadTuner:
         assert self.kept is not None
         return self.kept
 
-    def _kept_median(self) -> float:
-        assert self.kept_median is not None
-        return self.kept_median
+    def _kept_mean(self) -> float:
+        assert self.kept_mean is not None
+        return self.kept_mean

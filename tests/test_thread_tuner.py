@@ -51,7 +51,7 @@ def test_it_keeps_the_faster_count_and_looks_again_less_often_while_it_stands():
     tuner = machine.tuner(hold_seconds=1.0, max_hold_seconds=4.0)
     assert tuner.threads == 1 and machine.used == [1]
     machine.run(tuner, 10)  # 5 updates at each count (one settles)
-    assert tuner.threads == 2 and tuner.probes == 1 and tuner.medians == {1: 0.010, 2: 0.004}
+    assert tuner.threads == 2 and tuner.probes == 1 and tuner.means == {1: 0.010, 2: 0.004}
     machine.run(tuner, 2000)
     # Holds of 1, 2, 4, 4... seconds: 8 s of updates hold for about 1 + 2 + 4 s.
     assert tuner.threads == 2 and tuner.hold == 4.0 and 3 <= tuner.probes <= 4
@@ -68,7 +68,7 @@ def test_a_slowdown_starts_a_probe_at_once_and_the_other_count_takes_over():
     assert tuner.threads == 1, "a probe started at the first slow window"
     machine.run(tuner, 10)
     assert tuner.threads == 1 and tuner.probes == 2 and tuner.switches == 1
-    assert tuner.state()["threads"] == 1 and tuner.state()["median_update_ms"] == {
+    assert tuner.state()["threads"] == 1 and tuner.state()["mean_update_ms"] == {
         "1": 10.0,
         "2": 40.0,
     }
@@ -80,7 +80,7 @@ def test_a_hopeless_count_is_given_up_at_its_first_slow_update():
     machine.run(tuner, 5)  # 1 thread timed
     assert tuner.threads == 2
     machine.run(tuner, 1)
-    assert tuner.threads == 1 and tuner.probes == 1 and tuner.medians == {1: 0.010, 2: 0.400}
+    assert tuner.threads == 1 and tuner.probes == 1 and tuner.means == {1: 0.010, 2: 0.400}
 
 
 def test_bad_candidates_are_refused():
@@ -115,7 +115,7 @@ def test_a_tuned_run_learns_exactly_as_a_one_thread_run(tmp_path: Path):
         assert result.returncode == 0, result.stderr
     tuned = json.loads((tmp_path / "tuned" / "summary.json").read_text())["torch_threads"]
     fixed = json.loads((tmp_path / "one" / "summary.json").read_text())["torch_threads"]
-    assert tuned["tuned"] and tuned["probes"] >= 1 and set(tuned["median_update_ms"]) == {"1", "2"}
+    assert tuned["tuned"] and tuned["probes"] >= 1 and set(tuned["mean_update_ms"]) == {"1", "2"}
     assert fixed == {"tuned": False, "threads": 1}
     assert metrics_without_wall_time(tmp_path / "tuned") == metrics_without_wall_time(
         tmp_path / "one"
