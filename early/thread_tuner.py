@@ -20,9 +20,9 @@ a few that wait many times as long, and throughput is the mean) is kept for
 ``hold_seconds``, a hold that doubles each time a probe keeps the same count (to
 ``max_hold_seconds``), so that once the machine is steady probing costs little; a
 probe starts at once when the kept count's updates slow to ``slowdown`` times their
-probed mean (another process has started). A candidate is given up at its first
-update slower than ``give_up`` times the fastest mean of the probe so far, so a
-probe beside a busy process costs about one slow update.
+probed mean (another process has started) and it is not the fewest. A candidate is
+given up at its first update slower than ``give_up`` times the fastest mean of the
+probe so far, so a probe beside a busy process costs about one slow update.
 
 It changes nothing but speed: SAC's update gives the same numbers bit for bit at
 any thread count on the CPU (tests/test_thread_tuner.py checks a run's metrics).
@@ -62,7 +62,7 @@ class ThreadTuner:
         hold_seconds: float = 15.0,
         max_hold_seconds: float = 300.0,
         slowdown: float = 1.5,
-        give_up: float = 3.0,
+        give_up: float = 2.0,
         clock: Callable[[], float] = time.monotonic,
         set_threads: Callable[[int], None] = torch.set_num_threads,
     ):
@@ -114,7 +114,8 @@ class ThreadTuner:
         if self._probing:
             self._end_candidate(mean)
         else:
-            slowed = mean > self.slowdown * self._kept_mean()
+            # Slower at the fewest threads means more load, which more threads only worsen.
+            slowed = mean > self.slowdown * self._kept_mean() and self._kept() > self.candidates[0]
             if slowed:
                 self.hold = self.initial_hold  # the machine changed: look again soon after
             if slowed or self._hold_over():

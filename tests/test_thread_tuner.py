@@ -74,6 +74,15 @@ def test_a_slowdown_starts_a_probe_at_once_and_the_other_count_takes_over():
     }
 
 
+def test_a_slowdown_at_one_thread_waits_for_the_hold():
+    machine = Machine({1: 0.004, 2: 0.010})
+    tuner = machine.tuner(hold_seconds=100.0)
+    machine.run(tuner, 10)
+    machine.seconds = {1: 0.012, 2: 0.100}  # more load: more threads would only be worse
+    machine.run(tuner, 50)
+    assert tuner.threads == 1 and tuner.probes == 1
+
+
 def test_a_hopeless_count_is_given_up_at_its_first_slow_update():
     machine = Machine({1: 0.010, 2: 0.400})  # beside a busy process
     tuner = machine.tuner()
