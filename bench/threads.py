@@ -47,30 +47,28 @@ from pathlib import Path
 from early.torch_setup import usable_cores
 
 CORES = str(usable_cores())
-WAIT = ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")
-# Each setting's environment; None removes a variable, so that `early` sets its own.
-SETTINGS: dict[str, dict[str, str | None]] = {
-    "the default": {"EARLY_TORCH_THREADS": None, **dict.fromkeys(WAIT)},
-    "1 thread": {"EARLY_TORCH_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE", "GOMP_SPINCOUNT": None},
-    "every core, spinning": {
-        "EARLY_TORCH_THREADS": CORES,
-        "OMP_WAIT_POLICY": "ACTIVE",
-        "GOMP_SPINCOUNT": None,
-    },
-    "every core, sleeping": {
-        "EARLY_TORCH_THREADS": CORES,
-        "OMP_WAIT_POLICY": "PASSIVE",
-        "GOMP_SPINCOUNT": None,
-    },
+
+
+def setting(
+    threads: str | None, policy: str | None, spins: str | None = None
+) -> dict[str, str | None]:
+    """A setting's environment; None removes a variable, so that `early` sets its own."""
+    return {"EARLY_TORCH_THREADS": threads, "OMP_WAIT_POLICY": policy, "GOMP_SPINCOUNT": spins}
+
+
+SETTINGS = {
+    "the default": setting(None, None),
+    "1 thread": setting("1", "PASSIVE"),
+    "every core, spinning": setting(CORES, "ACTIVE"),
+    "every core, sleeping": setting(CORES, "PASSIVE"),
 }
 DEFAULT = "the default"
 
 
-def spin_setting(spins: int) -> tuple[str, dict[str, str]]:
+def spin_setting(spins: int) -> tuple[str, dict[str, str | None]]:
     """Every core, each waiting thread spinning ``spins`` times (libgomp's GOMP_SPINCOUNT,
     about 100 000 a millisecond) before it sleeps."""
-    env: dict[str, str | None] = {"EARLY_TORCH_THREADS": CORES, "OMP_WAIT_POLICY": "PASSIVE"}
-    return f"every core, {spins} spins then sleeping", {**env, "GOMP_SPINCOUNT": str(spins)}
+    return f"every core, {spins} spins then sleeping", setting(CORES, "PASSIVE", str(spins))
 
 
 # Run in a child: the policy must be in the environment before torch loads OpenMP.

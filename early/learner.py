@@ -132,10 +132,9 @@ class Learner:
     ):
         config.validate()
         configure_torch(torch_threads("learner"))
-        compiled = bool(getattr(config.sac, "compile", False))
         self.thread_tuner = (
             ThreadTuner(candidate_threads(usable_cores()))
-            if tunes_threads("learner", compiled)
+            if tunes_threads("learner", compiled=config.sac.compile)
             else None
         )
         self.config = config

@@ -83,8 +83,7 @@ class ThreadTuner:
         self.probes = 0  # probes finished
         self.switches = 0  # times a probe's choice differed from the count held before it
         self.kept: int | None = None  # the count a finished probe chose
-        self.kept_mean: float | None = None
-        self.means: dict[int, float] = {}  # the last probe's mean seconds per count
+        self.means: dict[int, float] = {}  # this or the last probe's mean seconds per count
         self._times: list[float] = []
         self._skip = 0
         self._probing: list[int] = []
@@ -115,7 +114,8 @@ class ThreadTuner:
             self._end_candidate(mean)
         else:
             # Slower at the fewest threads means more load, which more threads only worsen.
-            slowed = mean > self.slowdown * self._kept_mean() and self._kept() > self.candidates[0]
+            kept = self._kept()
+            slowed = mean > self.slowdown * self.means[kept] and kept > self.candidates[0]
             if slowed:
                 self.hold = self.initial_hold  # the machine changed: look again soon after
             if slowed or self._hold_over():
@@ -151,7 +151,7 @@ class ThreadTuner:
         else:
             self.switches += self.kept is not None
             self.hold = self.initial_hold
-        self.kept, self.kept_mean = best, self.means[best]
+        self.kept = best
         self.probes += 1
         self._use(best)
         self._held_since = self.clock()
@@ -167,7 +167,3 @@ class ThreadTuner:
     def _kept(self) -> int:
         assert self.kept is not None
         return self.kept
-
-    def _kept_mean(self) -> float:
-        assert self.kept_mean is not None
-        return self.kept_mean
