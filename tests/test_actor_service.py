@@ -241,13 +241,28 @@ def test_the_actor_stays_within_credit_and_reports_what_it_did(
         assert summary.policy_version == batch.policy_version
         assert (summary.length, summary.env_steps) == (trajectory.length, batch.env_steps)
         assert summary.success == trajectory.success
-        sac = sacs[batch.policy_version]
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(uncertainty_seed(SEED, summary.episode))
-            expected = trajectory_uncertainty(
-                trajectory, sac.critic, sac.actor, sac.config.gamma, sac.config.reward_scale
-            )
-        assert summary.uncertainty == pytest.approx(expected, rel=1e-5, abs=1e-6)
+        # Scored with the acting policy and the newest critics: v4's may have come
+        # between the episode's last step and its scoring, before v4 acted.
+        acting = sacs[batch.policy_version]
+        expected = []
+        for version, sac in sacs.items():
+            if version < batch.policy_version:
+                continue
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(uncertainty_seed(SEED, summary.episode))
+                expected.append(
+                    trajectory_uncertainty(
+                        trajectory,
+                        sac.critic,
+                        acting.actor,
+                        sac.config.gamma,
+                        sac.config.reward_scale,
+                    )
+                )
+        assert any(summary.uncertainty == pytest.approx(u, rel=1e-5, abs=1e-6) for u in expected), (
+            summary.uncertainty,
+            expected,
+        )
 
     # A done status ends it, cleanly.
     played.status_out.send(learner_done(1200))
