@@ -208,6 +208,10 @@ class TrainConfig:
     # wait), so the budget is spread over the run instead of spent in its first
     # roll-outs: later demos start where the later policy is unsure.
     query_spacing: int = 0
+    # Methods with an episode query rule: this many of the budget's demos come from
+    # uniform starts before the first step, as a demo-then-train method's do, and the
+    # rule asks for the rest; the rule then starts from a policy the demos have shaped.
+    upfront_demos: int = 0
     # Every this many training episodes, one acts with the policy's mean action, as the
     # task protocol evaluates it (0: never). Sampled actions leave the critics no data
     # on where the mean action goes, so a point where the mean stands still can stay
@@ -275,6 +279,11 @@ class TrainConfig:
         if self.mean_episodes_every < 0:
             raise ValueError(
                 f"mean_episodes_every must not be negative, got {self.mean_episodes_every}"
+            )
+        if not 0 <= self.upfront_demos <= self.demo_budget:
+            raise ValueError(
+                f"upfront_demos must be between 0 and the demo budget ({self.demo_budget}), "
+                f"got {self.upfront_demos}"
             )
         if self.query_spacing < 0:
             raise ValueError(f"query_spacing must not be negative, got {self.query_spacing}")

@@ -35,11 +35,16 @@ def _ratio(config: TrainConfig, task: Task) -> float:
     return task.r_query if config.r_query is None else config.r_query
 
 
+def _rule_budget(config: TrainConfig) -> int:
+    """The demos an episode query rule may ask for: the budget less the up-front ones."""
+    return config.demo_budget - config.upfront_demos
+
+
 def _early_rule(config: TrainConfig, task: Task) -> EarlyQuery:
     return EarlyQuery(
         history=config.history,
         ratio=_ratio(config, task),
-        budget=config.demo_budget,
+        budget=_rule_budget(config),
         distinct=config.distinct_queries,
         threshold_rule=config.threshold_rule,
     )
@@ -48,7 +53,7 @@ def _early_rule(config: TrainConfig, task: Task) -> EarlyQuery:
 def _bernoulli_rule(config: TrainConfig, task: Task) -> EarlyQuery:
     rng = np.random.default_rng([config.seed, 0xB3])
     return BernoulliQuery(
-        config.history, _ratio(config, task), config.demo_budget, rng, config.threshold_rule
+        config.history, _ratio(config, task), _rule_budget(config), rng, config.threshold_rule
     )
 
 
@@ -56,7 +61,7 @@ def _current_rule(config: TrainConfig, task: Task) -> EarlyQuery:
     return CurrentQuery(
         config.history,
         _ratio(config, task),
-        config.demo_budget,
+        _rule_budget(config),
         threshold_rule=config.threshold_rule,
     )
 
@@ -169,14 +174,24 @@ def discount_section(config: TrainConfig) -> str | None:
     return config.sac_learner_section
 
 
+def upfront_demo_count(config: TrainConfig) -> int:
+    """How many demos come before the first step: a demo-then-train method's whole
+    budget, a query rule's ``upfront_demos``, none otherwise."""
+    method = METHODS[config.method]
+    if method.upfront:
+        return config.demo_budget
+    return config.upfront_demos if method.rule is not None else 0
+
+
 def upfront_demo_starts(config: TrainConfig, task: Task) -> np.ndarray:
-    """The demo starts of demo-then-train methods: uniform over the task's start distribution.
+    """The starts of the demos before the first step (:func:`upfront_demo_count` of them):
+    uniform over the task's start distribution.
 
     What a person or script picks without the agent's guidance; the same for a
     given seed whether the run is inline or distributed.
     """
     rng = np.random.default_rng([config.seed, 0xD3])
-    return task.sample_initial_states(rng, config.demo_budget)
+    return task.sample_initial_states(rng, upfront_demo_count(config))
 
 
 def validate(config: TrainConfig) -> None:
@@ -206,6 +221,7 @@ def validate(config: TrainConfig) -> None:
         ("count_demo_steps", config.count_demo_steps),
         ("ask_while_random", not config.ask_while_random),
         ("query_spacing", config.query_spacing > 0),
+        ("upfront_demos", config.upfront_demos > 0),
         ("threshold_rule", config.threshold_rule != "history"),
     ):
         if used and method.rule is None:

@@ -85,9 +85,8 @@ def train(
 
     status = "completed"
     if learner.resumed is None:
-        if method.upfront:
-            for i, feature in enumerate(upfront_demo_starts(config, task)):
-                record_query(query_id("u", i), take_demo(query_id("u", i), feature))
+        for i, feature in enumerate(upfront_demo_starts(config, task)):
+            record_query(query_id("u", i), take_demo(query_id("u", i), feature))
         obs, _ = env.reset(seed=config.seed)
         # The policy's next action: each step's update hands over the one after it.
         policy_action = agent.act(obs)

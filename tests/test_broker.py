@@ -313,6 +313,25 @@ def test_spaced_queries_wait_for_their_env_step(tmp_path: Path):
     assert sorted(broker.dispatcher.pending) == ["q0001", "q0002"]
 
 
+def test_up_front_demos_come_first_and_the_rule_asks_for_the_rest(tmp_path: Path):
+    config = TrainConfig(task="nav-1", method="early", demo_budget=4, history=2, r_query=0.5)
+    config.upfront_demos = 2
+    runtime = ServiceRuntime(ServiceOptions(run="mixed"), role="broker", ident="0")
+    broker = Broker(runtime, config, tmp_path, request_timeout=30.0)
+    runtime.stopping.set()  # serve() issues the up-front queries, then returns at once
+    broker.serve()
+    assert sorted(broker.dispatcher.pending) == ["u0000", "u0001"]
+    starts = load_task("nav-1").sample_initial_states(np.random.default_rng(4), 10)
+    for i in range(10):  # uncertainty rising: the rule would ask after each
+        broker.handle(EpisodeArrived(summary(i, starts[i], 1.0 + i)))
+    assert sorted(broker.dispatcher.pending) == ["q0001", "q0002", "u0000", "u0001"]
+    assert broker.dispatcher.remaining == 0 and broker.rule is not None and broker.rule.used == 2
+    # Restarted, it counts only its own queries against the rule's share.
+    runtime = ServiceRuntime(ServiceOptions(run="mixed"), role="broker", ident="0")
+    again = Broker(runtime, config, tmp_path, request_timeout=30.0)
+    assert again.rule is not None and again.rule.used == 2
+
+
 @pytest.mark.parametrize("method", ["sac-lfd", "sac"])
 def test_demo_then_train_asks_for_the_whole_budget_at_start_and_sac_for_nothing(
     tmp_path: Path, method: str

@@ -480,3 +480,21 @@ def test_query_spacing_spreads_the_queries_over_the_run(tmp_path: Path):
     steps = query_steps(tmp_path / "spaced")
     assert len(steps) >= 2, steps  # the same seed asks for 4 unspaced (test above)
     assert all(step >= 400 * n for n, step in enumerate(steps)), steps
+
+
+def test_up_front_demos_come_before_the_first_step_and_the_rule_asks_for_the_rest(
+    tmp_path: Path,
+):
+    args = ["train", "--inline", "--steps", "1500", "--eval-every", "750", "--eval-episodes"]
+    args += ["10", "--history", "3", "--r-query", "0.5", "--demo-budget", "4", "--no-compile"]
+    args += ["--upfront-demos", "3", "--run-dir", str(tmp_path / "mixed")]
+    result = run_cli(args, tmp_path)
+    assert result.returncode == 0, result.stderr
+    rows = list(csv.DictReader((tmp_path / "mixed" / "queries.csv").open()))
+    assert [(r["query_id"], r["env_step"]) for r in rows[:3]] == [
+        ("u0000", "0"),
+        ("u0001", "0"),
+        ("u0002", "0"),
+    ]
+    assert [r["query_id"] for r in rows[3:]] == ["q0001"]  # the same seed asks for 4 alone
+    assert json.loads((tmp_path / "mixed" / "summary.json").read_text())["demos_used"] == 4

@@ -281,6 +281,15 @@ def train(
             rich_help_panel=CORE,
         ),
     ] = 0,
+    upfront_demos: Annotated[
+        int,
+        typer.Option(
+            help="This many of the budget's demos from uniform starts before the first "
+            "step (as sac-lfd takes all of them); the query rule asks for the rest.",
+            parser=whole(0),
+            rich_help_panel=CORE,
+        ),
+    ] = 0,
     count_demo_steps: Annotated[
         bool,
         typer.Option(
@@ -616,7 +625,8 @@ def train(
             "the run would end unscored"
         )
     if METHODS[method].rule is None:
-        for name in ("r_query", "history", "distinct_queries", "ask_while_random", "query_spacing"):
+        rule_settings = ("r_query", "history", "distinct_queries", "ask_while_random")
+        for name in (*rule_settings, "query_spacing", "upfront_demos"):
             if given(ctx, name):
                 fail(f"{flag_of(name)} is a setting of the episode query rule; {method} has none")
     from early.agent import SACAgent
@@ -667,6 +677,7 @@ def train(
         distinct_queries=distinct_queries,
         ask_while_random=ask_while_random,
         query_spacing=query_spacing,
+        upfront_demos=upfront_demos,
         random_steps=random_steps,
         mean_episodes_every=mean_episodes_every,
         eval_protocol=eval_protocol,

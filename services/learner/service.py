@@ -50,7 +50,7 @@ from typing import Any, assert_never
 
 from early.config import TrainConfig
 from early.learner import Learner
-from early.methods import UPFRONT_METHODS
+from early.methods import upfront_demo_count
 from early.run_dir import RunDirectory
 from services.bus import Publisher
 from services.learner.arrivals import Arrivals
@@ -210,9 +210,7 @@ class LearnerService:
         self.metrics.agent_size.set(len(self.learner.replay.agent))
         self.metrics.demo_size.set(len(self.learner.replay.demo))
         self.metrics.actors.set(len(self.arrivals.flow.accounts))
-        hold = self.config.method in UPFRONT_METHODS and (
-            self.learner.demos_used < self.config.demo_budget
-        )
+        hold = self.learner.demos_used < upfront_demo_count(self.config)
         self.arrivals.send_credit(self.learner.env_steps, now, hold=hold)
         if now >= self._next_weights_retry:
             self._next_weights_retry = now + WEIGHTS_RETRY_EVERY

@@ -203,7 +203,7 @@ class Broker:
 
     def serve(self, tick: float = 0.1) -> None:
         """Apply events in order until the runtime stops; check timeouts every ``tick``."""
-        if self.config.method in UPFRONT_METHODS and not self.restored:
+        if not self.restored:
             for i, feature in enumerate(upfront_demo_starts(self.config, self.task)):
                 self._issue(query_id("u", i), feature, {"env_step": 0})
         self._save(force=True)  # the file appears once we listen: a sign of readiness
@@ -479,7 +479,8 @@ class Broker:
         self.learner_step = state.get("learner_env_step")
         rule_state = state.get("rule")
         if self.rule is not None and rule_state:
-            spent = len(self.dispatcher.pending) + len(self.dispatcher.answered)
+            issued = [*self.dispatcher.pending, *self.dispatcher.answered]
+            spent = sum(1 for ident in issued if not ident.startswith("u"))  # the rule's own
             self.rule.restore({**rule_state, "used": max(int(rule_state["used"]), spent)})
         log.info(
             "restored %s: %d answered, %d pending",
