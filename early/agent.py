@@ -10,7 +10,8 @@ its SAC baselines use :class:`SACAgent`; the other baselines bring their own
     agent.add_demo(trajectory)
     losses = agent.update(generator)         # None until a batch can be drawn
     losses, action = agent.update_and_act(generator, obs)  # an inline step: both at once
-    action = agent.act(obs, deterministic=True)
+    action = agent.act(obs)                            # a roll-out's action
+    action = agent.act_evaluated(obs, deterministic=True)  # the evaluated policy's
 """
 
 from __future__ import annotations
@@ -41,6 +42,11 @@ class Agent(Protocol):
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
         """Actions for one observation ``(4,)`` or a batch ``(B, 4)``, float32 in [-1, 1]."""
         ...
+
+    def act_evaluated(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
+        """:meth:`act` with the policy the run evaluates and saves in ``policy.pt``; the
+        same policy unless the agent keeps another for that (SAC's ``policy_average``)."""
+        return self.act(obs, deterministic)
 
     def add_transitions(
         self,
@@ -127,6 +133,11 @@ class SACAgent:
         return self.sac.updates
 
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
+        return self.sac.act(obs, deterministic=deterministic)
+
+    def act_evaluated(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
+        if isinstance(self.sac, SAC):
+            return self.sac.act_evaluated(obs, deterministic=deterministic)
         return self.sac.act(obs, deterministic=deterministic)
 
     def add_transitions(

@@ -81,6 +81,11 @@ class SACConfig:
     # acts with the mean, and where the sampled actions' good directions part (left or
     # right round a wall) their mean can be an action the critics rate poorly. 0: off.
     mean_action_q: float = 0.0
+    # The policy a run evaluates and saves is an exponential average of the actor's
+    # weights, moved this far towards them after every update (0: the actor itself). A
+    # policy that swings between good and poor evaluations averages into a steadier
+    # one, while the roll-outs still act with the actor being trained.
+    policy_average: float = 0.0
     # Keep the entropy bonus in the critics' target (soft Q, as in Haarnoja 2018). Without
     # it the critics value rewards alone and the entropy only shapes the actor's loss:
     # with a negative target entropy the bonus is a cost of about alpha * |H| per step,
@@ -272,6 +277,10 @@ class TrainConfig:
             raise ValueError(
                 f"unknown device '{self.sac.device}'; choose one of {', '.join(DEVICES)}"
             )
+        if not 0.0 <= self.sac.policy_average < 1.0:
+            raise ValueError(
+                f"policy_average must be in [0, 1) (0: off), got {self.sac.policy_average}"
+            )
         for name in ("demo_bc", "mean_action_q"):
             weight = getattr(self.sac, name)
             if not (math.isfinite(weight) and weight >= 0):
@@ -318,7 +327,7 @@ class TrainConfig:
     def sac_settings_used(self) -> list[str]:
         """The settings of the SAC learner alone that this config sets off their default."""
         names = ("n_step", "compile", "backup_entropy", "demo_bc", "scale_inputs")
-        names += ("actor_layer_norm", "mean_action_q", "device")
+        names += ("actor_layer_norm", "mean_action_q", "policy_average", "device")
         defaults = SACConfig()
         return [n for n in names if getattr(self.sac, n) != getattr(defaults, n)]
 

@@ -427,7 +427,7 @@ class Learner:
         for protocol, evaluator in self.evaluators.items():
             deterministic = not (samples_actions(protocol) and self.agent.stochastic)
             results[protocol] = evaluator.evaluate(
-                lambda o, d=deterministic: self.agent.act(o, deterministic=d)
+                lambda o, d=deterministic: self.agent.act_evaluated(o, deterministic=d)
             )
             self.histories[protocol].append((self.env_steps, results[protocol].success_rate))
         result = results[self.config.eval_protocol]

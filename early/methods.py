@@ -150,7 +150,7 @@ def load_agent_policy(
         settings = SACConfig(**{**checkpoint["sac_config"], "device": "cpu"})
         sac = SAC(OBS_DIM, ACTION_DIM, NavEnv(task).observation_space.high, settings)
         sac.load_state_dict(checkpoint["sac"])
-        return lambda obs: sac.act(obs, deterministic=deterministic)
+        return lambda obs: sac.act_evaluated(obs, deterministic=deterministic)
     if "sac_value" in checkpoint:
         value_sac = ValueSAC(OBS_DIM, ACTION_DIM, ValueSACConfig(**checkpoint["sac_value_config"]))
         value_sac.load_state_dict(checkpoint["sac_value"])

@@ -12,6 +12,7 @@ whole algorithm; its settings, :class:`SACConfig`, live with the run's others in
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import itertools
 import math
@@ -261,6 +262,10 @@ class SAC:
         )
         self._bind_update()
         self.updates = 0
+        # The evaluated policy when config.policy_average is on (see SACConfig).
+        self.averaged_actor: Actor | None = None
+        if config.policy_average > 0:
+            self.averaged_actor = copy.deepcopy(self.actor).requires_grad_(False)
 
     def _bind_update(self) -> None:
         """Gather the tensors the update steps in place (again after a state load, which
@@ -318,8 +323,14 @@ class SAC:
             batch,
         )
 
-    def _count(self, values: torch.Tensor) -> Losses:
+    def _finish_update(self, values: torch.Tensor) -> Losses:
         self.updates += 1
+        if self.averaged_actor is not None:
+            torch._foreach_lerp_(
+                list(self.averaged_actor.parameters()),
+                list(self.actor.parameters()),
+                self.config.policy_average,
+            )
         # One read of the four scalars instead of four.
         critic, actor, alpha, mean_q = values.tolist()
         return Losses(critic=critic, actor=actor, alpha=alpha, mean_q=mean_q)
@@ -332,7 +343,7 @@ class SAC:
         :func:`early.sac_update.sac_update` (tests/test_fast_path.py checks it against
         a plain version with ``loss.backward()`` and ``optimizer.step()``).
         """
-        return self._count(self._update(*self._begin_update(batch)))
+        return self._finish_update(self._update(*self._begin_update(batch)))
 
     @torch.no_grad()
     def update_and_act(self, batch: Batch, obs: np.ndarray) -> tuple[Losses, np.ndarray]:
@@ -346,11 +357,17 @@ class SAC:
         if obs_t.ndim != 1:
             raise ValueError(f"update_and_act acts at one observation, got shape {obs_t.shape}")
         values, action = self._update_and_draw(self._begin_update(batch), obs_t)
-        return self._count(values), action.cpu().numpy()
+        return self._finish_update(values), action.cpu().numpy()
 
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
         """Actions for a batch (or one) of observations, as float32 numpy."""
         return policy_actions(self.actor, obs, deterministic)
+
+    def act_evaluated(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
+        """:meth:`act` with the policy the run evaluates and saves: the averaged actor
+        when ``config.policy_average`` is on, else the actor itself."""
+        actor = self.actor if self.averaged_actor is None else self.averaged_actor
+        return policy_actions(actor, obs, deterministic)
 
     def can_update(self, agent_steps: int, demo_steps: int, batch_size: int) -> bool:
         """Whether to update on buffers of this many agent and demo transitions: once the
@@ -380,6 +397,11 @@ class SAC:
                 "alpha_optimizer": self.alpha_optimizer.state_dict(),
                 "log_alpha": self.log_alpha.detach().clone(),
                 "updates": self.updates,
+                **(
+                    {}
+                    if self.averaged_actor is None
+                    else {"averaged_actor": self.averaged_actor.state_dict()}
+                ),
             }
         )
 
@@ -393,4 +415,6 @@ class SAC:
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
         self.updates = int(state["updates"])
+        if self.averaged_actor is not None:
+            self.averaged_actor.load_state_dict(state.get("averaged_actor", state["actor"]))
         self._bind_update()

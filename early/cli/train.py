@@ -397,6 +397,15 @@ def train(
             rich_help_panel=SAC_PANEL,
         ),
     ] = SAC_DEFAULTS.mean_action_q,
+    policy_average: Annotated[
+        float,
+        typer.Option(
+            help="Evaluate and save an exponential average of the policy's weights, "
+            "moved this far towards them each update (e.g. 0.001; 0: the policy itself).",
+            parser=real(least=0.0),
+            rich_help_panel=SAC_PANEL,
+        ),
+    ] = SAC_DEFAULTS.policy_average,
     backup_entropy: Annotated[
         bool,
         typer.Option(
@@ -635,7 +644,7 @@ def train(
     # The twin-Q SAC's own settings: DDPG-LfD and BC learn otherwise, sac-value has its own.
     sac_only = ("autotune_entropy", "alpha", "target_entropy", "reward_scale")
     sac_only += ("critic_layer_norm", "actor_layer_norm", "scale_inputs", "initial_std")
-    sac_only += ("mean_action_q", "mean_episodes_every", "device")
+    sac_only += ("mean_action_q", "policy_average", "mean_episodes_every", "device")
     uses_sac = METHODS[method].agent in (SACAgent.build, GAILAgent.build)
     if random_steps is None:
         random_steps = default_random_steps(steps) if uses_sac and learner == "sac" else 0
@@ -658,6 +667,7 @@ def train(
         "scale_inputs": scale_inputs,
         "actor_layer_norm": actor_layer_norm,
         "mean_action_q": mean_action_q,
+        "policy_average": policy_average,
         "backup_entropy": backup_entropy,
         "demo_bc": demo_bc,
         "n_step": n_step,
