@@ -72,6 +72,8 @@ def refused(result: Any, flag: str) -> str:
         (["--method", "sac-lfd", "--query-spacing", "1000"], "--query-spacing"),
         (["--method", "sac-lfd", "--upfront-demos", "10"], "--upfront-demos"),
         (["--upfront-demos", "61"], "--upfront-demos"),
+        (["--method", "bc", "--policy-average", "0.01"], "--policy-average"),
+        (["--policy-average", "1"], "--policy-average"),
         (["--method", "bc", "--r-query", "0.5"], "--r-query"),
         (["--teach-rate", "5"], "--teach-rate"),
         (["--teach-port", "70000"], "--teach-port"),
