@@ -203,6 +203,7 @@ class TrainConfig:
     history: int = 20
     r_query: float | None = None
     distinct_queries: bool = False  # a variant of the rule: see EarlyQuery(distinct=True)
+    query_failed_only: bool = False  # a variant of the rule: see EarlyQuery(failed_only=True)
     buffer_capacity: int = 1_000_000
     random_steps: int = 0  # uniform random actions before the policy takes over
     # Whether the query rule may ask after a roll-out of those random steps. Off, their

@@ -47,13 +47,19 @@ def _early_rule(config: TrainConfig, task: Task) -> EarlyQuery:
         budget=_rule_budget(config),
         distinct=config.distinct_queries,
         threshold_rule=config.threshold_rule,
+        failed_only=config.query_failed_only,
     )
 
 
 def _bernoulli_rule(config: TrainConfig, task: Task) -> EarlyQuery:
     rng = np.random.default_rng([config.seed, 0xB3])
     return BernoulliQuery(
-        config.history, _ratio(config, task), _rule_budget(config), rng, config.threshold_rule
+        config.history,
+        _ratio(config, task),
+        _rule_budget(config),
+        rng,
+        config.threshold_rule,
+        failed_only=config.query_failed_only,
     )
 
 
@@ -63,6 +69,7 @@ def _current_rule(config: TrainConfig, task: Task) -> EarlyQuery:
         _ratio(config, task),
         _rule_budget(config),
         threshold_rule=config.threshold_rule,
+        failed_only=config.query_failed_only,
     )
 
 

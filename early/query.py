@@ -80,6 +80,13 @@ class EarlyQuery:
     while it would otherwise stay the history's maximum (in the paper's rule it is
     asked for again at every trigger until it ages out).
 
+    ``failed_only=True`` is another variant: a start whose roll-out reached the goal
+    is never asked for. Its entry still counts towards the threshold, but the query
+    goes to the most uncertain start that failed, and a trigger with none in the
+    history asks nothing and keeps the budget. The mean TD error is largest where a
+    terminal reward surprised the critics, success as much as a crash, so the paper's
+    rule also spends demos on starts the agent has just solved.
+
     :meth:`state` and :meth:`restore` carry what the rule has seen across a restart
     (the broker's snapshot); its settings are its constructor's::
 
@@ -95,6 +102,7 @@ class EarlyQuery:
         budget: int = 60,
         distinct: bool = False,
         threshold_rule: str = "history",
+        failed_only: bool = False,
     ):
         if history < 1:
             raise ValueError(f"history must be at least 1, got {history}")
@@ -112,12 +120,14 @@ class EarlyQuery:
         self.budget = budget
         self.distinct = distinct
         self.threshold_rule = threshold_rule
+        self.failed_only = failed_only
         if threshold_rule == "reference":
             self.threshold_index = max(int(history * ratio) - 1, 0)
         else:
             self.threshold_index = round(history * ratio)
         self.features: deque[np.ndarray] = deque()
         self.uncertainties: deque[float] = deque()
+        self.solved: deque[bool] = deque()
         self.used = 0
         self.threshold: float | None = None
 
@@ -125,22 +135,26 @@ class EarlyQuery:
     def remaining(self) -> int:
         return self.budget - self.used
 
-    def observe(self, feature: np.ndarray, uncertainty: float) -> np.ndarray | None:
+    def observe(
+        self, feature: np.ndarray, uncertainty: float, solved: bool = False
+    ) -> np.ndarray | None:
         """Record one roll-out; return the feature to query, or ``None``."""
-        return self.decide(feature, uncertainty).feature
+        return self.decide(feature, uncertainty, solved=solved).feature
 
     def decide(
-        self, feature: np.ndarray, uncertainty: float, may_ask: bool = True
+        self, feature: np.ndarray, uncertainty: float, may_ask: bool = True, solved: bool = False
     ) -> QueryDecision:
         """Like :meth:`observe`, also returning the threshold the decision used.
 
         ``may_ask=False`` records the roll-out without asking (the reference code
-        does not ask before its buffers hold a batch).
+        does not ask before its buffers hold a batch). ``solved`` says the roll-out
+        reached the goal; only ``failed_only`` looks at it.
         """
         if not np.isfinite(uncertainty):
             raise ValueError(f"uncertainty must be finite, got {uncertainty}")
         self.features.append(np.array(feature, dtype=np.float32, copy=True))
         self.uncertainties.append(float(uncertainty))
+        self.solved.append(bool(solved))
         if len(self.uncertainties) < self.history + 1:
             return QueryDecision(None, None)
         ranked = list(self.uncertainties)
@@ -151,8 +165,12 @@ class EarlyQuery:
         decision = QueryDecision(None, self.threshold)
         leaving = 0  # the oldest entry
         asks = may_ask and self.used < self.budget
+        chosen = None
         if asks and self.triggered(uncertainty, self.threshold):
             chosen = self.choose()
+            if chosen is not None and self.failed_only and self.solved[chosen]:
+                chosen = None
+        if chosen is not None:
             self.used += 1
             decision = QueryDecision(
                 self.features[chosen].copy(),
@@ -164,24 +182,32 @@ class EarlyQuery:
                 leaving = chosen
         del self.features[leaving]
         del self.uncertainties[leaving]
+        del self.solved[leaving]
         return decision
 
     def state(self) -> dict[str, Any]:
         """What the rule has seen, as plain JSON-ready values: the demos it asked for
-        (``used``), its last ``threshold`` and its history, oldest first (not the coin
+        (``used``), its last ``threshold`` and its history, oldest first, with whether
+        each roll-out reached the goal (not the coin
         of :class:`BernoulliQuery`, which a restored rule draws afresh)."""
         return {
             "used": self.used,
             "threshold": self.threshold,
             "features": [feature.tolist() for feature in self.features],
             "uncertainties": list(self.uncertainties),
+            "solved": list(self.solved),
         }
 
     def restore(self, state: Mapping[str, Any]) -> None:
         """Continue from a :meth:`state` (of a rule with the same settings)."""
         features = [np.asarray(f, dtype=np.float32) for f in state["features"]]
         uncertainties = [float(u) for u in state["uncertainties"]]
-        if len(features) != len(uncertainties) or len(features) > self.history:
+        # A snapshot from before the rule kept outcomes: treat its roll-outs as failed.
+        solved = [bool(s) for s in state.get("solved", [False] * len(features))]
+        if (
+            len({len(features), len(uncertainties), len(solved)}) > 1
+            or len(features) > self.history
+        ):
             raise ValueError(
                 f"a history of {len(features)} features and {len(uncertainties)} "
                 f"uncertainties does not fit a rule of history {self.history}"
@@ -191,6 +217,7 @@ class EarlyQuery:
         self.threshold = None if threshold is None else float(threshold)
         self.features = deque(features)
         self.uncertainties = deque(uncertainties)
+        self.solved = deque(solved)
 
     def triggered(self, uncertainty: float, threshold: float) -> bool:
         """*When*: the roll-out is more uncertain than the history's threshold (or as
@@ -199,9 +226,15 @@ class EarlyQuery:
             return uncertainty >= threshold
         return uncertainty > threshold
 
-    def choose(self) -> int:
-        """*What*: the index in the history of the feature to ask for (the most uncertain)."""
-        return int(np.argmax(self.uncertainties))
+    def choose(self) -> int | None:
+        """*What*: the index in the history of the feature to ask for (the most
+        uncertain; under ``failed_only`` the most uncertain that failed, or ``None``)."""
+        if not self.failed_only:
+            return int(np.argmax(self.uncertainties))
+        failed = [i for i, solved in enumerate(self.solved) if not solved]
+        if not failed:
+            return None
+        return max(failed, key=lambda i: self.uncertainties[i])
 
 
 class BernoulliQuery(EarlyQuery):
@@ -221,8 +254,11 @@ class BernoulliQuery(EarlyQuery):
         budget: int = 60,
         rng: np.random.Generator | None = None,
         threshold_rule: str = "history",
+        failed_only: bool = False,
     ):
-        super().__init__(history, ratio, budget, threshold_rule=threshold_rule)
+        super().__init__(
+            history, ratio, budget, threshold_rule=threshold_rule, failed_only=failed_only
+        )
         self.rng = rng if rng is not None else np.random.default_rng()
 
     def triggered(self, uncertainty: float, threshold: float) -> bool:
@@ -237,5 +273,5 @@ class CurrentQuery(EarlyQuery):
         rule = CurrentQuery(history=20, ratio=0.35, budget=60)
     """
 
-    def choose(self) -> int:
+    def choose(self) -> int | None:
         return len(self.uncertainties) - 1  # the entry just appended

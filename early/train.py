@@ -171,7 +171,7 @@ def train(
                     u = learner.uncertainty(rollout)
                     may_ask = config.threshold_rule != "reference" or learner.can_update()
                     may_ask &= config.may_ask_after(learner.env_steps, rule.used)
-                    decision = rule.decide(rollout.initial_state, u, may_ask)
+                    decision = rule.decide(rollout.initial_state, u, may_ask, rollout.success)
                     learner.record_episode(float(rollout.rewards.sum()), u, decision.threshold)
                     if decision.feature is not None:
                         assert decision.query_id is not None

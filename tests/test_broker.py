@@ -332,6 +332,20 @@ def test_up_front_demos_come_first_and_the_rule_asks_for_the_rest(tmp_path: Path
     assert again.rule is not None and again.rule.used == 2
 
 
+def test_failed_only_the_broker_asks_for_a_start_whose_roll_out_missed(tmp_path: Path):
+    config = TrainConfig(task="nav-1", method="early", demo_budget=5, history=3, r_query=0.5)
+    config.query_failed_only = True
+    runtime = ServiceRuntime(ServiceOptions(run="failed"), role="broker", ident="0")
+    broker = Broker(runtime, config, tmp_path, request_timeout=30.0)
+    starts = load_task("nav-1").sample_initial_states(np.random.default_rng(4), 4)
+    for i, (u, success) in enumerate([(1.0, False), (9.0, True), (2.0, False)]):
+        broker.handle(EpisodeArrived(summary(i, starts[i], u, success)))
+    # [1, 9, 2, 5]: threshold 2, so 5 asks; the most uncertain start, 9, was solved.
+    broker.handle(EpisodeArrived(summary(3, starts[3], 5.0)))
+    assert sorted(broker.dispatcher.pending) == ["q0001"]
+    np.testing.assert_array_equal(broker.dispatcher.pending["q0001"].feature, starts[3])
+
+
 @pytest.mark.parametrize("method", ["sac-lfd", "sac"])
 def test_demo_then_train_asks_for_the_whole_budget_at_start_and_sac_for_nothing(
     tmp_path: Path, method: str
@@ -468,16 +482,16 @@ def workers_seen(run_dir: Path, expected: set[str]) -> Callable[[], bool]:
     return lambda: set(broker_state(run_dir).get("workers", {})) == expected
 
 
-def summary(i: int, phi: np.ndarray, uncertainty: float) -> EpisodeSummary:
+def summary(i: int, phi: np.ndarray, uncertainty: float, success: bool = False) -> EpisodeSummary:
     return EpisodeSummary(
         actor_id="actor-0",
         episode=i,
         policy_version=0,
         phi=phi,
         uncertainty=uncertainty,
-        episode_return=-50.0,
+        episode_return=950.0 if success else -50.0,
         length=50,
-        success=False,
+        success=success,
         env_steps=50 * (i + 1),
     )
 

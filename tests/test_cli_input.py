@@ -71,6 +71,7 @@ def refused(result: Any, flag: str) -> str:
         (["--method", "sac-lfd", "--no-ask-while-random"], "--ask-while-random"),
         (["--method", "sac-lfd", "--query-spacing", "1000"], "--query-spacing"),
         (["--method", "sac-lfd", "--upfront-demos", "10"], "--upfront-demos"),
+        (["--method", "sac-lfd", "--query-failed-only"], "--query-failed-only"),
         (["--upfront-demos", "61"], "--upfront-demos"),
         (["--method", "bc", "--policy-average", "0.01"], "--policy-average"),
         (["--policy-average", "1"], "--policy-average"),

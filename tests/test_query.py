@@ -114,6 +114,46 @@ def test_distinct_variant_removes_the_queried_entry_instead_of_the_oldest():
     np.testing.assert_array_equal(distinct.observe(feature(4.5), 4.5), feature(4.5))
 
 
+def test_failed_only_asks_for_the_most_uncertain_start_that_missed_the_goal():
+    rule = EarlyQuery(history=4, ratio=0.5, budget=10, failed_only=True)
+    for u, solved in [(1, False), (2, False), (9, True), (3, False)]:
+        assert rule.observe(feature(u), u, solved=solved) is None
+    # H_u = [1, 2, 9, 3, 5] -> threshold 3 (the solved 9 still counts); 5 > 3 asks, and
+    # the most uncertain start is 9, solved, so the query goes to 5, the next that failed.
+    decision = rule.decide(feature(5), 5.0, solved=False)
+    assert rule.threshold == 3.0 and decision.query_id == "q0001"
+    np.testing.assert_array_equal(decision.feature, feature(5))
+    assert decision.feature_uncertainty == 5.0
+    paper = EarlyQuery(history=4, ratio=0.5, budget=10)
+    for u, solved in [(1, False), (2, False), (9, True), (3, False)]:
+        paper.observe(feature(u), u, solved=solved)
+    np.testing.assert_array_equal(paper.observe(feature(5), 5.0), feature(9))
+
+
+def test_failed_only_keeps_the_budget_when_every_start_in_the_history_was_solved():
+    rule = EarlyQuery(history=2, ratio=0.5, budget=3, failed_only=True)
+    decisions = [rule.decide(feature(u), u, solved=True) for u in (1, 2, 3, 4)]
+    assert [d.feature for d in decisions] == [None] * 4
+    assert rule.used == 0 and rule.threshold == 3.0
+    decision = rule.decide(feature(8), 8.0, solved=False)
+    np.testing.assert_array_equal(decision.feature, feature(8))
+    assert decision.query_id == "q0001" and rule.remaining == 2
+
+
+def test_failed_only_with_the_roll_outs_own_start_asks_only_after_a_failure():
+    rule = CurrentQuery(history=2, ratio=0.5, budget=5, failed_only=True)
+    feed(rule, [1, 2])
+    assert rule.observe(feature(3), 3.0, solved=True) is None and rule.used == 0
+    np.testing.assert_array_equal(rule.observe(feature(4), 4.0), feature(4))
+
+
+def test_a_snapshot_without_outcomes_restores_as_failed_roll_outs():
+    rule = EarlyQuery(history=3, ratio=0.5, budget=5, failed_only=True)
+    old = {"used": 1, "threshold": 2.0, "features": [[1, 4, 10, 16]], "uncertainties": [1.0]}
+    rule.restore(old)
+    assert list(rule.solved) == [False]
+
+
 @pytest.mark.parametrize(
     ("ratio", "index"), [(0.35, 6), (0.30, 5), (0.40, 7), (0.55, 10), (0.0, 0)]
 )
@@ -172,20 +212,24 @@ def test_query_ids_count_the_queries_from_one():
         lambda: EarlyQuery(history=5, ratio=0.4, budget=6, distinct=True),
         lambda: EarlyQuery(history=5, ratio=0.4, budget=6, threshold_rule="reference"),
         lambda: CurrentQuery(history=5, ratio=0.4, budget=6),
+        lambda: EarlyQuery(history=5, ratio=0.4, budget=6, distinct=True, failed_only=True),
     ],
 )
 @pytest.mark.parametrize("seen", [0, 3, 12])
 def test_a_restored_rule_decides_as_the_one_it_was_saved_from(make, seen: int):
     rng = np.random.default_rng(seen)
     before, after = rng.uniform(0, 10, size=seen), rng.uniform(0, 10, size=30)
+    solved = rng.random(size=seen + 30) < 0.5
     rule = make()
-    feed(rule, list(before))
+    for u, hit in zip(before, solved, strict=False):
+        rule.observe(feature(u), u, solved=bool(hit))
     saved = json.loads(json.dumps(rule.state()))  # survives the broker's JSON snapshot
     again = make()
     again.restore(saved)
     assert again.state() == rule.state()
-    for u in after:
-        mine, theirs = rule.decide(feature(u), u), again.decide(feature(u), u)
+    for u, hit in zip(after, solved[seen:], strict=True):
+        mine = rule.decide(feature(u), u, solved=bool(hit))
+        theirs = again.decide(feature(u), u, solved=bool(hit))
         assert (mine.query_id, mine.threshold, mine.feature_uncertainty) == (
             theirs.query_id,
             theirs.threshold,

@@ -498,3 +498,14 @@ def test_up_front_demos_come_before_the_first_step_and_the_rule_asks_for_the_res
     ]
     assert [r["query_id"] for r in rows[3:]] == ["q0001"]  # the same seed asks for 4 alone
     assert json.loads((tmp_path / "mixed" / "summary.json").read_text())["demos_used"] == 4
+
+
+def test_failed_only_queries_are_a_variant_the_run_records(tmp_path: Path):
+    args = ["train", "--inline", "--steps", "1500", "--eval-every", "750", "--eval-episodes"]
+    args += ["10", "--history", "3", "--r-query", "0.5", "--demo-budget", "4", "--no-compile"]
+    args += ["--query-failed-only", "--run-dir", str(tmp_path / "failed")]
+    result = run_cli(args, tmp_path)
+    assert result.returncode == 0, result.stderr
+    config = json.loads((tmp_path / "failed" / "config.json").read_text())
+    assert config["config"]["query_failed_only"] is True
+    assert query_steps(tmp_path / "failed")  # the untrained policy fails: it still asks

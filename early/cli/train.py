@@ -255,6 +255,13 @@ def train(
             rich_help_panel=CORE,
         ),
     ] = False,
+    query_failed_only: Annotated[
+        bool,
+        typer.Option(
+            help="Variant: ask only for starts whose roll-out missed the goal.",
+            rich_help_panel=CORE,
+        ),
+    ] = False,
     threshold_rule: Annotated[
         str,
         typer.Option(
@@ -634,7 +641,8 @@ def train(
             "the run would end unscored"
         )
     if METHODS[method].rule is None:
-        rule_settings = ("r_query", "history", "distinct_queries", "ask_while_random")
+        rule_settings = ("r_query", "history", "distinct_queries", "query_failed_only")
+        rule_settings += ("ask_while_random",)
         for name in (*rule_settings, "query_spacing", "upfront_demos"):
             if given(ctx, name):
                 fail(f"{flag_of(name)} is a setting of the episode query rule; {method} has none")
@@ -685,6 +693,7 @@ def train(
         r_query=r_query,
         history=history,
         distinct_queries=distinct_queries,
+        query_failed_only=query_failed_only,
         ask_while_random=ask_while_random,
         query_spacing=query_spacing,
         upfront_demos=upfront_demos,

@@ -290,7 +290,7 @@ class Broker:
             return
         step = self.learner_step if self.learner_step is not None else msg.env_steps
         may_ask = self.config.may_ask_after(step, self.rule.used)
-        decision = self.rule.decide(msg.phi, msg.uncertainty, may_ask)
+        decision = self.rule.decide(msg.phi, msg.uncertainty, may_ask, msg.success)
         self._dirty = True
         if self.tensorboard is not None:
             seen = {"episode/uncertainty": msg.uncertainty, "query/threshold": decision.threshold}
