@@ -19,6 +19,8 @@ for these settings:
 - ``every core, sleeping``: ``OMP_WAIT_POLICY=PASSIVE`` (``early``'s wait before the tuner);
 - with ``--spins N,...``: every core, each waiting thread spinning N times before it
   sleeps (``GOMP_SPINCOUNT``, passive otherwise);
+- with ``--tuned-spins N,...``: the default's tuner, its waiting threads spinning N
+  times instead of the default's 100 000 (a candidate default);
 
 each with the machine as it is and beside a competing CPU-bound process (one core
 busy, a second at a third), in alternating rounds so that load drifts alike. It
@@ -29,6 +31,7 @@ ratio to the best setting per workload and condition::
     python bench/threads.py --workloads updates --rounds 5 --updates 500
     python bench/threads.py --workloads inline,distributed --steps 3000
     python bench/threads.py --spins 10000,100000     # also two short spins
+    python bench/threads.py --workloads inline --tuned-spins 1000000
 
 The runs are not compiled (``--no-compile``): a compile would dominate a short run.
 """
@@ -69,6 +72,11 @@ def spin_setting(spins: int) -> tuple[str, dict[str, str | None]]:
     """Every core, each waiting thread spinning ``spins`` times (libgomp's GOMP_SPINCOUNT,
     about 100 000 a millisecond) before it sleeps."""
     return f"every core, {spins} spins then sleeping", setting(CORES, "PASSIVE", str(spins))
+
+
+def tuned_spin_setting(spins: int) -> tuple[str, dict[str, str | None]]:
+    """The default's tuner with its waiting threads spinning ``spins`` times."""
+    return f"the default, {spins} spins", setting(None, "PASSIVE", str(spins))
 
 
 # Run in a child: the policy must be in the environment before torch loads OpenMP.
@@ -174,11 +182,19 @@ def main() -> None:
         default="",
         help="also these GOMP_SPINCOUNT settings, comma-separated (e.g. 10000,100000)",
     )
+    parser.add_argument(
+        "--tuned-spins",
+        default="",
+        help="also the default's tuner with these GOMP_SPINCOUNT settings, comma-separated",
+    )
     args = parser.parse_args()
-    try:
-        SETTINGS.update(spin_setting(int(n)) for n in args.spins.split(",") if n.strip())
-    except ValueError:
-        parser.error(f"--spins: whole numbers separated by commas (got {args.spins!r})")
+    for option, make in (("spins", spin_setting), ("tuned_spins", tuned_spin_setting)):
+        value = getattr(args, option)
+        try:
+            SETTINGS.update(make(int(n)) for n in value.split(",") if n.strip())
+        except ValueError:
+            flag = "--" + option.replace("_", "-")
+            parser.error(f"{flag}: whole numbers separated by commas (got {value!r})")
     workloads = [w for w in args.workloads.split(",") if w]
     unknown = sorted(set(workloads) - set(UNITS))
     if unknown or not workloads:

@@ -40,7 +40,10 @@ BENCHMARKS = [
     ),
     (
         "threads.py",
-        ["--rounds", "1", "--updates", "5", "--steps", "100", "--workloads", "updates,inline"],
+        [
+            *("--rounds", "1", "--updates", "5", "--steps", "100"),
+            *("--workloads", "updates,inline", "--tuned-spins", "1000000"),
+        ],
         r"^default \([^)]+\) against the best setting: updates as it is \d\.\d\d, "
         r"updates beside a busy process \d\.\d\d, inline as it is \d\.\d\d, "
         r"inline beside a busy process \d\.\d\d$",
