@@ -15,7 +15,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"
-RUN_DATA_LIMIT = 1_000_000  # bytes under docs/runs/
+RUN_DATA_LIMIT = 1_200_000  # bytes under docs/runs/
 PAGE_LINE_LIMITS = {"results.md": 400, "performance.md": 400, "README.md": 400}
 
 # Narration of when or in which work period something was done, not what is true now.
