@@ -13,14 +13,14 @@ for these settings:
 
 - ``the default``: what ``early`` does unless told: a learner times its updates at
   1 thread and at every core and keeps the faster, looking again now and then
-  (``early.thread_tuner``); waiting threads spin about 1 ms, then sleep;
+  (``early.thread_tuner``); waiting threads spin a million times, then sleep;
 - ``1 thread``: ``EARLY_TORCH_THREADS=1``;
 - ``every core, spinning``: ``OMP_WAIT_POLICY=ACTIVE`` (OpenMP's own habit);
 - ``every core, sleeping``: ``OMP_WAIT_POLICY=PASSIVE`` (``early``'s wait before the tuner);
 - with ``--spins N,...``: every core, each waiting thread spinning N times before it
   sleeps (``GOMP_SPINCOUNT``, passive otherwise);
 - with ``--tuned-spins N,...``: the default's tuner, its waiting threads spinning N
-  times instead of the default's 100 000 (a candidate default);
+  times instead of the default's million (a candidate default);
 
 each with the machine as it is and beside a competing CPU-bound process (one core
 busy, a second at a third), in alternating rounds so that load drifts alike. It
