@@ -165,11 +165,7 @@ class EarlyQuery:
         decision = QueryDecision(None, self.threshold)
         leaving = 0  # the oldest entry
         asks = may_ask and self.used < self.budget
-        chosen = None
-        if asks and self.triggered(uncertainty, self.threshold):
-            chosen = self.choose()
-            if chosen is not None and self.failed_only and self.solved[chosen]:
-                chosen = None
+        chosen = self.choose() if asks and self.triggered(uncertainty, self.threshold) else None
         if chosen is not None:
             self.used += 1
             decision = QueryDecision(
@@ -209,8 +205,9 @@ class EarlyQuery:
             or len(features) > self.history
         ):
             raise ValueError(
-                f"a history of {len(features)} features and {len(uncertainties)} "
-                f"uncertainties does not fit a rule of history {self.history}"
+                f"a history of {len(features)} features, {len(uncertainties)} "
+                f"uncertainties and {len(solved)} outcomes does not fit a rule of "
+                f"history {self.history}"
             )
         threshold = state.get("threshold")
         self.used = int(state["used"])
@@ -274,4 +271,5 @@ class CurrentQuery(EarlyQuery):
     """
 
     def choose(self) -> int | None:
-        return len(self.uncertainties) - 1  # the entry just appended
+        latest = len(self.uncertainties) - 1  # the entry just appended
+        return None if self.failed_only and self.solved[latest] else latest

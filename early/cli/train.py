@@ -641,9 +641,11 @@ def train(
             "the run would end unscored"
         )
     if METHODS[method].rule is None:
-        rule_settings = ("r_query", "history", "distinct_queries", "query_failed_only")
-        rule_settings += ("ask_while_random",)
-        for name in (*rule_settings, "query_spacing", "upfront_demos"):
+        rule_settings = (
+            *("r_query", "history", "distinct_queries", "query_failed_only"),
+            *("ask_while_random", "query_spacing", "upfront_demos"),
+        )
+        for name in rule_settings:
             if given(ctx, name):
                 fail(f"{flag_of(name)} is a setting of the episode query rule; {method} has none")
     from early.agent import SACAgent
