@@ -75,7 +75,8 @@ def test_no_work_diary_in_docs_or_comments():
 
 
 def test_the_narration_pattern_catches_a_diary_line():
-    # Built from parts, so this file does not itself hold the lines it forbids.
-    assert NARRATION.search("(Before " + "session 14 a SIGTERM ended the launcher at once.)")
-    assert NARRATION.search("as measured for " + "issue 25")
+    # The number is filled in, so this file does not itself hold the lines it forbids.
+    number = 14
+    assert NARRATION.search(f"(Before session {number} a SIGTERM ended the launcher at once.)")
+    assert NARRATION.search(f"as measured for issue {number}")
     assert not NARRATION.search("How was this teaching session? 5 minutes per session")
